@@ -1,0 +1,7 @@
+//! Driving data: the built-in scenario generator, front-view rasteriser, decision and scored-decision Parquet datasets, log importer.
+
+mod decision;
+mod scored;
+
+pub use decision::Decision;
+pub use scored::ScoredDecision;

@@ -1,0 +1,130 @@
+//! The `Policy` interface: product, not a detail of the micro VLA. Real checkpoints and
+//! remote engines implement the same traits later.
+
+use gvla_core::{Context, Waypoint};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Which instruction conditions generation: l_b (fast, waypoints directly) or
+/// l_s (slow, chain of thought first, then waypoints).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Fast,
+    Slow,
+}
+
+/// Decoding settings. Greedy unless `temperature > 0`, in which case sampling uses `seed`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DecodeOptions {
+    pub temperature: f64,
+    pub seed: u64,
+    /// Cap on chain-of-thought tokens in slow mode.
+    pub max_reasoning_tokens: usize,
+    /// Stop work that cannot finish before this instant (anytime behaviour);
+    /// the callee returns [`PolicyError::DeadlineExceeded`].
+    #[serde(skip)]
+    pub deadline: Option<Instant>,
+}
+
+impl Default for DecodeOptions {
+    fn default() -> Self {
+        Self {
+            temperature: 0.0,
+            seed: 0,
+            max_reasoning_tokens: 96,
+            deadline: None,
+        }
+    }
+}
+
+/// Wall time per stage, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageTimings {
+    pub prefill_ms: f64,
+    pub decode_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TokenCounts {
+    pub prompt: usize,
+    pub reasoning: usize,
+    pub action: usize,
+}
+
+/// What one planning call returns.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PlanOutput {
+    pub mode: Mode,
+    /// H future waypoints u_{t+k|t}, k = 1..H, body frame of x_t.
+    pub waypoints: Vec<Waypoint>,
+    /// The chain of thought (slow mode only).
+    pub reasoning: Option<String>,
+    /// h_last^(L): final-layer state of the last input token, from the same prefill
+    /// that started generation.
+    pub embedding: Vec<f32>,
+    pub tokens: TokenCounts,
+    pub timings: StageTimings,
+}
+
+/// Static facts about a policy.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PolicyInfo {
+    pub name: String,
+    /// Dimension d of the terminal embedding.
+    pub embedding_dim: usize,
+    /// Whether slow mode runs on the same weights (θ_b = θ_s), so a prefilled
+    /// shared context can be reused by the slow instruction.
+    pub supports_slow: bool,
+}
+
+/// A context that has been prefilled with the fast instruction l_b: it holds the
+/// terminal embedding (for the governor) and whatever cache the backend keeps, so the
+/// caller can then decode fast, or slow reusing the shared image+history prefix.
+pub trait Prefilled: Send {
+    fn embedding(&self) -> &[f32];
+    fn prefill_ms(&self) -> f64;
+    /// Decode the waypoints under l_b from the cached prefill.
+    fn decode_fast(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError>;
+    /// Decode chain of thought + waypoints under l_s, reusing the shared-context cache
+    /// where the weights are shared. Errors with `Unsupported` where they are not.
+    fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError>;
+}
+
+/// A vision-language-action policy.
+pub trait Policy: Send + Sync {
+    fn info(&self) -> PolicyInfo;
+    /// One complete call: prefill + decode in `mode`.
+    fn plan(
+        &self,
+        ctx: &Context,
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<PlanOutput, PolicyError>;
+    /// Prefill the shared context and l_b, returning the embedding and a resumable state.
+    fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("deadline exceeded during {stage}")]
+    DeadlineExceeded { stage: &'static str },
+    #[error("model output does not parse: {reason} (text: {text:?})")]
+    Unparseable { reason: String, text: String },
+    #[error("{0} is not supported by this policy")]
+    Unsupported(&'static str),
+    #[error("model: {0}")]
+    Model(String),
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: String, reason: String },
+    #[error("input: {0}")]
+    Input(String),
+    #[error("io {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}

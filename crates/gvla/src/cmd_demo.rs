@@ -1,0 +1,8 @@
+//! `gvla demo` (being built; see the issue that owns it).
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`gvla demo` is not built yet")
+}

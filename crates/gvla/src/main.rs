@@ -1,0 +1,67 @@
+//! The governor-vla command line: simulate, train, score, govern, evaluate, serve and run the whole demo.
+
+use clap::{Parser, Subcommand};
+
+mod cmd_data;
+mod cmd_demo;
+mod cmd_eval;
+mod cmd_governor;
+mod cmd_score;
+mod cmd_serve;
+mod cmd_sim;
+mod cmd_train;
+
+// The default allocator costs 25–50% of training throughput (shared/notes).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "gvla",
+    version,
+    about = "GovernorVLA: think fast on mundane decisions, slow where the base policy is about to fail"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Generate driving scenes and their decision dataset with the built-in simulator.
+    Sim(cmd_sim::Args),
+    /// Import, inspect and summarise decision datasets.
+    Data(cmd_data::Args),
+    /// Train the fast base policy or the slow reasoning policy.
+    Train(cmd_train::Args),
+    /// Score a decision dataset with a policy into a scored-decisions table.
+    Score(cmd_score::Args),
+    /// Train and calibrate the governor.
+    Governor(cmd_governor::Args),
+    /// Evaluate every routing strategy (Table I, Fig. 2).
+    Eval(cmd_eval::Args),
+    /// Serve the hybrid policy over HTTP.
+    Serve(cmd_serve::Args),
+    /// Run the whole GovernorVLA loop on the embedded default.
+    Demo(cmd_demo::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Sim(a) => cmd_sim::run(a),
+        Command::Data(a) => cmd_data::run(a),
+        Command::Train(a) => cmd_train::run(a),
+        Command::Score(a) => cmd_score::run(a),
+        Command::Governor(a) => cmd_governor::run(a),
+        Command::Eval(a) => cmd_eval::run(a),
+        Command::Serve(a) => cmd_serve::run(a),
+        Command::Demo(a) => cmd_demo::run(a),
+    }
+}
