@@ -69,6 +69,15 @@ pub struct PlanOutput {
     pub timings: StageTimings,
 }
 
+/// One decision's result from [`Policy::plan_batch`]: the plan plus, where the backend
+/// has one, a scene-level embedding (e.g. the mean final-layer state of the image tokens,
+/// used by the AESOP baseline).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BatchPlan {
+    pub plan: PlanOutput,
+    pub scene_embedding: Option<Vec<f32>>,
+}
+
 /// Static facts about a policy.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PolicyInfo {
@@ -105,6 +114,27 @@ pub trait Policy: Send + Sync {
     ) -> Result<PlanOutput, PolicyError>;
     /// Prefill the shared context and l_b, returning the embedding and a resumable state.
     fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError>;
+    /// Many complete calls at once (offline scoring): the outer error fails the batch,
+    /// the inner ones are per decision (e.g. an unparseable chain of thought). Backends
+    /// that batch on the device override this; the default plans one context at a time.
+    /// A batched backend's per-decision timings are its batch wall times divided by the
+    /// batch size (throughput, not single-call latency).
+    fn plan_batch(
+        &self,
+        ctxs: &[Context],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<Vec<Result<BatchPlan, PolicyError>>, PolicyError> {
+        Ok(ctxs
+            .iter()
+            .map(|c| {
+                self.plan(c, mode, opts).map(|plan| BatchPlan {
+                    plan,
+                    scene_embedding: None,
+                })
+            })
+            .collect())
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -1,8 +1,11 @@
 //! Policies behind one interface: the micro VLA (candle), sanity baselines, chain-of-thought labeller, training and scoring.
 
 mod api;
+mod baselines;
+mod io;
 
 pub use api::{
-    DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled, StageTimings,
-    TokenCounts,
+    BatchPlan, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled,
+    StageTimings, TokenCounts,
 };
+pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};
