@@ -15,4 +15,6 @@ pub enum CoreError {
     Horizons(String),
     #[error("image: {0}")]
     Image(String),
+    #[error("pose log sample {index}: {message}")]
+    Log { index: usize, message: String },
 }

@@ -11,6 +11,7 @@ mod error;
 mod facts;
 mod horizons;
 mod metrics;
+mod resample;
 mod se2;
 
 pub use context::Context;
@@ -21,4 +22,5 @@ pub use facts::{
 };
 pub use horizons::Horizons;
 pub use metrics::{ade, fde, mean, median, percentile};
+pub use resample::{sample_decisions, se2_interpolate, unwrap_angles, DecisionWindow, PoseLog};
 pub use se2::{wrap_angle, Pose, Waypoint};
