@@ -4,4 +4,4 @@ mod decision;
 mod scored;
 
 pub use decision::Decision;
-pub use scored::ScoredDecision;
+pub use scored::{read_scored, validate_scored, write_scored, ScoredDecision, ScoredError};

@@ -1,7 +1,44 @@
 //! The scored-decisions table: one row per decision, written by the policy scoring stage,
-//! read by the governor and the evaluation. (Schema and Parquet I/O: see the governor issue.)
+//! read by the governor and the evaluation.
+//!
+//! # Contract (Parquet, one row per decision)
+//!
+//! | column            | Arrow type            | null? | meaning |
+//! |-------------------|-----------------------|-------|---------|
+//! | `decision_id`     | utf8                  | no    | unique id of the decision |
+//! | `scene_id`        | utf8                  | no    | scene it belongs to (validation splits are by scene) |
+//! | `region`          | utf8                  | no    | e.g. `us` (training) or `de` (transfer) |
+//! | `base_ade`        | float64               | no    | ADE of the fast base policy, metres (eq. 9), finite and ≥ 0 |
+//! | `slow_ade`        | float64               | yes   | ADE of the slow policy, metres; null where it never ran |
+//! | `base_latency_ms` | float64               | no    | wall time of a complete fast call (prefill + decode), ms |
+//! | `slow_latency_ms` | float64               | yes   | wall time of a complete slow call, ms; null where it never ran |
+//! | `embedding`       | list<float32>         | no    | h_last^(L) of the base policy; the same length d on every row, finite |
+//! | `scene_embedding` | list<float32>         | yes   | scene-level embedding for AESOP; one length on every non-null row |
+//! | `base_prefill_ms` | float64               | yes   | prefill share of `base_latency_ms` |
+//! | `base_waypoints`  | list<float64>         | yes   | flattened `[dx0, dy0, dθ0, dx1, …]`, length a multiple of 3 |
+//! | `slow_waypoints`  | list<float64>         | yes   | same layout |
+//! | `reasoning`       | utf8                  | yes   | the slow policy's chain of thought |
+//! | `event`           | utf8                  | yes   | generator event tag (reports only, never a router input) |
+//!
+//! The first eight columns are required; the optional ones may be absent from the file
+//! altogether (they then read as `None`). Extra columns are ignored. Reading fails, naming
+//! the file, column and row, on: a missing required column, a column of the wrong type, a
+//! null in a non-null column, a NaN or infinite ADE / latency / embedding value, a negative
+//! ADE, or embeddings of different lengths. [`write_scored`] applies the same checks before
+//! writing anything, and writes atomically (temp file in the same directory + rename), so a
+//! file that exists at `path` is always a complete, valid table.
 
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder, StringBuilder};
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type};
+use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_schema::{DataType, Field, Schema};
 use gvla_core::Waypoint;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
 use serde::{Deserialize, Serialize};
 
 /// One scored decision. Required columns: `decision_id`, `scene_id`, `region`,
@@ -32,3 +69,578 @@ pub struct ScoredDecision {
     /// The generator's event tag, where known (reports only; never a router input).
     pub event: Option<String>,
 }
+
+/// Why a scored-decisions table could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum ScoredError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: parquet: {source}")]
+    Parquet {
+        path: PathBuf,
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}: arrow: {source}")]
+    Arrow {
+        path: PathBuf,
+        source: arrow_schema::ArrowError,
+    },
+    #[error("{path}: missing required column `{column}`")]
+    MissingColumn { path: PathBuf, column: &'static str },
+    #[error("{path}: column `{column}` has type {found}, expected {expected}")]
+    WrongType {
+        path: PathBuf,
+        column: &'static str,
+        found: String,
+        expected: &'static str,
+    },
+    #[error("{path}: column `{column}`, row {row}: null in a non-null column")]
+    Null {
+        path: PathBuf,
+        column: &'static str,
+        row: usize,
+    },
+    #[error("{path}: column `{column}`, row {row} (decision `{decision_id}`): {problem}")]
+    BadValue {
+        path: PathBuf,
+        column: &'static str,
+        row: usize,
+        decision_id: String,
+        problem: String,
+    },
+    #[error(
+        "{path}: column `{column}`, row {row} (decision `{decision_id}`): length {len}, \
+         but row {first_row} has length {expected} (all embeddings must have one length)"
+    )]
+    EmbeddingLength {
+        path: PathBuf,
+        column: &'static str,
+        row: usize,
+        decision_id: String,
+        len: usize,
+        expected: usize,
+        first_row: usize,
+    },
+}
+
+const REQUIRED: [&str; 8] = [
+    "decision_id",
+    "scene_id",
+    "region",
+    "base_ade",
+    "slow_ade",
+    "base_latency_ms",
+    "slow_latency_ms",
+    "embedding",
+];
+
+/// Rows per record batch / row group; bounds writer memory at d = 2560 (~40 MB a batch).
+const BATCH_ROWS: usize = 4096;
+
+/// Checks every row against the contract (module docs); `path` only names the file in errors.
+pub fn validate_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), ScoredError> {
+    let mut emb_len: Option<(usize, usize)> = None;
+    let mut scene_len: Option<(usize, usize)> = None;
+    for (row, r) in rows.iter().enumerate() {
+        let bad = |column: &'static str, problem: String| ScoredError::BadValue {
+            path: path.to_path_buf(),
+            column,
+            row,
+            decision_id: r.decision_id.clone(),
+            problem,
+        };
+        check_ade("base_ade", Some(r.base_ade)).map_err(|p| bad("base_ade", p))?;
+        check_ade("slow_ade", r.slow_ade).map_err(|p| bad("slow_ade", p))?;
+        check_ms(Some(r.base_latency_ms)).map_err(|p| bad("base_latency_ms", p))?;
+        check_ms(r.slow_latency_ms).map_err(|p| bad("slow_latency_ms", p))?;
+        check_ms(r.base_prefill_ms).map_err(|p| bad("base_prefill_ms", p))?;
+        check_embedding(path, row, r, "embedding", &r.embedding, &mut emb_len)?;
+        if let Some(s) = &r.scene_embedding {
+            check_embedding(path, row, r, "scene_embedding", s, &mut scene_len)?;
+        }
+    }
+    Ok(())
+}
+
+fn check_ade(name: &str, v: Option<f64>) -> Result<(), String> {
+    match v {
+        Some(x) if !x.is_finite() => Err(format!("{name} is {x} (must be finite)")),
+        Some(x) if x < 0.0 => Err(format!("{name} is {x} (must be ≥ 0)")),
+        _ => Ok(()),
+    }
+}
+
+fn check_ms(v: Option<f64>) -> Result<(), String> {
+    match v {
+        Some(x) if !x.is_finite() || x < 0.0 => {
+            Err(format!("latency {x} ms (must be finite, ≥ 0)"))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn check_embedding(
+    path: &Path,
+    row: usize,
+    r: &ScoredDecision,
+    column: &'static str,
+    e: &[f32],
+    first: &mut Option<(usize, usize)>,
+) -> Result<(), ScoredError> {
+    let bad = |problem: String| ScoredError::BadValue {
+        path: path.to_path_buf(),
+        column,
+        row,
+        decision_id: r.decision_id.clone(),
+        problem,
+    };
+    if e.is_empty() {
+        return Err(bad("empty embedding".into()));
+    }
+    if let Some(i) = e.iter().position(|x| !x.is_finite()) {
+        return Err(bad(format!("element {i} is {} (must be finite)", e[i])));
+    }
+    match *first {
+        None => *first = Some((row, e.len())),
+        Some((first_row, expected)) if expected != e.len() => {
+            return Err(ScoredError::EmbeddingLength {
+                path: path.to_path_buf(),
+                column,
+                row,
+                decision_id: r.decision_id.clone(),
+                len: e.len(),
+                expected,
+                first_row,
+            })
+        }
+        Some(_) => {}
+    }
+    Ok(())
+}
+
+fn schema_of(batch_cols: &[(&'static str, ArrayRef, bool)]) -> Arc<Schema> {
+    Arc::new(Schema::new(
+        batch_cols
+            .iter()
+            .map(|(n, a, nullable)| Field::new(*n, a.data_type().clone(), *nullable))
+            .collect::<Vec<_>>(),
+    ))
+}
+
+fn string_col<'a>(it: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
+fn f64_col(it: impl Iterator<Item = Option<f64>>) -> ArrayRef {
+    let mut b = Float64Builder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
+fn f32_list_col<'a>(it: impl Iterator<Item = Option<&'a [f32]>>) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float32, false));
+    let mut b = ListBuilder::new(Float32Builder::new()).with_field(item);
+    for v in it {
+        match v {
+            Some(xs) => {
+                b.values().append_slice(xs);
+                b.append(true);
+            }
+            None => b.append(false),
+        }
+    }
+    Arc::new(b.finish())
+}
+
+fn waypoint_col<'a>(it: impl Iterator<Item = Option<&'a [Waypoint]>>) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float64, false));
+    let mut b = ListBuilder::new(Float64Builder::new()).with_field(item);
+    for v in it {
+        match v {
+            Some(ws) => {
+                for w in ws {
+                    b.values().append_slice(&[w.dx, w.dy, w.dtheta]);
+                }
+                b.append(true);
+            }
+            None => b.append(false),
+        }
+    }
+    Arc::new(b.finish())
+}
+
+fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
+    let cols: Vec<(&'static str, ArrayRef, bool)> = vec![
+        (
+            "decision_id",
+            string_col(rows.iter().map(|r| Some(r.decision_id.as_str()))),
+            false,
+        ),
+        (
+            "scene_id",
+            string_col(rows.iter().map(|r| Some(r.scene_id.as_str()))),
+            false,
+        ),
+        (
+            "region",
+            string_col(rows.iter().map(|r| Some(r.region.as_str()))),
+            false,
+        ),
+        (
+            "base_ade",
+            f64_col(rows.iter().map(|r| Some(r.base_ade))),
+            false,
+        ),
+        ("slow_ade", f64_col(rows.iter().map(|r| r.slow_ade)), true),
+        (
+            "base_latency_ms",
+            f64_col(rows.iter().map(|r| Some(r.base_latency_ms))),
+            false,
+        ),
+        (
+            "slow_latency_ms",
+            f64_col(rows.iter().map(|r| r.slow_latency_ms)),
+            true,
+        ),
+        (
+            "embedding",
+            f32_list_col(rows.iter().map(|r| Some(r.embedding.as_slice()))),
+            false,
+        ),
+        (
+            "scene_embedding",
+            f32_list_col(rows.iter().map(|r| r.scene_embedding.as_deref())),
+            true,
+        ),
+        (
+            "base_prefill_ms",
+            f64_col(rows.iter().map(|r| r.base_prefill_ms)),
+            true,
+        ),
+        (
+            "base_waypoints",
+            waypoint_col(rows.iter().map(|r| r.base_waypoints.as_deref())),
+            true,
+        ),
+        (
+            "slow_waypoints",
+            waypoint_col(rows.iter().map(|r| r.slow_waypoints.as_deref())),
+            true,
+        ),
+        (
+            "reasoning",
+            string_col(rows.iter().map(|r| r.reasoning.as_deref())),
+            true,
+        ),
+        (
+            "event",
+            string_col(rows.iter().map(|r| r.event.as_deref())),
+            true,
+        ),
+    ];
+    let schema = schema_of(&cols);
+    RecordBatch::try_new(schema, cols.into_iter().map(|(_, a, _)| a).collect())
+}
+
+/// Writes `rows` to `path` as a scored-decisions Parquet table (module docs), atomically.
+/// The rows are validated first; on any error nothing appears at `path`.
+pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), ScoredError> {
+    validate_scored(path, rows)?;
+    let io = |source| ScoredError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let pq = |source| ScoredError::Parquet {
+        path: path.to_path_buf(),
+        source,
+    };
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&dir).map_err(io)?;
+    let tmp = tempfile::NamedTempFile::new_in(&dir).map_err(io)?;
+    let file = tmp.reopen().map_err(io)?;
+    let schema = to_batch(&[]).map_err(|source| ScoredError::Arrow {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut w = ArrowWriter::try_new(file, schema.schema(), None).map_err(pq)?;
+    for chunk in rows.chunks(BATCH_ROWS) {
+        let batch = to_batch(chunk).map_err(|source| ScoredError::Arrow {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        w.write(&batch).map_err(pq)?;
+    }
+    w.close().map_err(pq)?;
+    tmp.persist(path).map_err(|e| io(e.error))?;
+    Ok(())
+}
+
+/// Reads a scored-decisions table and checks it against the contract (module docs).
+pub fn read_scored(path: &Path) -> Result<Vec<ScoredDecision>, ScoredError> {
+    let file = std::fs::File::open(path).map_err(|source| ScoredError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let pq = |source| ScoredError::Parquet {
+        path: path.to_path_buf(),
+        source,
+    };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
+    let schema = builder.schema().clone();
+    for column in REQUIRED {
+        if schema.field_with_name(column).is_err() {
+            return Err(ScoredError::MissingColumn {
+                path: path.to_path_buf(),
+                column,
+            });
+        }
+    }
+    let reader = builder.with_batch_size(BATCH_ROWS).build().map_err(pq)?;
+    let mut rows = Vec::new();
+    for batch in reader {
+        let batch = batch.map_err(|source| ScoredError::Arrow {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let cols = Columns::parse(path, &batch)?;
+        cols.append_rows(path, rows.len(), &mut rows)?;
+    }
+    validate_scored(path, &rows)?;
+    Ok(rows)
+}
+
+type StrCol<'a> = &'a arrow_array::StringArray;
+type F64Col<'a> = &'a arrow_array::Float64Array;
+type ListCol<'a> = &'a arrow_array::ListArray;
+
+/// The typed columns of one record batch.
+struct Columns<'a> {
+    decision_id: StrCol<'a>,
+    scene_id: StrCol<'a>,
+    region: StrCol<'a>,
+    base_ade: F64Col<'a>,
+    slow_ade: F64Col<'a>,
+    base_latency_ms: F64Col<'a>,
+    slow_latency_ms: F64Col<'a>,
+    embedding: ListCol<'a>,
+    scene_embedding: Option<ListCol<'a>>,
+    base_prefill_ms: Option<F64Col<'a>>,
+    base_waypoints: Option<ListCol<'a>>,
+    slow_waypoints: Option<ListCol<'a>>,
+    reasoning: Option<StrCol<'a>>,
+    event: Option<StrCol<'a>>,
+}
+
+fn wrong(path: &Path, column: &'static str, a: &dyn Array, expected: &'static str) -> ScoredError {
+    ScoredError::WrongType {
+        path: path.to_path_buf(),
+        column,
+        found: a.data_type().to_string(),
+        expected,
+    }
+}
+
+fn get<'a>(
+    path: &Path,
+    b: &'a RecordBatch,
+    column: &'static str,
+) -> Result<&'a ArrayRef, ScoredError> {
+    b.column_by_name(column).ok_or(ScoredError::MissingColumn {
+        path: path.to_path_buf(),
+        column,
+    })
+}
+
+fn str_of<'a>(
+    path: &Path,
+    a: &'a ArrayRef,
+    column: &'static str,
+) -> Result<StrCol<'a>, ScoredError> {
+    a.as_string_opt::<i32>()
+        .ok_or_else(|| wrong(path, column, a, "utf8"))
+}
+
+fn f64_of<'a>(
+    path: &Path,
+    a: &'a ArrayRef,
+    column: &'static str,
+) -> Result<F64Col<'a>, ScoredError> {
+    a.as_primitive_opt::<Float64Type>()
+        .ok_or_else(|| wrong(path, column, a, "float64"))
+}
+
+fn list_of<'a>(
+    path: &Path,
+    a: &'a ArrayRef,
+    column: &'static str,
+    item: &DataType,
+    expected: &'static str,
+) -> Result<ListCol<'a>, ScoredError> {
+    match a.as_list_opt::<i32>() {
+        Some(l) if l.value_type() == *item => Ok(l),
+        _ => Err(wrong(path, column, a, expected)),
+    }
+}
+
+impl<'a> Columns<'a> {
+    fn parse(path: &Path, b: &'a RecordBatch) -> Result<Self, ScoredError> {
+        let s = |c| get(path, b, c).and_then(|a| str_of(path, a, c));
+        let f = |c| get(path, b, c).and_then(|a| f64_of(path, a, c));
+        let l32 = |c| {
+            get(path, b, c).and_then(|a| list_of(path, a, c, &DataType::Float32, "list<float32>"))
+        };
+        let l64 = |c| {
+            get(path, b, c).and_then(|a| list_of(path, a, c, &DataType::Float64, "list<float64>"))
+        };
+        let opt = |c: &str| b.column_by_name(c).is_some();
+        Ok(Self {
+            decision_id: s("decision_id")?,
+            scene_id: s("scene_id")?,
+            region: s("region")?,
+            base_ade: f("base_ade")?,
+            slow_ade: f("slow_ade")?,
+            base_latency_ms: f("base_latency_ms")?,
+            slow_latency_ms: f("slow_latency_ms")?,
+            embedding: l32("embedding")?,
+            scene_embedding: opt("scene_embedding")
+                .then(|| l32("scene_embedding"))
+                .transpose()?,
+            base_prefill_ms: opt("base_prefill_ms")
+                .then(|| f("base_prefill_ms"))
+                .transpose()?,
+            base_waypoints: opt("base_waypoints")
+                .then(|| l64("base_waypoints"))
+                .transpose()?,
+            slow_waypoints: opt("slow_waypoints")
+                .then(|| l64("slow_waypoints"))
+                .transpose()?,
+            reasoning: opt("reasoning").then(|| s("reasoning")).transpose()?,
+            event: opt("event").then(|| s("event")).transpose()?,
+        })
+    }
+
+    fn append_rows(
+        &self,
+        path: &Path,
+        offset: usize,
+        out: &mut Vec<ScoredDecision>,
+    ) -> Result<(), ScoredError> {
+        for i in 0..self.decision_id.len() {
+            let row = offset + i;
+            let null = |column| ScoredError::Null {
+                path: path.to_path_buf(),
+                column,
+                row,
+            };
+            let req_s = |a: StrCol, c| {
+                (!a.is_null(i))
+                    .then(|| a.value(i).to_string())
+                    .ok_or(null(c))
+            };
+            let req_f = |a: F64Col, c| (!a.is_null(i)).then(|| a.value(i)).ok_or(null(c));
+            let opt_f = |a: F64Col| (!a.is_null(i)).then(|| a.value(i));
+            let decision_id = req_s(self.decision_id, "decision_id")?;
+            let embedding = f32_list(self.embedding, i).ok_or(null("embedding"))?;
+            out.push(ScoredDecision {
+                scene_id: req_s(self.scene_id, "scene_id")?,
+                region: req_s(self.region, "region")?,
+                base_ade: req_f(self.base_ade, "base_ade")?,
+                slow_ade: opt_f(self.slow_ade),
+                base_latency_ms: req_f(self.base_latency_ms, "base_latency_ms")?,
+                slow_latency_ms: opt_f(self.slow_latency_ms),
+                embedding,
+                scene_embedding: self.scene_embedding.and_then(|l| f32_list(l, i)),
+                base_prefill_ms: self.base_prefill_ms.and_then(opt_f),
+                base_waypoints: opt_waypoints(
+                    path,
+                    row,
+                    &decision_id,
+                    "base_waypoints",
+                    self.base_waypoints,
+                    i,
+                )?,
+                slow_waypoints: opt_waypoints(
+                    path,
+                    row,
+                    &decision_id,
+                    "slow_waypoints",
+                    self.slow_waypoints,
+                    i,
+                )?,
+                reasoning: self
+                    .reasoning
+                    .and_then(|a| (!a.is_null(i)).then(|| a.value(i).to_string())),
+                event: self
+                    .event
+                    .and_then(|a| (!a.is_null(i)).then(|| a.value(i).to_string())),
+                decision_id,
+            });
+        }
+        Ok(())
+    }
+}
+
+fn f32_list(l: ListCol, i: usize) -> Option<Vec<f32>> {
+    if l.is_null(i) {
+        return None;
+    }
+    let v = l.value(i);
+    // The type was checked in `list_of`; a null element maps to NaN and fails validation.
+    let p = v.as_primitive::<Float32Type>();
+    Some(
+        (0..p.len())
+            .map(|j| if p.is_null(j) { f32::NAN } else { p.value(j) })
+            .collect(),
+    )
+}
+
+fn opt_waypoints(
+    path: &Path,
+    row: usize,
+    decision_id: &str,
+    column: &'static str,
+    l: Option<ListCol>,
+    i: usize,
+) -> Result<Option<Vec<Waypoint>>, ScoredError> {
+    let Some(l) = l else { return Ok(None) };
+    if l.is_null(i) {
+        return Ok(None);
+    }
+    let v = l.value(i);
+    let p = v.as_primitive::<Float64Type>();
+    if p.len() % 3 != 0 || p.null_count() > 0 {
+        return Err(ScoredError::BadValue {
+            path: path.to_path_buf(),
+            column,
+            row,
+            decision_id: decision_id.to_string(),
+            problem: format!(
+                "{} values with {} nulls; expected non-null (dx, dy, dθ) triples",
+                p.len(),
+                p.null_count()
+            ),
+        });
+    }
+    let vals = p.values();
+    Ok(Some(
+        vals.chunks_exact(3)
+            .map(|c| Waypoint::new(c[0], c[1], c[2]))
+            .collect(),
+    ))
+}
+
+#[cfg(test)]
+#[path = "scored_tests.rs"]
+mod tests;
