@@ -251,7 +251,7 @@ mod tests {
                 Pose::new(
                     r * phi.cos(),
                     r * phi.sin(),
-                    wrap_angle(phi + 1.5707963267948966),
+                    wrap_angle(phi + std::f64::consts::FRAC_PI_2),
                 )
             })
             .collect();
