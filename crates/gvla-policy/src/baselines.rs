@@ -12,6 +12,9 @@ use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
 
+/// The closed-form decoder of a baseline: history in, plan out.
+type DecodeFn = dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync;
+
 /// Embedding of a closed-form policy: the history itself, (dx, dy, dθ) of u_{t-k|t} for
 /// k = 1..H_past-1 (index 0 is the identity and carries nothing).
 fn history_features(history: &[Waypoint]) -> Vec<f32> {
@@ -35,7 +38,7 @@ struct ClosedFormPrefilled<'a> {
     embedding: Vec<f32>,
     prefill_ms: f64,
     prompt_tokens: usize,
-    decode: &'a (dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync),
+    decode: &'a DecodeFn,
 }
 
 impl Prefilled for ClosedFormPrefilled<'_> {
@@ -75,10 +78,7 @@ impl Prefilled for ClosedFormPrefilled<'_> {
     }
 }
 
-fn prefill_closed_form<'a>(
-    ctx: &Context,
-    decode: &'a (dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync),
-) -> ClosedFormPrefilled<'a> {
+fn prefill_closed_form<'a>(ctx: &Context, decode: &'a DecodeFn) -> ClosedFormPrefilled<'a> {
     let start = Instant::now();
     let history = ctx.history().to_vec();
     let embedding = history_features(&history);
@@ -95,7 +95,7 @@ fn plan_closed_form(
     ctx: &Context,
     mode: Mode,
     opts: &DecodeOptions,
-    decode: &(dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync),
+    decode: &DecodeFn,
 ) -> Result<PlanOutput, PolicyError> {
     let mut p = prefill_closed_form(ctx, decode);
     match mode {
@@ -108,7 +108,7 @@ fn plan_closed_form(
 /// t-1 to t, in the body frame of x_t) repeated H times, heading held.
 pub struct ConstantVelocity {
     horizons: Horizons,
-    decode: Box<dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync>,
+    decode: Box<DecodeFn>,
 }
 
 impl ConstantVelocity {
@@ -168,7 +168,7 @@ pub struct MeanTrajectoryModel {
 /// Predicts the same trajectory, the training mean of u_{t+k|t}, for every input.
 pub struct MeanTrajectory {
     model: MeanTrajectoryModel,
-    decode: Box<dyn Fn(&[Waypoint]) -> Vec<Waypoint> + Send + Sync>,
+    decode: Box<DecodeFn>,
 }
 
 impl MeanTrajectory {

@@ -1,0 +1,255 @@
+//! Fused softmax (last dim) and layer norm (no affine) with backward passes, as candle
+//! custom ops. candle 0.11's own fast versions have no backward (gradients silently come
+//! back `None`), and the versions composed from primitives cost 4–5× the forward in
+//! backward; these compute forward and backward in one pass over each row.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Rows shorter than this are processed on one thread (spawning costs more than it saves).
+const PAR_MIN_ELEMS: usize = 1 << 14;
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &'static str) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+fn last_dim(l: &Layout) -> Result<usize> {
+    match l.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => candle_core::bail!("fused op: empty last dimension"),
+    }
+}
+
+fn map_rows(out: &mut [f32], d: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    if out.len() >= PAR_MIN_ELEMS {
+        out.par_chunks_mut(d).enumerate().for_each(|(i, r)| f(i, r));
+    } else {
+        out.chunks_mut(d).enumerate().for_each(|(i, r)| f(i, r));
+    }
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "gvla-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let d = last_dim(l)?;
+        let mut out = vec![0f32; x.len()];
+        map_rows(&mut out, d, |i, row| {
+            let xr = &x[i * d..(i + 1) * d];
+            let m = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for (o, &v) in row.iter_mut().zip(xr) {
+                *o = (v - m).exp();
+                sum += *o;
+            }
+            let inv = 1.0 / sum;
+            row.iter_mut().for_each(|o| *o *= inv);
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.contiguous()?;
+        Ok(Some(res.apply_op2_no_bwd(&g, &SoftmaxBwd)?))
+    }
+}
+
+/// dx = y ⊙ (g − ⟨g, y⟩) per row.
+struct SoftmaxBwd;
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "gvla-softmax-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        let d = last_dim(l1)?;
+        let mut out = vec![0f32; y.len()];
+        map_rows(&mut out, d, |i, row| {
+            let (yr, gr) = (&y[i * d..(i + 1) * d], &g[i * d..(i + 1) * d]);
+            let dot: f32 = yr.iter().zip(gr).map(|(a, b)| a * b).sum();
+            for ((o, &yv), &gv) in row.iter_mut().zip(yr).zip(gr) {
+                *o = yv * (gv - dot);
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+struct LayerNorm {
+    eps: f32,
+}
+
+fn row_stats(xr: &[f32], eps: f32) -> (f32, f32) {
+    let n = xr.len() as f32;
+    let mean = xr.iter().sum::<f32>() / n;
+    let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp1 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "gvla-layer-norm"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let d = last_dim(l)?;
+        let mut out = vec![0f32; x.len()];
+        map_rows(&mut out, d, |i, row| {
+            let xr = &x[i * d..(i + 1) * d];
+            let (mean, rstd) = row_stats(xr, self.eps);
+            for (o, &v) in row.iter_mut().zip(xr) {
+                *o = (v - mean) * rstd;
+            }
+        });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.contiguous()?;
+        let x = arg.contiguous()?;
+        Ok(Some(
+            x.apply_op2_no_bwd(&g, &LayerNormBwd { eps: self.eps })?,
+        ))
+    }
+}
+
+/// dx = rstd · (g − mean(g) − y · mean(g ⊙ y)) per row, y the normalised input.
+struct LayerNormBwd {
+    eps: f32,
+}
+
+impl CustomOp2 for LayerNormBwd {
+    fn name(&self) -> &'static str {
+        "gvla-layer-norm-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        let d = last_dim(l1)?;
+        let n = d as f32;
+        let mut out = vec![0f32; x.len()];
+        map_rows(&mut out, d, |i, row| {
+            let (xr, gr) = (&x[i * d..(i + 1) * d], &g[i * d..(i + 1) * d]);
+            let (mean, rstd) = row_stats(xr, self.eps);
+            let mut g_mean = 0f32;
+            let mut gy_mean = 0f32;
+            for (&xv, &gv) in xr.iter().zip(gr) {
+                g_mean += gv;
+                gy_mean += gv * (xv - mean) * rstd;
+            }
+            g_mean /= n;
+            gy_mean /= n;
+            for ((o, &xv), &gv) in row.iter_mut().zip(xr).zip(gr) {
+                let y = (xv - mean) * rstd;
+                *o = rstd * (gv - g_mean - y * gy_mean);
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension, differentiable.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+/// Layer norm over the last dimension without affine parameters, differentiable.
+pub fn layer_norm(x: &Tensor, eps: f32) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(LayerNorm { eps })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var, D};
+
+    fn composed_ln(x: &Tensor, eps: f64) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + eps)?.sqrt()?)
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// Forward and gradient of both fused ops against the composed versions.
+    #[test]
+    fn fused_ops_match_composed_forward_and_backward() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&(Tensor::randn(0f32, 2.0, (3, 5, 17), &dev).unwrap())).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (3, 5, 17), &dev).unwrap();
+        type Pair = (fn(&Tensor) -> Result<Tensor>, fn(&Tensor) -> Result<Tensor>);
+        let pairs: [Pair; 2] = [
+            (softmax_last_dim, |t| candle_nn::ops::softmax(t, D::Minus1)),
+            (|t| layer_norm(t, 1e-5), |t| composed_ln(t, 1e-5)),
+        ];
+        for (fused, composed) in pairs {
+            let (yf, yc) = (
+                fused(x.as_tensor()).unwrap(),
+                composed(x.as_tensor()).unwrap(),
+            );
+            assert!(max_abs_diff(&yf, &yc) < 1e-5);
+            let gf = (yf * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gc = (yc * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let (gf, gc) = (gf.get(&x).unwrap(), gc.get(&x).unwrap());
+            let d = max_abs_diff(gf, gc);
+            assert!(d < 2e-6, "gradient mismatch {d}");
+            // The gradient is not trivially zero.
+            assert!(
+                gf.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    > 1e-3
+            );
+        }
+    }
+
+    #[test]
+    fn non_contiguous_input_is_handled() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (4, 6), &dev).unwrap().t().unwrap();
+        let a = softmax_last_dim(&x).unwrap();
+        let b = candle_nn::ops::softmax(&x, D::Minus1).unwrap();
+        assert!(max_abs_diff(&a, &b) < 1e-6);
+    }
+}
