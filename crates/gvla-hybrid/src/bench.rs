@@ -1,0 +1,149 @@
+//! The runtime's latency benchmark (`gvla serve --bench`): what a routed decision costs
+//! with KV reuse against a fresh slow call, the governor's share of a fast decision, and
+//! the cost of holding the fast plan eagerly. Every number is a median over interleaved
+//! repetitions of one run, so ratios compare like with like on a noisy machine.
+
+use crate::hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy};
+use crate::output::RouteMode;
+use crate::HybridError;
+use gvla_core::{median, Context};
+use gvla_policy::Mode;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Medians in milliseconds (shares and ratios are unitless).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct BenchReport {
+    pub contexts: usize,
+    pub reps: usize,
+    pub policy: String,
+    pub slow_path: String,
+    /// The base policy's own complete fast call, `plan(ctx, Fast)`.
+    pub raw_fast_ms: f64,
+    /// A hybrid decision forced fast: prefill + governor + fast decode.
+    pub hybrid_fast_ms: f64,
+    /// The governor's score alone, within those fast decisions.
+    pub governor_ms: f64,
+    /// median over decisions of governor_ms / hybrid total.
+    pub governor_share_of_fast: f64,
+    /// hybrid_fast / raw_fast: the routing overhead on a fast decision.
+    pub fast_overhead_ratio: f64,
+    /// A routed slow decision: prefill (l_b) + governor + slow decode reusing the prefix
+    /// cache (or the reasoner's call), fast plan lazily (not decoded).
+    pub routed_slow_ms: f64,
+    /// The same routed slow decision holding the fast plan eagerly (anytime fallback).
+    pub routed_slow_eager_ms: f64,
+    /// A fresh slow call `plan(ctx, Slow)` on the model that runs the slow path.
+    pub fresh_slow_ms: f64,
+    /// routed_slow / fresh_slow.
+    pub routed_over_fresh: f64,
+    /// routed_slow_eager / routed_slow: what the eager fast plan costs.
+    pub eager_over_lazy: f64,
+    /// Decisions whose routed slow plan equals the fresh slow plan (greedy decoding: the
+    /// KV reuse must not change the answer).
+    pub routed_equals_fresh: usize,
+    /// Slow decisions that fell back (e.g. unparseable text) in the routed runs.
+    pub routed_fallbacks: usize,
+    pub reasoning_tokens_median: f64,
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn ratio(a: f64, b: f64) -> f64 {
+    if b > 0.0 {
+        a / b
+    } else {
+        f64::NAN
+    }
+}
+
+#[derive(Default)]
+struct Samples {
+    raw_fast: Vec<f64>,
+    hybrid_fast: Vec<f64>,
+    governor: Vec<f64>,
+    share: Vec<f64>,
+    routed: Vec<f64>,
+    eager: Vec<f64>,
+    fresh: Vec<f64>,
+    reasoning: Vec<f64>,
+}
+
+/// Runs every measurement `reps` times over `contexts`, interleaved per context.
+/// `lazy` and `eager` must wrap the same models and router (see [`with_fast_plan`]).
+pub fn bench_routing(
+    lazy: &HybridPolicy,
+    eager: &HybridPolicy,
+    contexts: &[Context],
+    reps: usize,
+) -> Result<BenchReport, HybridError> {
+    let slow_model = lazy.reasoner().unwrap_or(lazy.base()).clone();
+    let opts = lazy.config().decode.clone();
+    let mut s = Samples::default();
+    let (mut equal, mut fallbacks) = (0, 0);
+    for rep in 0..reps.max(1) {
+        for ctx in contexts {
+            let t = Instant::now();
+            lazy.base()
+                .plan(ctx, Mode::Fast, &opts)
+                .map_err(HybridError::Base)?;
+            s.raw_fast.push(ms_since(t));
+
+            let fast = lazy.plan(ctx, RouteMode::Fast, None)?;
+            s.hybrid_fast.push(fast.timings.total_ms);
+            s.governor.push(fast.timings.governor_ms);
+            s.share
+                .push(ratio(fast.timings.governor_ms, fast.timings.total_ms));
+
+            let routed = lazy.plan(ctx, RouteMode::Slow, None)?;
+            s.routed.push(routed.timings.total_ms);
+            s.eager
+                .push(eager.plan(ctx, RouteMode::Slow, None)?.timings.total_ms);
+
+            let t = Instant::now();
+            let fresh = slow_model.plan(ctx, Mode::Slow, &opts);
+            s.fresh.push(ms_since(t));
+            if rep == 0 {
+                fallbacks += usize::from(routed.fallback.is_some());
+                s.reasoning.push(routed.tokens.reasoning as f64);
+                if let Ok(f) = &fresh {
+                    equal += usize::from(
+                        routed.fallback.is_none()
+                            && f.waypoints == routed.waypoints
+                            && f.reasoning == routed.reasoning,
+                    );
+                }
+            }
+        }
+    }
+    let m = |v: &[f64]| median(v).unwrap_or(f64::NAN);
+    Ok(BenchReport {
+        contexts: contexts.len(),
+        reps: reps.max(1),
+        policy: lazy.base().info().name,
+        slow_path: lazy.slow_path().as_str().into(),
+        raw_fast_ms: m(&s.raw_fast),
+        hybrid_fast_ms: m(&s.hybrid_fast),
+        governor_ms: m(&s.governor),
+        governor_share_of_fast: m(&s.share),
+        fast_overhead_ratio: ratio(m(&s.hybrid_fast), m(&s.raw_fast)),
+        routed_slow_ms: m(&s.routed),
+        routed_slow_eager_ms: m(&s.eager),
+        fresh_slow_ms: m(&s.fresh),
+        routed_over_fresh: ratio(m(&s.routed), m(&s.fresh)),
+        eager_over_lazy: ratio(m(&s.eager), m(&s.routed)),
+        routed_equals_fresh: equal,
+        routed_fallbacks: fallbacks,
+        reasoning_tokens_median: m(&s.reasoning),
+    })
+}
+
+/// A config equal to `base` but with the given fast-plan policy (for the eager/lazy pair).
+pub fn with_fast_plan(base: &HybridConfig, fast_plan: FastPlanPolicy) -> HybridConfig {
+    HybridConfig {
+        fast_plan,
+        ..base.clone()
+    }
+}

@@ -1,0 +1,281 @@
+//! `HybridPolicy`: one prefill of the fast context, the governor's score on its terminal
+//! embedding, and the route of eq. 8, with the fast plan as the anytime fallback.
+
+use crate::output::{Fallback, FallbackReason, HybridOutput, HybridTimings, RouteMode, SlowPath};
+use crate::router::Router;
+use crate::HybridError;
+use gvla_core::Context;
+use gvla_policy::{DecodeOptions, Mode, PlanOutput, Policy, PolicyError, Prefilled};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// When the fast plan is decoded on a decision routed to the slow path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FastPlanPolicy {
+    /// Decode the fast plan before starting the slow path, so that a fallback at the
+    /// deadline returns at once (anytime). Costs one fast decode per slow decision.
+    Eager,
+    /// Decode the fast plan only after the slow path failed: cheaper, but a deadline
+    /// fallback arrives one fast decode after the deadline.
+    Lazy,
+    /// `Eager` when the call has a deadline, `Lazy` otherwise.
+    #[default]
+    EagerUnderDeadline,
+}
+
+/// Runtime settings of the hybrid policy (saved beside benchmark results).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct HybridConfig {
+    pub fast_plan: FastPlanPolicy,
+    /// Decoding settings for both modes (greedy by default); the deadline is per call.
+    pub decode: DecodeOptions,
+}
+
+/// Builds a [`HybridPolicy`].
+pub struct HybridPolicyBuilder {
+    base: Arc<dyn Policy>,
+    router: Arc<dyn Router>,
+    reasoner: Option<Arc<dyn Policy>>,
+    config: HybridConfig,
+    slow_delay: Option<Duration>,
+}
+
+impl HybridPolicyBuilder {
+    /// A separate reasoner (theta_s != theta_b); without one, the base's shared-weight
+    /// slow decode with KV reuse is used.
+    pub fn reasoner(mut self, reasoner: Arc<dyn Policy>) -> Self {
+        self.reasoner = Some(reasoner);
+        self
+    }
+
+    pub fn config(mut self, config: HybridConfig) -> Self {
+        self.config = config;
+        self
+    }
+
+    /// TEST INSTRUMENTATION: sleep this long at the start of every slow path, to exercise
+    /// deadline fallbacks, overload and draining without a slower model. Never set in
+    /// production paths; `gvla serve` exposes it only behind a flag named as such.
+    pub fn inject_slow_delay(mut self, delay: Duration) -> Self {
+        self.slow_delay = Some(delay);
+        self
+    }
+
+    /// Fails when neither the base (shared weights) nor a reasoner can run slow mode.
+    pub fn build(self) -> Result<HybridPolicy, HybridError> {
+        let slow_path = match &self.reasoner {
+            Some(r) if r.info().supports_slow => SlowPath::Reasoner,
+            Some(r) => return Err(HybridError::ReasonerCannotReason(r.info().name)),
+            None if self.base.info().supports_slow => SlowPath::SharedKv,
+            None => return Err(HybridError::NoSlowPath(self.base.info().name)),
+        };
+        Ok(HybridPolicy {
+            base: self.base,
+            router: self.router,
+            reasoner: self.reasoner,
+            config: self.config,
+            slow_path,
+            slow_delay: self.slow_delay,
+        })
+    }
+}
+
+/// The online hybrid policy of GovernorVLA §IV (eq. 8).
+pub struct HybridPolicy {
+    base: Arc<dyn Policy>,
+    router: Arc<dyn Router>,
+    reasoner: Option<Arc<dyn Policy>>,
+    config: HybridConfig,
+    slow_path: SlowPath,
+    slow_delay: Option<Duration>,
+}
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+/// The fast plan and its decode time, once decoded.
+type FastPlan = (PlanOutput, f64);
+
+impl HybridPolicy {
+    pub fn builder(base: Arc<dyn Policy>, router: Arc<dyn Router>) -> HybridPolicyBuilder {
+        HybridPolicyBuilder {
+            base,
+            router,
+            reasoner: None,
+            config: HybridConfig::default(),
+            slow_delay: None,
+        }
+    }
+
+    pub fn base(&self) -> &Arc<dyn Policy> {
+        &self.base
+    }
+
+    pub fn reasoner(&self) -> Option<&Arc<dyn Policy>> {
+        self.reasoner.as_ref()
+    }
+
+    pub fn router(&self) -> &Arc<dyn Router> {
+        &self.router
+    }
+
+    pub fn slow_path(&self) -> SlowPath {
+        self.slow_path
+    }
+
+    pub fn config(&self) -> &HybridConfig {
+        &self.config
+    }
+
+    pub fn threshold(&self) -> f32 {
+        self.router.threshold()
+    }
+
+    /// One decision: prefill, governor score, route, and (on the slow route) the anytime
+    /// fallback to the fast plan. `deadline` bounds the slow path only: the fast plan is
+    /// the floor and is always completed (`deadline_missed` says when it came back late).
+    pub fn plan(
+        &self,
+        ctx: &Context,
+        mode: RouteMode,
+        deadline: Option<Instant>,
+    ) -> Result<HybridOutput, HybridError> {
+        let t0 = Instant::now();
+        let mut prefilled = self.base.prefill(ctx).map_err(HybridError::Base)?;
+        let prefill_ms = ms(t0.elapsed());
+
+        let t = Instant::now();
+        let score = self.router.score(prefilled.embedding())?;
+        let governor_ms = ms(t.elapsed());
+        let threshold = self.router.threshold();
+
+        let route = match mode {
+            RouteMode::Fast => Mode::Fast,
+            RouteMode::Slow => Mode::Slow,
+            // eq. 8: fast where r_phi <= alpha.
+            RouteMode::Auto if score > threshold => Mode::Slow,
+            RouteMode::Auto => Mode::Fast,
+        };
+        let mut timings = HybridTimings {
+            prefill_ms,
+            governor_ms,
+            ..HybridTimings::default()
+        };
+        let (plan, fallback, slow_path) = match route {
+            Mode::Fast => {
+                let (plan, fast_ms) = self.decode_fast(prefilled.as_mut())?;
+                timings.decode_fast_ms = Some(fast_ms);
+                (plan, None, None)
+            }
+            Mode::Slow => {
+                let (plan, fallback) =
+                    self.run_slow(ctx, prefilled.as_mut(), deadline, &mut timings)?;
+                (plan, fallback, Some(self.slow_path))
+            }
+        };
+        timings.total_ms = ms(t0.elapsed());
+        Ok(HybridOutput {
+            waypoints: plan.waypoints,
+            mode_requested: mode,
+            route,
+            mode_used: plan.mode,
+            score,
+            threshold,
+            reasoning: plan.reasoning,
+            fallback,
+            slow_path,
+            deadline_missed: deadline.is_some_and(|d| Instant::now() > d),
+            tokens: plan.tokens,
+            timings,
+        })
+    }
+
+    fn decode_fast(&self, prefilled: &mut dyn Prefilled) -> Result<FastPlan, HybridError> {
+        let t = Instant::now();
+        // No deadline on the fast plan: it is the answer of last resort.
+        let opts = DecodeOptions {
+            deadline: None,
+            ..self.config.decode.clone()
+        };
+        let plan = prefilled.decode_fast(&opts).map_err(HybridError::Base)?;
+        Ok((plan, ms(t.elapsed())))
+    }
+
+    /// The slow route: optionally the fast plan first, then the slow path under the
+    /// deadline; on deadline, unparseable text or a slow-model error, the fast plan.
+    fn run_slow(
+        &self,
+        ctx: &Context,
+        prefilled: &mut dyn Prefilled,
+        deadline: Option<Instant>,
+        timings: &mut HybridTimings,
+    ) -> Result<(PlanOutput, Option<Fallback>), HybridError> {
+        let eager = match self.config.fast_plan {
+            FastPlanPolicy::Eager => true,
+            FastPlanPolicy::Lazy => false,
+            FastPlanPolicy::EagerUnderDeadline => deadline.is_some(),
+        };
+        let mut fast = None;
+        if eager {
+            let (plan, fast_ms) = self.decode_fast(prefilled)?;
+            timings.decode_fast_ms = Some(fast_ms);
+            fast = Some(plan);
+        }
+
+        let t = Instant::now();
+        let slow = self.slow_call(ctx, prefilled, deadline);
+        timings.decode_slow_ms = Some(ms(t.elapsed()));
+        let error = match slow {
+            Ok(plan) => return Ok((plan, None)),
+            Err(e) => e,
+        };
+        let reason = match &error {
+            PolicyError::DeadlineExceeded { .. } => FallbackReason::DeadlineExceeded,
+            PolicyError::Unparseable { .. } => FallbackReason::Unparseable,
+            _ => FallbackReason::SlowError,
+        };
+        tracing::debug!(reason = reason.as_str(), %error, "slow path fell back to the fast plan");
+        let fast = match fast {
+            Some(plan) => plan,
+            None => {
+                let (plan, fast_ms) = self.decode_fast(prefilled)?;
+                timings.decode_fast_ms = Some(fast_ms);
+                plan
+            }
+        };
+        let fallback = Fallback {
+            reason,
+            detail: error.to_string(),
+        };
+        Ok((fast, Some(fallback)))
+    }
+
+    fn slow_call(
+        &self,
+        ctx: &Context,
+        prefilled: &mut dyn Prefilled,
+        deadline: Option<Instant>,
+    ) -> Result<PlanOutput, PolicyError> {
+        if let Some(delay) = self.slow_delay {
+            // Test instrumentation (see `inject_slow_delay`).
+            std::thread::sleep(delay);
+        }
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            return Err(PolicyError::DeadlineExceeded {
+                stage: "slow path start",
+            });
+        }
+        let opts = DecodeOptions {
+            deadline,
+            ..self.config.decode.clone()
+        };
+        match (&self.reasoner, self.slow_path) {
+            (Some(reasoner), SlowPath::Reasoner) => reasoner.plan(ctx, Mode::Slow, &opts),
+            _ => prefilled.decode_slow(&opts),
+        }
+    }
+}

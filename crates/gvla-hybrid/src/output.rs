@@ -1,0 +1,141 @@
+//! What one hybrid decision returns, with its honest per-stage latency accounting.
+
+use gvla_core::Waypoint;
+use gvla_policy::{Mode, TokenCounts};
+use serde::{Deserialize, Serialize};
+
+/// The mode a caller asks for: `auto` routes by the governor (eq. 8); `fast` and `slow`
+/// force a mode (evaluation, debugging).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RouteMode {
+    #[default]
+    Auto,
+    Fast,
+    Slow,
+}
+
+impl RouteMode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RouteMode::Auto => "auto",
+            RouteMode::Fast => "fast",
+            RouteMode::Slow => "slow",
+        }
+    }
+
+    /// Parses the wire names `auto`, `fast`, `slow`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "auto" => Some(RouteMode::Auto),
+            "fast" => Some(RouteMode::Fast),
+            "slow" => Some(RouteMode::Slow),
+            _ => None,
+        }
+    }
+}
+
+/// The wire name of a policy mode.
+pub fn mode_str(mode: Mode) -> &'static str {
+    match mode {
+        Mode::Fast => "fast",
+        Mode::Slow => "slow",
+    }
+}
+
+/// Where the slow plan comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SlowPath {
+    /// theta_b = theta_s: `Prefilled::decode_slow` continues from the shared image+history
+    /// KV cache of the fast prefill (no second prefill of the shared context).
+    SharedKv,
+    /// theta_b != theta_s: a separate reasoner runs a complete `plan(Slow)` call.
+    Reasoner,
+}
+
+impl SlowPath {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SlowPath::SharedKv => "shared_kv",
+            SlowPath::Reasoner => "reasoner",
+        }
+    }
+}
+
+/// Why a slow decision came back with the fast plan instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FallbackReason {
+    /// The slow path could not finish before the deadline.
+    DeadlineExceeded,
+    /// The slow model's text did not parse into waypoints.
+    Unparseable,
+    /// The slow path failed for another reason (model error); the detail says which.
+    SlowError,
+}
+
+impl FallbackReason {
+    pub const ALL: [FallbackReason; 3] = [
+        FallbackReason::DeadlineExceeded,
+        FallbackReason::Unparseable,
+        FallbackReason::SlowError,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FallbackReason::DeadlineExceeded => "deadline_exceeded",
+            FallbackReason::Unparseable => "unparseable",
+            FallbackReason::SlowError => "slow_error",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fallback {
+    pub reason: FallbackReason,
+    /// The underlying error, as text.
+    pub detail: String,
+}
+
+/// Wall time per stage, milliseconds. A stage that did not run is `None`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct HybridTimings {
+    /// Prefill of the shared context + l_b by the base policy.
+    pub prefill_ms: f64,
+    /// The governor's score on the terminal embedding.
+    pub governor_ms: f64,
+    /// Decoding the fast plan from the prefill.
+    pub decode_fast_ms: Option<f64>,
+    /// The slow path: decode with KV reuse, or the reasoner's complete call (incl. its
+    /// own prefill), or the time spent before giving up at the deadline.
+    pub decode_slow_ms: Option<f64>,
+    /// From entering `HybridPolicy::plan` to its return.
+    pub total_ms: f64,
+}
+
+/// One hybrid decision.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HybridOutput {
+    /// H future waypoints u_{t+k|t}, body frame of x_t.
+    pub waypoints: Vec<Waypoint>,
+    pub mode_requested: RouteMode,
+    /// The mode the route chose (governor or forced).
+    pub route: Mode,
+    /// The mode whose plan is returned (differs from `route` after a fallback).
+    pub mode_used: Mode,
+    /// r_phi on this decision's terminal embedding (computed in every mode).
+    pub score: f32,
+    pub threshold: f32,
+    /// The chain of thought when the slow plan is returned.
+    pub reasoning: Option<String>,
+    pub fallback: Option<Fallback>,
+    /// How the slow plan was produced, when the slow path ran.
+    pub slow_path: Option<SlowPath>,
+    /// True when the answer came back after the caller's deadline (the fast plan is the
+    /// floor: it is always completed, even late).
+    pub deadline_missed: bool,
+    /// Token counts of the returned plan.
+    pub tokens: TokenCounts,
+    pub timings: HybridTimings,
+}

@@ -1,0 +1,225 @@
+//! Routes and handlers. CPU work (JSON parsing, image decoding, the model) runs on tokio's
+//! blocking pool behind a semaphore of `max_concurrency` permits; admission beyond
+//! concurrency + queue is refused at once with 503, so the executor threads only move bytes.
+
+use crate::error::{error_response, ApiError};
+use crate::metrics::Metrics;
+use crate::request::{build_context, parse_plan_request};
+use crate::response::{ErrorDetail, HealthBody, PlanResponse};
+use crate::ServerConfig;
+use axum::body::Body;
+use axum::extract::State;
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use gvla_hybrid::HybridPolicy;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::Semaphore;
+
+/// The OpenAPI 3.1 document of this API, served at `/openapi.json`.
+pub const OPENAPI_JSON: &str = include_str!("../openapi.json");
+
+pub(crate) struct AppState {
+    pub hybrid: Arc<HybridPolicy>,
+    pub config: ServerConfig,
+    pub metrics: Metrics,
+    /// Admission: concurrency + queue permits, taken without waiting.
+    pub slots: Arc<Semaphore>,
+    /// Workers: concurrency permits, held while a decision runs on the blocking pool.
+    pub workers: Arc<Semaphore>,
+}
+
+impl AppState {
+    pub fn new(hybrid: Arc<HybridPolicy>, config: ServerConfig) -> Self {
+        let slots = config.max_concurrency + config.max_queue;
+        Self {
+            slots: Arc::new(Semaphore::new(slots)),
+            workers: Arc::new(Semaphore::new(config.max_concurrency)),
+            hybrid,
+            config,
+            metrics: Metrics::default(),
+        }
+    }
+
+    fn in_flight(&self) -> usize {
+        self.config.max_concurrency - self.workers.available_permits()
+    }
+
+    fn queued(&self) -> usize {
+        let admitted =
+            self.config.max_concurrency + self.config.max_queue - self.slots.available_permits();
+        admitted.saturating_sub(self.in_flight())
+    }
+}
+
+pub(crate) fn router(state: Arc<AppState>) -> axum::Router {
+    axum::Router::new()
+        .route("/v1/plan", post(plan))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .fallback(not_found)
+        .with_state(state)
+}
+
+async fn not_found() -> Response {
+    let detail = ErrorDetail {
+        code: "not_found",
+        message: "no such endpoint (see /openapi.json)".into(),
+        field: None,
+    };
+    error_response(StatusCode::NOT_FOUND, detail)
+}
+
+async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI_JSON).into_response()
+}
+
+async fn healthz(State(st): State<Arc<AppState>>) -> Response {
+    let h = &st.hybrid;
+    let body = HealthBody {
+        status: "ok",
+        policy: h.base().info().name,
+        reasoner: h.reasoner().map(|r| r.info().name),
+        governor: h.router().name(),
+        threshold: h.threshold(),
+        slow_path: h.slow_path().as_str(),
+        max_concurrency: st.config.max_concurrency,
+        max_queue: st.config.max_queue,
+    };
+    st.metrics.request("healthz", "-", 200);
+    axum::Json(body).into_response()
+}
+
+async fn metrics(State(st): State<Arc<AppState>>) -> Response {
+    st.metrics.request("metrics", "-", 200);
+    let text = st.metrics.render(st.in_flight(), st.queued());
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+        .into_response()
+}
+
+async fn plan(State(st): State<Arc<AppState>>, headers: HeaderMap, body: Body) -> Response {
+    let (mode, result) = plan_inner(&st, &headers, body).await;
+    let resp = match result {
+        Ok(r) => axum::Json(r).into_response(),
+        Err(e) => {
+            match &e {
+                ApiError::Overloaded => st.metrics.rejection("overload"),
+                ApiError::TooLarge { .. } => st.metrics.rejection("body_too_large"),
+                ApiError::Timeout { .. } => st.metrics.rejection("timeout"),
+                _ => {}
+            }
+            e.into_response()
+        }
+    };
+    st.metrics.request("plan", mode, resp.status().as_u16());
+    resp
+}
+
+/// Returns the requested mode (for metrics; "-" when the request never parsed) and the answer.
+async fn plan_inner(
+    st: &Arc<AppState>,
+    headers: &HeaderMap,
+    body: Body,
+) -> (&'static str, Result<PlanResponse, ApiError>) {
+    let arrived = Instant::now();
+    let limit_ms = st.config.request_timeout_ms;
+    let hard = tokio::time::Instant::from_std(arrived + Duration::from_millis(limit_ms));
+    let cap = st.config.max_body_bytes;
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > cap as u64) {
+        return ("-", Err(ApiError::TooLarge { limit: cap }));
+    }
+    // Admission first, without waiting: an overloaded server answers in microseconds.
+    let Ok(slot) = st.slots.clone().try_acquire_owned() else {
+        return ("-", Err(ApiError::Overloaded));
+    };
+    let bytes = match tokio::time::timeout_at(hard, axum::body::to_bytes(body, cap)).await {
+        Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(e)) if is_length_limit(&e) => return ("-", Err(ApiError::TooLarge { limit: cap })),
+        Ok(Err(e)) => {
+            let field = crate::request::FieldError {
+                field: "body".into(),
+                message: format!("cannot read body: {e}"),
+            };
+            return ("-", Err(ApiError::BadRequest(field)));
+        }
+        Ok(Ok(b)) => b,
+    };
+    let worker = match tokio::time::timeout_at(hard, st.workers.clone().acquire_owned()).await {
+        Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(_)) => return ("-", Err(ApiError::Internal("worker pool closed".into()))),
+        Ok(Ok(w)) => w,
+    };
+    let queue_ms = arrived.elapsed().as_secs_f64() * 1e3;
+    let state = Arc::clone(st);
+    // The permits move into the task: a decision that outlives its HTTP timeout still
+    // occupies its worker until it returns, so concurrency stays truly bounded.
+    let task = tokio::task::spawn_blocking(move || {
+        let _slot = slot;
+        let _worker = worker;
+        decide(&state, &bytes, arrived, queue_ms)
+    });
+    match tokio::time::timeout_at(hard, task).await {
+        Err(_) => ("-", Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(e)) => (
+            "-",
+            Err(ApiError::Internal(format!("decision task failed: {e}"))),
+        ),
+        Ok(Ok(r)) => r,
+    }
+}
+
+fn is_length_limit(e: &axum::Error) -> bool {
+    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(s) = source {
+        if s.to_string().contains("length limit exceeded") {
+            return true;
+        }
+        source = s.source();
+    }
+    false
+}
+
+/// The blocking part: parse, decode the image, run the hybrid policy.
+fn decide(
+    st: &AppState,
+    body: &[u8],
+    arrived: Instant,
+    queue_ms: f64,
+) -> (&'static str, Result<PlanResponse, ApiError>) {
+    let horizons = &st.config.horizons;
+    let req = match parse_plan_request(body, horizons) {
+        Ok(r) => r,
+        Err(e) => return ("-", Err(ApiError::BadRequest(e))),
+    };
+    let mode = req.mode.as_str();
+    let t = Instant::now();
+    let ctx = match build_context(&req.image_bytes, req.history, horizons) {
+        Ok(c) => c,
+        Err(e) => return (mode, Err(ApiError::BadRequest(e))),
+    };
+    let decode_image_ms = t.elapsed().as_secs_f64() * 1e3;
+    // The deadline counts from arrival: queueing eats into the caller's budget.
+    let deadline = req.deadline.map(|d| arrived + d);
+    match st.hybrid.plan(&ctx, req.mode, deadline) {
+        Ok(out) => {
+            st.metrics.decision(&out, queue_ms);
+            (mode, Ok(PlanResponse::new(out, queue_ms, decode_image_ms)))
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "decision failed");
+            (mode, Err(ApiError::Internal(e.to_string())))
+        }
+    }
+}

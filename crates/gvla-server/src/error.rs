@@ -1,0 +1,86 @@
+use crate::request::FieldError;
+use crate::response::{ErrorBody, ErrorDetail};
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("cannot bind {addr}: {source}")]
+    Bind {
+        addr: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("server: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("server task failed: {0}")]
+    Join(String),
+}
+
+/// The error answers of `/v1/plan`.
+#[derive(Debug)]
+pub(crate) enum ApiError {
+    BadRequest(FieldError),
+    TooLarge { limit: usize },
+    Overloaded,
+    Timeout { limit_ms: u64 },
+    Internal(String),
+}
+
+impl ApiError {
+    pub(crate) fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::Overloaded => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Timeout { .. } => StatusCode::GATEWAY_TIMEOUT,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    fn detail(self) -> ErrorDetail {
+        let (code, message, field) = match self {
+            ApiError::BadRequest(e) => ("invalid_request", e.message, Some(e.field)),
+            ApiError::TooLarge { limit } => (
+                "body_too_large",
+                format!("request body exceeds {limit} bytes"),
+                Some("body".to_string()),
+            ),
+            ApiError::Overloaded => (
+                "overloaded",
+                "all workers and queue slots are busy; retry later".to_string(),
+                None,
+            ),
+            ApiError::Timeout { limit_ms } => (
+                "timeout",
+                format!("request did not complete within {limit_ms} ms"),
+                None,
+            ),
+            ApiError::Internal(m) => ("internal", m, None),
+        };
+        ErrorDetail {
+            code,
+            message,
+            field,
+        }
+    }
+}
+
+pub(crate) fn error_response(status: StatusCode, detail: ErrorDetail) -> Response {
+    (status, axum::Json(ErrorBody { error: detail })).into_response()
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = self.status();
+        let overloaded = matches!(self, ApiError::Overloaded);
+        let mut resp = error_response(status, self.detail());
+        if overloaded {
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        }
+        resp
+    }
+}

@@ -1,0 +1,286 @@
+//! Server metrics, rendered in the Prometheus text exposition format (v0.0.4) by hand:
+//! a handful of counters and histograms do not justify a metrics framework.
+
+use gvla_hybrid::{mode_str, HybridOutput};
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::Mutex;
+
+/// Upper bounds of the latency buckets, seconds.
+const BUCKETS_S: [f64; 14] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
+];
+
+/// The stages that get a latency histogram.
+pub const STAGES: [&str; 6] = [
+    "queue",
+    "prefill",
+    "governor",
+    "decode_fast",
+    "decode_slow",
+    "total",
+];
+
+#[derive(Debug, Clone, Default)]
+struct Histogram {
+    counts: [u64; BUCKETS_S.len()],
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn observe(&mut self, seconds: f64) {
+        for (bound, c) in BUCKETS_S.iter().zip(self.counts.iter_mut()) {
+            if seconds <= *bound {
+                *c += 1;
+            }
+        }
+        self.sum += seconds;
+        self.count += 1;
+    }
+}
+
+#[derive(Debug, Default)]
+struct State {
+    /// (endpoint, requested mode or "-", HTTP status) -> count.
+    requests: BTreeMap<(&'static str, &'static str, u16), u64>,
+    /// (requested mode, route, mode used) -> count, successful decisions only.
+    decisions: BTreeMap<(&'static str, &'static str, &'static str), u64>,
+    fallbacks: BTreeMap<&'static str, u64>,
+    rejections: BTreeMap<&'static str, u64>,
+    stages: BTreeMap<&'static str, Histogram>,
+    auto_decisions: u64,
+    auto_routed_slow: u64,
+}
+
+/// Thread-safe metric registry of one server.
+#[derive(Debug, Default)]
+pub struct Metrics {
+    state: Mutex<State>,
+}
+
+impl Metrics {
+    fn with<R>(&self, f: impl FnOnce(&mut State) -> R) -> R {
+        // A poisoned lock only means another thread panicked while counting: keep counting.
+        let mut guard = self
+            .state
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        f(&mut guard)
+    }
+
+    pub fn request(&self, endpoint: &'static str, mode: &'static str, status: u16) {
+        self.with(|s| *s.requests.entry((endpoint, mode, status)).or_default() += 1);
+    }
+
+    pub fn rejection(&self, reason: &'static str) {
+        self.with(|s| *s.rejections.entry(reason).or_default() += 1);
+    }
+
+    /// Records a completed decision: route, fallback and every stage that ran.
+    pub fn decision(&self, out: &HybridOutput, queue_ms: f64) {
+        self.with(|s| {
+            let key = (
+                out.mode_requested.as_str(),
+                mode_str(out.route),
+                mode_str(out.mode_used),
+            );
+            *s.decisions.entry(key).or_default() += 1;
+            if out.mode_requested == gvla_hybrid::RouteMode::Auto {
+                s.auto_decisions += 1;
+                if out.route == gvla_policy::Mode::Slow {
+                    s.auto_routed_slow += 1;
+                }
+            }
+            if let Some(f) = &out.fallback {
+                *s.fallbacks.entry(f.reason.as_str()).or_default() += 1;
+            }
+            let t = &out.timings;
+            let stages = [
+                ("queue", Some(queue_ms)),
+                ("prefill", Some(t.prefill_ms)),
+                ("governor", Some(t.governor_ms)),
+                ("decode_fast", t.decode_fast_ms),
+                ("decode_slow", t.decode_slow_ms),
+                ("total", Some(t.total_ms + queue_ms)),
+            ];
+            for (stage, v) in stages {
+                if let Some(v) = v {
+                    s.stages.entry(stage).or_default().observe(v / 1e3);
+                }
+            }
+        });
+    }
+
+    /// The Prometheus text format; `in_flight` and `queued` are sampled by the caller.
+    pub fn render(&self, in_flight: usize, queued: usize) -> String {
+        self.with(|s| render_state(s, in_flight, queued))
+    }
+}
+
+fn header(out: &mut String, name: &str, kind: &str, help: &str) {
+    let _ = writeln!(out, "# HELP {name} {help}");
+    let _ = writeln!(out, "# TYPE {name} {kind}");
+}
+
+fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
+    let mut o = String::new();
+    header(
+        &mut o,
+        "gvla_requests_total",
+        "counter",
+        "HTTP requests by endpoint, requested mode and status.",
+    );
+    for ((endpoint, mode, status), n) in &s.requests {
+        let _ = writeln!(o, "gvla_requests_total{{endpoint=\"{endpoint}\",mode=\"{mode}\",status=\"{status}\"}} {n}");
+    }
+    header(
+        &mut o,
+        "gvla_decisions_total",
+        "counter",
+        "Completed decisions by requested mode, route and the mode whose plan was returned.",
+    );
+    for ((requested, route, used), n) in &s.decisions {
+        let _ = writeln!(o, "gvla_decisions_total{{mode_requested=\"{requested}\",route=\"{route}\",mode_used=\"{used}\"}} {n}");
+    }
+    header(
+        &mut o,
+        "gvla_auto_decisions_total",
+        "counter",
+        "Decisions routed by the governor (mode auto).",
+    );
+    let _ = writeln!(o, "gvla_auto_decisions_total {}", s.auto_decisions);
+    header(
+        &mut o,
+        "gvla_auto_routed_slow_total",
+        "counter",
+        "Auto decisions the governor sent to the slow path.",
+    );
+    let _ = writeln!(o, "gvla_auto_routed_slow_total {}", s.auto_routed_slow);
+    header(
+        &mut o,
+        "gvla_routed_fraction",
+        "gauge",
+        "Fraction of auto decisions routed to the slow path since start.",
+    );
+    let frac = if s.auto_decisions == 0 {
+        0.0
+    } else {
+        s.auto_routed_slow as f64 / s.auto_decisions as f64
+    };
+    let _ = writeln!(o, "gvla_routed_fraction {frac}");
+    header(
+        &mut o,
+        "gvla_fallbacks_total",
+        "counter",
+        "Slow decisions answered with the fast plan, by reason.",
+    );
+    for reason in gvla_hybrid::FallbackReason::ALL {
+        let n = s.fallbacks.get(reason.as_str()).copied().unwrap_or(0);
+        let _ = writeln!(
+            o,
+            "gvla_fallbacks_total{{reason=\"{}\"}} {n}",
+            reason.as_str()
+        );
+    }
+    header(
+        &mut o,
+        "gvla_rejections_total",
+        "counter",
+        "Requests refused before planning, by reason.",
+    );
+    for reason in ["overload", "body_too_large", "timeout"] {
+        let n = s.rejections.get(reason).copied().unwrap_or(0);
+        let _ = writeln!(o, "gvla_rejections_total{{reason=\"{reason}\"}} {n}");
+    }
+    header(
+        &mut o,
+        "gvla_in_flight",
+        "gauge",
+        "Decisions running on the blocking pool.",
+    );
+    let _ = writeln!(o, "gvla_in_flight {in_flight}");
+    header(
+        &mut o,
+        "gvla_queued",
+        "gauge",
+        "Admitted requests waiting for a worker.",
+    );
+    let _ = writeln!(o, "gvla_queued {queued}");
+    header(
+        &mut o,
+        "gvla_stage_latency_seconds",
+        "histogram",
+        "Wall time per stage of a decision (queue = wait for a worker; total includes the queue).",
+    );
+    let empty = Histogram::default();
+    for stage in STAGES {
+        let h = s.stages.get(stage).unwrap_or(&empty);
+        for (bound, c) in BUCKETS_S.iter().zip(h.counts.iter()) {
+            let _ = writeln!(
+                o,
+                "gvla_stage_latency_seconds_bucket{{stage=\"{stage}\",le=\"{bound}\"}} {c}"
+            );
+        }
+        let _ = writeln!(
+            o,
+            "gvla_stage_latency_seconds_bucket{{stage=\"{stage}\",le=\"+Inf\"}} {}",
+            h.count
+        );
+        let _ = writeln!(
+            o,
+            "gvla_stage_latency_seconds_sum{{stage=\"{stage}\"}} {}",
+            h.sum
+        );
+        let _ = writeln!(
+            o,
+            "gvla_stage_latency_seconds_count{{stage=\"{stage}\"}} {}",
+            h.count
+        );
+    }
+    o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn histogram_buckets_are_cumulative() {
+        let mut h = Histogram::default();
+        h.observe(0.003);
+        h.observe(0.2);
+        h.observe(100.0);
+        assert_eq!(h.counts[0], 0); // <= 1 ms
+        assert_eq!(h.counts[2], 1); // <= 5 ms
+        assert_eq!(h.counts[7], 2); // <= 250 ms
+        assert_eq!(h.counts[BUCKETS_S.len() - 1], 2); // <= 30 s; 100 s only in +Inf
+        assert_eq!(h.count, 3);
+        assert!((h.sum - 100.203).abs() < 1e-9);
+    }
+
+    #[test]
+    fn render_lists_every_stage_and_counter() {
+        let m = Metrics::default();
+        m.request("plan", "auto", 200);
+        m.request("plan", "fast", 503);
+        m.rejection("overload");
+        let text = m.render(1, 2);
+        assert!(
+            text.contains("gvla_requests_total{endpoint=\"plan\",mode=\"auto\",status=\"200\"} 1")
+        );
+        assert!(text.contains("gvla_rejections_total{reason=\"overload\"} 1"));
+        assert!(text.contains("gvla_in_flight 1"));
+        assert!(text.contains("gvla_queued 2"));
+        for stage in STAGES {
+            assert!(text.contains(&format!(
+                "gvla_stage_latency_seconds_count{{stage=\"{stage}\"}} 0"
+            )));
+        }
+        // Every sample line is `name{labels} value` or `name value` with a numeric value.
+        for line in text.lines().filter(|l| !l.starts_with('#')) {
+            let value = line.rsplit(' ').next().unwrap_or("");
+            assert!(value.parse::<f64>().is_ok(), "bad sample line {line:?}");
+        }
+    }
+}

@@ -1,0 +1,129 @@
+//! `Server`, `ServerBuilder`, `ServerHandle`: bind, serve, and drain on shutdown.
+
+use crate::app::{router, AppState};
+use crate::{ServerConfig, ServerError};
+use gvla_hybrid::HybridPolicy;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+
+/// The HTTP planning service.
+pub struct Server;
+
+impl Server {
+    pub fn builder(hybrid: Arc<HybridPolicy>) -> ServerBuilder {
+        ServerBuilder {
+            hybrid,
+            config: ServerConfig::default(),
+        }
+    }
+}
+
+pub struct ServerBuilder {
+    hybrid: Arc<HybridPolicy>,
+    config: ServerConfig,
+}
+
+impl ServerBuilder {
+    pub fn config(mut self, config: ServerConfig) -> Self {
+        self.config = config;
+        self
+    }
+
+    /// Binds `addr` (port 0 picks a free port) and starts serving on the current runtime.
+    pub async fn bind(self, addr: &str) -> Result<ServerHandle, ServerError> {
+        let c = &self.config;
+        if c.max_concurrency == 0 {
+            return Err(ServerError::Config("max_concurrency must be >= 1".into()));
+        }
+        if c.max_body_bytes == 0 || c.request_timeout_ms == 0 {
+            return Err(ServerError::Config(
+                "max_body_bytes and request_timeout_ms must be > 0".into(),
+            ));
+        }
+        c.horizons
+            .validate()
+            .map_err(|e| ServerError::Config(e.to_string()))?;
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|source| ServerError::Bind {
+                addr: addr.to_string(),
+                source,
+            })?;
+        let local_addr = listener.local_addr()?;
+        let grace = Duration::from_millis(self.config.shutdown_grace_ms);
+        let app = router(Arc::new(AppState::new(self.hybrid, self.config)));
+        let (tx, rx) = watch::channel(false);
+        let task = tokio::spawn(serve(listener, app, rx, grace));
+        tracing::info!(%local_addr, "gvla server listening");
+        Ok(ServerHandle {
+            local_addr,
+            shutdown: tx,
+            task,
+        })
+    }
+}
+
+async fn wait_for_signal(mut rx: watch::Receiver<bool>) {
+    // An Err means the handle was dropped: shut down as well.
+    let _ = rx.wait_for(|stop| *stop).await;
+}
+
+async fn serve(
+    listener: tokio::net::TcpListener,
+    app: axum::Router,
+    rx: watch::Receiver<bool>,
+    grace: Duration,
+) -> Result<(), ServerError> {
+    let server = axum::serve(listener, app).with_graceful_shutdown(wait_for_signal(rx.clone()));
+    let grace_expired = async move {
+        wait_for_signal(rx).await;
+        tokio::time::sleep(grace).await;
+    };
+    tokio::select! {
+        r = server => {
+            tracing::info!("gvla server drained");
+            r.map_err(ServerError::Io)
+        }
+        () = grace_expired => {
+            tracing::warn!(?grace, "shutdown grace elapsed with requests still in flight");
+            Ok(())
+        }
+    }
+}
+
+/// A running server: its address, and the switch that drains and stops it.
+pub struct ServerHandle {
+    local_addr: SocketAddr,
+    shutdown: watch::Sender<bool>,
+    task: JoinHandle<Result<(), ServerError>>,
+}
+
+impl ServerHandle {
+    pub fn local_addr(&self) -> SocketAddr {
+        self.local_addr
+    }
+
+    /// Stops accepting connections; in-flight requests finish (up to the grace period).
+    pub fn shutdown(&self) {
+        let _ = self.shutdown.send(true);
+    }
+
+    /// Waits until the server has stopped (after [`Self::shutdown`] and draining).
+    pub async fn wait(self) -> Result<(), ServerError> {
+        self.task
+            .await
+            .map_err(|e| ServerError::Join(e.to_string()))?
+    }
+
+    /// Serves until `signal` resolves, then drains and returns.
+    pub async fn run_until(self, signal: impl Future<Output = ()>) -> Result<(), ServerError> {
+        signal.await;
+        tracing::info!("shutdown requested: draining in-flight requests");
+        self.shutdown();
+        self.wait().await
+    }
+}
