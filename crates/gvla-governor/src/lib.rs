@@ -1,1 +1,28 @@
 //! The governor r_phi (3-layer MLP on the base policy terminal embedding), its labels, calibration and the anomaly-detector baselines.
+
+mod aesop;
+mod calibrate;
+mod error;
+mod governor;
+mod labels;
+mod linalg;
+mod mahalanobis;
+mod mlp;
+mod progress;
+mod roc;
+mod synthetic;
+mod train;
+
+pub use aesop::Aesop;
+pub use calibrate::{
+    calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration, CalibrationMethod,
+};
+pub use error::GovernorError;
+pub use governor::{
+    CalibrationTarget, EpochLog, Governor, GovernorConfig, GovernorMeta, TrainReport,
+};
+pub use labels::{epsilon_90, labels};
+pub use mahalanobis::{Mahalanobis, MahalanobisStats};
+pub use roc::{auroc, rates_at, roc_curve, Rates, Roc};
+pub use synthetic::{synthetic_scored, SyntheticConfig};
+pub use train::train_governor;

@@ -1,0 +1,340 @@
+//! The trained governor r_φ(x) = σ(f_φ(x)) (eq. 7), its configuration and its artifact
+//! (`governor.safetensors` + `governor.json` in one directory).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use gvla_data::ScoredDecision;
+use serde::{Deserialize, Serialize};
+
+use crate::calibrate::{calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration};
+use crate::labels::labels;
+use crate::mlp::{sigmoid, FlatMlp, MlpTensors};
+use crate::GovernorError;
+
+/// Training settings; saved inside `governor.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct GovernorConfig {
+    /// Width h of both hidden layers (d → h → h → 1). 256: at d = 2560 that is 0.72 M
+    /// parameters, ~0.7 M multiply-adds per decision (tens of µs on one core), wide enough
+    /// to fit a non-linear failure surface and small enough not to memorise ~10 k positives.
+    pub hidden: usize,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Stop after this many epochs without a better validation AUROC.
+    pub patience: usize,
+    /// Fraction of the training *scenes* held out for validation and calibration.
+    pub val_fraction: f64,
+    pub seed: u64,
+    /// Loss weight of a positive; `None`: n_negatives / n_positives (≈ 9 for ε_90 labels).
+    pub pos_weight: Option<f64>,
+    /// FPR target of the threshold calibrated on the validation split after training.
+    pub target_fpr: f64,
+}
+
+impl Default for GovernorConfig {
+    fn default() -> Self {
+        Self {
+            hidden: 256,
+            epochs: 40,
+            batch_size: 256,
+            lr: 1e-3,
+            weight_decay: 1e-4,
+            patience: 6,
+            val_fraction: 0.2,
+            seed: 0,
+            pos_weight: None,
+            target_fpr: 0.05,
+        }
+    }
+}
+
+/// One epoch of training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochLog {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub val_auroc: f64,
+}
+
+/// What training did (provenance, saved inside `governor.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainReport {
+    pub n_train: usize,
+    pub n_val: usize,
+    pub train_scenes: usize,
+    pub val_scenes: usize,
+    pub train_positives: usize,
+    pub val_positives: usize,
+    pub pos_weight: f64,
+    pub epsilon_90: f64,
+    pub best_epoch: usize,
+    pub best_val_auroc: f64,
+    pub epochs_run: usize,
+    pub seconds: f64,
+    pub history: Vec<EpochLog>,
+}
+
+/// Everything in `governor.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GovernorMeta {
+    pub format: String,
+    pub d: usize,
+    pub hidden: usize,
+    /// ε_90 of the training region (eq. 10), metres.
+    pub epsilon_90: f64,
+    /// The threshold α in use and how it was obtained.
+    pub calibration: Calibration,
+    pub config: GovernorConfig,
+    pub training: TrainReport,
+}
+
+const WEIGHTS: &str = "governor.safetensors";
+const META: &str = "governor.json";
+const FORMAT: &str = "gvla-governor/1";
+
+/// A trained, calibrated governor.
+#[derive(Debug, Clone)]
+pub struct Governor {
+    meta: GovernorMeta,
+    /// Unfolded weights and normalisation, as saved.
+    raw: MlpTensors,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    flat: FlatMlp,
+    folded: MlpTensors,
+}
+
+fn dim_check(row: usize, r: &ScoredDecision, d: usize) -> Result<(), GovernorError> {
+    if r.embedding.len() != d {
+        return Err(GovernorError::Dimension {
+            row,
+            decision_id: r.decision_id.clone(),
+            len: r.embedding.len(),
+            expected: d,
+        });
+    }
+    Ok(())
+}
+
+impl Governor {
+    pub(crate) fn from_parts(
+        meta: GovernorMeta,
+        raw: MlpTensors,
+        mean: Vec<f32>,
+        std: Vec<f32>,
+    ) -> Result<Self, GovernorError> {
+        let flat = FlatMlp::fold(&raw, &mean, &std)?;
+        let folded = flat.tensors()?;
+        Ok(Self {
+            meta,
+            raw,
+            mean,
+            std,
+            flat,
+            folded,
+        })
+    }
+
+    pub fn meta(&self) -> &GovernorMeta {
+        &self.meta
+    }
+    /// Embedding length d the governor expects.
+    pub fn dim(&self) -> usize {
+        self.meta.d
+    }
+    /// α: route to the slow policy where r_φ > α (eq. 8).
+    pub fn threshold(&self) -> f32 {
+        self.meta.calibration.threshold as f32
+    }
+    pub fn calibration(&self) -> &Calibration {
+        &self.meta.calibration
+    }
+    pub fn epsilon_90(&self) -> f64 {
+        self.meta.epsilon_90
+    }
+    /// Replaces the threshold in use (after [`Governor::calibrate`] or a manual choice).
+    pub fn set_calibration(&mut self, c: Calibration) {
+        self.meta.calibration = c;
+    }
+
+    /// r_φ of one decision: plain f32 on cached folded weights (the online hot path).
+    pub fn score(&self, embedding: &[f32]) -> Result<f32, GovernorError> {
+        Ok(sigmoid(self.flat.logit(embedding)?))
+    }
+
+    /// Whether a decision goes to the slow policy: r_φ > α.
+    pub fn route(&self, embedding: &[f32]) -> Result<bool, GovernorError> {
+        Ok(self.score(embedding)? > self.threshold())
+    }
+
+    /// r_φ of many embeddings (candle gemm, chunks of 4096).
+    pub fn score_batch(&self, embeddings: &[&[f32]]) -> Result<Vec<f32>, GovernorError> {
+        let d = self.meta.d;
+        let mut out = Vec::with_capacity(embeddings.len());
+        for chunk in embeddings.chunks(4096) {
+            let mut x = Vec::with_capacity(chunk.len() * d);
+            for e in chunk {
+                if e.len() != d {
+                    return Err(GovernorError::InputDim {
+                        len: e.len(),
+                        expected: d,
+                    });
+                }
+                x.extend_from_slice(e);
+            }
+            let t = Tensor::from_slice(&x, (chunk.len(), d), &Device::Cpu)?;
+            let z = self.folded.logits(&t)?.to_vec1::<f32>()?;
+            out.extend(z.into_iter().map(sigmoid));
+        }
+        Ok(out)
+    }
+
+    /// Scores and eq.-10 labels (ε_90 of the training region) of scored decisions.
+    pub fn scores_and_labels(
+        &self,
+        rows: &[ScoredDecision],
+    ) -> Result<(Vec<f64>, Vec<bool>), GovernorError> {
+        for (i, r) in rows.iter().enumerate() {
+            dim_check(i, r, self.meta.d)?;
+        }
+        let emb: Vec<&[f32]> = rows.iter().map(|r| r.embedding.as_slice()).collect();
+        let s = self.score_batch(&emb)?.into_iter().map(f64::from).collect();
+        Ok((s, labels(rows, self.meta.epsilon_90)))
+    }
+
+    /// Calibrates α on `rows` for the chosen target (labels from the governor's ε_90) and
+    /// returns the calibration; it is not applied (use [`Governor::set_calibration`]).
+    pub fn calibrate(
+        &self,
+        rows: &[ScoredDecision],
+        target: CalibrationTarget,
+        set: &str,
+    ) -> Result<Calibration, GovernorError> {
+        let (s, y) = self.scores_and_labels(rows)?;
+        match target {
+            CalibrationTarget::Fpr(f) => calibrate_fpr(&s, &y, f, set),
+            CalibrationTarget::Rate(r) => calibrate_rate(&s, Some(&y), r, set),
+            CalibrationTarget::Conformal(delta) => calibrate_conformal(&s, &y, delta, set),
+        }
+    }
+
+    /// Writes `governor.safetensors` and `governor.json` into `dir`, each atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), GovernorError> {
+        let io = |path: PathBuf| move |source| GovernorError::Io { path, source };
+        std::fs::create_dir_all(dir).map_err(io(dir.to_path_buf()))?;
+        let t = &self.raw;
+        let dev = Device::Cpu;
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (name, x) in [
+            ("fc1.weight", &t.w1),
+            ("fc1.bias", &t.b1),
+            ("fc2.weight", &t.w2),
+        ] {
+            map.insert(name.into(), x.clone());
+        }
+        for (name, x) in [
+            ("fc2.bias", &t.b2),
+            ("fc3.weight", &t.w3),
+            ("fc3.bias", &t.b3),
+        ] {
+            map.insert(name.into(), x.clone());
+        }
+        map.insert(
+            "norm.mean".into(),
+            Tensor::from_slice(&self.mean, self.mean.len(), &dev)?,
+        );
+        map.insert(
+            "norm.std".into(),
+            Tensor::from_slice(&self.std, self.std.len(), &dev)?,
+        );
+        let wpath = dir.join(WEIGHTS);
+        let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(wpath.clone()))?;
+        candle_core::safetensors::save(&map, tmp.path())?;
+        tmp.persist(&wpath)
+            .map_err(|e| io(wpath.clone())(e.error))?;
+        let mpath = dir.join(META);
+        let json = serde_json::to_vec_pretty(&self.meta).map_err(|e| GovernorError::Artifact {
+            path: mpath.clone(),
+            problem: e.to_string(),
+        })?;
+        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(mpath.clone()))?;
+        std::io::Write::write_all(&mut tmp, &json).map_err(io(mpath.clone()))?;
+        tmp.persist(&mpath)
+            .map_err(|e| io(mpath.clone())(e.error))?;
+        Ok(())
+    }
+
+    /// Loads a governor saved by [`Governor::save`], checking every tensor's shape.
+    pub fn load(dir: &Path) -> Result<Self, GovernorError> {
+        let mpath = dir.join(META);
+        let bad = |path: &Path, problem: String| GovernorError::Artifact {
+            path: path.to_path_buf(),
+            problem,
+        };
+        let text = std::fs::read(&mpath).map_err(|source| GovernorError::Io {
+            path: mpath.clone(),
+            source,
+        })?;
+        let meta: GovernorMeta =
+            serde_json::from_slice(&text).map_err(|e| bad(&mpath, e.to_string()))?;
+        if meta.format != FORMAT {
+            return Err(bad(
+                &mpath,
+                format!("format `{}`, expected `{FORMAT}`", meta.format),
+            ));
+        }
+        let wpath = dir.join(WEIGHTS);
+        let map = candle_core::safetensors::load(&wpath, &Device::Cpu)
+            .map_err(|e| bad(&wpath, e.to_string()))?;
+        let (d, h) = (meta.d, meta.hidden);
+        let get = |name: &str, shape: &[usize]| -> Result<Tensor, GovernorError> {
+            let t = map
+                .get(name)
+                .ok_or_else(|| bad(&wpath, format!("missing tensor `{name}`")))?;
+            if t.dims() != shape {
+                return Err(bad(
+                    &wpath,
+                    format!(
+                        "tensor `{name}` has shape {:?}, expected {shape:?}",
+                        t.dims()
+                    ),
+                ));
+            }
+            Ok(t.to_dtype(candle_core::DType::F32)?)
+        };
+        let raw = MlpTensors {
+            w1: get("fc1.weight", &[h, d])?,
+            b1: get("fc1.bias", &[h])?,
+            w2: get("fc2.weight", &[h, h])?,
+            b2: get("fc2.bias", &[h])?,
+            w3: get("fc3.weight", &[1, h])?,
+            b3: get("fc3.bias", &[1])?,
+        };
+        let mean = get("norm.mean", &[d])?.to_vec1::<f32>()?;
+        let std = get("norm.std", &[d])?.to_vec1::<f32>()?;
+        if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(bad(&wpath, "norm.std has a non-positive entry".into()));
+        }
+        Self::from_parts(meta, raw, mean, std)
+    }
+}
+
+pub(crate) fn meta_format() -> String {
+    FORMAT.to_string()
+}
+
+/// What to calibrate α for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CalibrationTarget {
+    /// Target false-positive rate, e.g. 0.05.
+    Fpr(f64),
+    /// Target activation rate, e.g. 0.14.
+    Rate(f64),
+    /// Split-conformal FPR bound δ.
+    Conformal(f64),
+}
