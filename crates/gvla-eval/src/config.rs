@@ -1,0 +1,56 @@
+use serde::{Deserialize, Serialize};
+
+/// What a decision routed by a score-based router costs (see `docs/governor.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RoutedLatency {
+    /// base prefill (needed for the embedding; `base_prefill_ms`, or the whole
+    /// `base_latency_ms` where the column is absent) + router + `slow_latency_ms`.
+    PrefillPlusSlow,
+    /// router + `slow_latency_ms`: the slow call reuses the base prefill (shared context,
+    /// prefix cache), so the prefill is not paid twice.
+    SlowOnly,
+}
+
+/// Evaluation settings; saved as `config.json` beside the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EvalConfig {
+    /// FPR on the training region the anomaly detectors are calibrated to (§V-A: 5%).
+    pub target_fpr: f64,
+    /// Activation rate of the random router; `None`: the oracle's rate (§V-A).
+    pub random_rate: Option<f64>,
+    /// Seed of the random router and of the AESOP bank subsample.
+    pub seed: u64,
+    /// AESOP: number of nearest nominal neighbours averaged.
+    pub aesop_k: usize,
+    /// AESOP: at most this many nominal training embeddings in the memory bank (seeded
+    /// subsample beyond it; exact kNN costs n_queries × bank × d).
+    pub aesop_bank_size: usize,
+    pub routed_latency: RoutedLatency,
+    /// Measure each router's per-decision cost (median of single-decision calls) and add it
+    /// to every decision of that strategy; off: 0 ms (deterministic reports).
+    pub measure_router_cost: bool,
+    pub router_cost_samples: usize,
+    /// Points kept per ROC curve in metrics.json and the plot.
+    pub roc_points: usize,
+    /// Points drawn in the Fig. 2 scatter (seeded subsample beyond it).
+    pub scatter_points: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            target_fpr: 0.05,
+            random_rate: None,
+            seed: 0,
+            aesop_k: 5,
+            aesop_bank_size: 10_000,
+            routed_latency: RoutedLatency::PrefillPlusSlow,
+            measure_router_cost: true,
+            router_cost_samples: 200,
+            roc_points: 400,
+            scatter_points: 20_000,
+        }
+    }
+}
