@@ -56,8 +56,9 @@ impl HybridPolicyBuilder {
         self
     }
 
-    /// TEST INSTRUMENTATION: sleep this long at the start of every slow path, to exercise
-    /// deadline fallbacks, overload and draining without a slower model. Never set in
+    /// TEST INSTRUMENTATION: sleep this long at the start of every slow path (stopping
+    /// early, with `DeadlineExceeded`, at the call's deadline), to exercise deadline
+    /// fallbacks, overload and draining without a slower model. Never set in
     /// production paths; `gvla serve` exposes it only behind a flag named as such.
     pub fn inject_slow_delay(mut self, delay: Duration) -> Self {
         self.slow_delay = Some(delay);
@@ -242,7 +243,7 @@ impl HybridPolicy {
         let fast = match fast {
             Some(plan) => plan,
             None => {
-                let (plan, fast_ms) = self.decode_fast(prefilled)?;
+                let (plan, fast_ms) = self.late_fast_plan(ctx, prefilled)?;
                 timings.decode_fast_ms = Some(fast_ms);
                 plan
             }
@@ -254,6 +255,26 @@ impl HybridPolicy {
         Ok((fast, Some(fallback)))
     }
 
+    /// The fast plan after a failed slow attempt. With a reasoner the base's prefill is
+    /// untouched and is reused. With shared weights the slow attempt has written l_s and
+    /// its tokens into the same cache; the `Prefilled` contract does not promise that a
+    /// fast decode is still exact after that (the micro VLA keeps l_s at the instruction
+    /// position), so the context is prefilled afresh: one extra prefill, only on this path,
+    /// counted in `decode_fast_ms`.
+    fn late_fast_plan(
+        &self,
+        ctx: &Context,
+        prefilled: &mut dyn Prefilled,
+    ) -> Result<FastPlan, HybridError> {
+        if self.slow_path == SlowPath::Reasoner {
+            return self.decode_fast(prefilled);
+        }
+        let t = Instant::now();
+        let mut fresh = self.base.prefill(ctx).map_err(HybridError::Base)?;
+        let (plan, _) = self.decode_fast(fresh.as_mut())?;
+        Ok((plan, ms(t.elapsed())))
+    }
+
     fn slow_call(
         &self,
         ctx: &Context,
@@ -261,8 +282,16 @@ impl HybridPolicy {
         deadline: Option<Instant>,
     ) -> Result<PlanOutput, PolicyError> {
         if let Some(delay) = self.slow_delay {
-            // Test instrumentation (see `inject_slow_delay`).
-            std::thread::sleep(delay);
+            // Test instrumentation (see `inject_slow_delay`): a slow path that, like the
+            // real decoder, checks the deadline and stops there.
+            let now = Instant::now();
+            let until = deadline.map_or(now + delay, |d| d.min(now + delay));
+            std::thread::sleep(until.saturating_duration_since(now));
+            if until < now + delay {
+                return Err(PolicyError::DeadlineExceeded {
+                    stage: "injected slow delay",
+                });
+            }
         }
         if deadline.is_some_and(|d| Instant::now() >= d) {
             return Err(PolicyError::DeadlineExceeded {

@@ -9,6 +9,7 @@
 
 mod bench;
 mod error;
+mod governor;
 mod hybrid;
 mod output;
 mod router;

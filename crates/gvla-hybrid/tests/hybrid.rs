@@ -1,0 +1,254 @@
+//! The hybrid runtime on real (tiny, quickly trained) models: routing follows eq. 8, the
+//! KV-reuse slow path answers exactly what a fresh slow call answers, and the fast plan
+//! is the anytime fallback.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
+
+mod common;
+
+use common::fixture;
+use gvla_hybrid::{
+    FallbackReason, FastPlanPolicy, HybridConfig, HybridError, HybridPolicy, RouteMode, Router,
+    SlowPath,
+};
+use gvla_policy::{ConstantVelocity, DecodeOptions, Mode, Policy, PolicyError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+fn shared(config: HybridConfig) -> HybridPolicy {
+    let f = fixture();
+    HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .config(config)
+        .build()
+        .unwrap()
+}
+
+fn fast_plan_policy(p: FastPlanPolicy) -> HybridConfig {
+    HybridConfig {
+        fast_plan: p,
+        ..HybridConfig::default()
+    }
+}
+
+#[test]
+fn fast_route_equals_a_direct_fast_call() {
+    let f = fixture();
+    let h = shared(HybridConfig::default());
+    for ctx in &f.contexts[..6] {
+        let out = h.plan(ctx, RouteMode::Fast, None).unwrap();
+        let direct = f
+            .shared
+            .plan(ctx, Mode::Fast, &DecodeOptions::default())
+            .unwrap();
+        assert_eq!(out.waypoints, direct.waypoints);
+        assert_eq!(out.waypoints.len(), 24);
+        assert_eq!((out.route, out.mode_used), (Mode::Fast, Mode::Fast));
+        assert_eq!(
+            out.score,
+            Router::score(f.governor.as_ref(), &direct.embedding).unwrap()
+        );
+        assert!(out.timings.decode_fast_ms.is_some() && out.timings.decode_slow_ms.is_none());
+        assert!(out.timings.total_ms >= out.timings.prefill_ms + out.timings.governor_ms);
+        assert!(out.reasoning.is_none() && out.fallback.is_none() && out.slow_path.is_none());
+    }
+}
+
+#[test]
+fn kv_reuse_slow_equals_a_fresh_slow_call() {
+    let f = fixture();
+    for policy in [FastPlanPolicy::Lazy, FastPlanPolicy::Eager] {
+        let h = shared(fast_plan_policy(policy));
+        assert_eq!(h.slow_path(), SlowPath::SharedKv);
+        let mut slow_ok = 0;
+        for ctx in &f.contexts[..8] {
+            let out = h.plan(ctx, RouteMode::Slow, None).unwrap();
+            assert_eq!(out.route, Mode::Slow);
+            assert_eq!(
+                out.decode_fast_ran(),
+                policy == FastPlanPolicy::Eager || out.fallback.is_some()
+            );
+            match f.shared.plan(ctx, Mode::Slow, &DecodeOptions::default()) {
+                Ok(fresh) => {
+                    assert!(out.fallback.is_none(), "{:?}", out.fallback);
+                    assert_eq!(out.mode_used, Mode::Slow);
+                    assert_eq!(out.waypoints, fresh.waypoints);
+                    assert_eq!(out.reasoning, fresh.reasoning);
+                    assert!(out.reasoning.as_deref().is_some_and(|r| !r.is_empty()));
+                    slow_ok += 1;
+                }
+                Err(PolicyError::Unparseable { .. }) => {
+                    assert_eq!(out.fallback.unwrap().reason, FallbackReason::Unparseable);
+                }
+                Err(e) => panic!("fresh slow call failed: {e}"),
+            }
+        }
+        assert!(
+            slow_ok > 0,
+            "the trained reasoner never produced a parseable chain of thought"
+        );
+    }
+}
+
+/// A tiny helper trait so the test reads plainly.
+trait Ran {
+    fn decode_fast_ran(&self) -> bool;
+}
+impl Ran for gvla_hybrid::HybridOutput {
+    fn decode_fast_ran(&self) -> bool {
+        self.timings.decode_fast_ms.is_some()
+    }
+}
+
+#[test]
+fn unparseable_slow_text_falls_back_to_the_exact_fast_plan() {
+    // A one-token reasoning cap makes the slow grammar fail (no end of reasoning): the
+    // fallback must be the fast plan, also when it is decoded only after the slow attempt
+    // has used the same KV cache (lazy).
+    let f = fixture();
+    for policy in [FastPlanPolicy::Lazy, FastPlanPolicy::Eager] {
+        let config = HybridConfig {
+            fast_plan: policy,
+            decode: DecodeOptions {
+                max_reasoning_tokens: 0,
+                ..DecodeOptions::default()
+            },
+        };
+        let h = shared(config);
+        let mut fallbacks = 0;
+        for ctx in &f.contexts[..8] {
+            let out = h.plan(ctx, RouteMode::Slow, None).unwrap();
+            let Some(fb) = &out.fallback else { continue };
+            fallbacks += 1;
+            assert_eq!(fb.reason, FallbackReason::Unparseable);
+            assert_eq!((out.route, out.mode_used), (Mode::Slow, Mode::Fast));
+            let fast = f
+                .shared
+                .plan(ctx, Mode::Fast, &DecodeOptions::default())
+                .unwrap();
+            assert_eq!(
+                out.waypoints, fast.waypoints,
+                "{policy:?}: fallback is not the fast plan"
+            );
+            assert!(out.reasoning.is_none());
+        }
+        assert!(fallbacks > 0);
+    }
+}
+
+#[test]
+fn auto_routes_slow_exactly_where_the_score_exceeds_the_threshold() {
+    let f = fixture();
+    let h = shared(HybridConfig::default());
+    let (mut fast, mut slow) = (0, 0);
+    for ctx in &f.contexts[..40] {
+        let out = h.plan(ctx, RouteMode::Auto, None).unwrap();
+        let expected = if out.score > out.threshold {
+            Mode::Slow
+        } else {
+            Mode::Fast
+        };
+        assert_eq!(out.route, expected);
+        assert_eq!(out.threshold, f.governor.threshold());
+        match out.route {
+            Mode::Fast => fast += 1,
+            Mode::Slow => slow += 1,
+        }
+    }
+    assert!(
+        fast > 0 && slow > 0,
+        "fast {fast}, slow {slow}: calibration to 50% should give both"
+    );
+}
+
+#[test]
+fn deadline_returns_the_fast_plan_at_the_deadline() {
+    let f = fixture();
+    let delay = Duration::from_millis(400);
+    let h = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .inject_slow_delay(delay)
+        .build()
+        .unwrap();
+    let ctx = &f.contexts[3];
+    let fast = f
+        .shared
+        .plan(ctx, Mode::Fast, &DecodeOptions::default())
+        .unwrap();
+    let t = Instant::now();
+    let out = h
+        .plan(ctx, RouteMode::Slow, Some(t + Duration::from_millis(40)))
+        .unwrap();
+    let took = t.elapsed();
+    assert_eq!(
+        out.fallback.as_ref().unwrap().reason,
+        FallbackReason::DeadlineExceeded
+    );
+    assert_eq!((out.route, out.mode_used), (Mode::Slow, Mode::Fast));
+    assert_eq!(out.waypoints, fast.waypoints);
+    // Anytime: the answer comes at the deadline, not when the slow path would finish.
+    assert!(took < delay, "took {took:?}");
+    assert!(
+        out.timings.decode_fast_ms.is_some(),
+        "under a deadline the fast plan is decoded first"
+    );
+
+    // An already-expired deadline: no slow work at all.
+    let out = h.plan(ctx, RouteMode::Slow, Some(Instant::now())).unwrap();
+    assert_eq!(
+        out.fallback.unwrap().reason,
+        FallbackReason::DeadlineExceeded
+    );
+    assert!(out.deadline_missed);
+    assert_eq!(out.waypoints, fast.waypoints);
+}
+
+#[test]
+fn separate_reasoner_runs_a_complete_slow_call() {
+    let f = fixture();
+    let h = HybridPolicy::builder(f.base.clone(), f.governor.clone())
+        .reasoner(f.shared.clone())
+        .build()
+        .unwrap();
+    assert_eq!(h.slow_path(), SlowPath::Reasoner);
+    for ctx in &f.contexts[..4] {
+        let out = h.plan(ctx, RouteMode::Slow, None).unwrap();
+        assert_eq!(out.slow_path, Some(SlowPath::Reasoner));
+        match f.shared.plan(ctx, Mode::Slow, &DecodeOptions::default()) {
+            Ok(fresh) => assert_eq!(out.waypoints, fresh.waypoints),
+            Err(_) => assert!(out.fallback.is_some()),
+        }
+        // The score is on the *base*'s embedding.
+        let base_emb = f
+            .base
+            .plan(ctx, Mode::Fast, &DecodeOptions::default())
+            .unwrap()
+            .embedding;
+        assert_eq!(
+            out.score,
+            Router::score(f.governor.as_ref(), &base_emb).unwrap()
+        );
+    }
+}
+
+#[test]
+fn no_slow_path_is_refused_at_construction() {
+    let f = fixture();
+    let cv: Arc<dyn Policy> = Arc::new(ConstantVelocity::new(gvla_core::Horizons::default()));
+    let err = HybridPolicy::builder(cv.clone(), f.governor.clone())
+        .build()
+        .err()
+        .unwrap();
+    assert!(matches!(err, HybridError::NoSlowPath(_)), "{err}");
+    let err = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .reasoner(cv)
+        .build()
+        .err()
+        .unwrap();
+    assert!(matches!(err, HybridError::ReasonerCannotReason(_)), "{err}");
+}
+
+#[test]
+fn governor_of_the_wrong_dimension_is_an_error_not_a_panic() {
+    let f = fixture();
+    let err = Router::score(f.governor.as_ref(), &[0.0; 3]).unwrap_err();
+    assert!(err.to_string().contains("dimension"), "{err}");
+}
