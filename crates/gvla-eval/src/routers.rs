@@ -1,6 +1,7 @@
 //! The score-based routers of Table I: fitting and calibrating the anomaly detectors on the
 //! training region, scoring the test set, and measuring each router's per-decision cost.
 
+use std::collections::HashMap;
 use std::time::Instant;
 
 use gvla_data::ScoredDecision;
@@ -113,19 +114,27 @@ pub(crate) fn aesop(
     }
     let bank: Vec<&[f32]> = nominal.iter().map(|&i| pick(&train[i])).collect();
     let a = Aesop::fit(&bank, cfg.aesop_k).map_err(&e)?;
-    // Leave-one-out on the training region: a bank member is not its own neighbour.
-    let mut skip = vec![None; train.len()];
-    for (b, &i) in nominal.iter().enumerate() {
-        skip[i] = Some(b);
-    }
+    // Leave-one-scene-out on the training region: decisions of one scene are near
+    // duplicates, so in-sample neighbours would make every training score look nominal.
+    let mut scene_ids: HashMap<&str, u32> = HashMap::new();
+    let group: Vec<u32> = train
+        .iter()
+        .map(|r| {
+            let next = scene_ids.len() as u32;
+            *scene_ids.entry(r.scene_id.as_str()).or_insert(next)
+        })
+        .collect();
+    let bank_groups: Vec<u32> = nominal.iter().map(|&i| group[i]).collect();
     let tr: Vec<&[f32]> = train.iter().map(pick).collect();
     let te: Vec<&[f32]> = test.iter().map(pick).collect();
-    let train_scores = a.score_batch(&tr, Some(&skip)).map_err(&e)?;
+    let train_scores = a
+        .score_batch(&tr, Some((&bank_groups, &group)))
+        .map_err(&e)?;
     let calibration = calibrate_fpr(
         &train_scores,
         y_train,
         cfg.target_fpr,
-        "training region (leave-one-out)",
+        "training region (leave-one-scene-out)",
     )
     .map_err(&e)?;
     let test_scores = a.score_batch(&te, None).map_err(&e)?;

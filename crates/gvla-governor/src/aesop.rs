@@ -27,11 +27,11 @@ fn normalise(x: &[f32]) -> Vec<f32> {
     }
 }
 
-/// Mean of the `k` largest values of `sims`, skipping index `skip`.
-fn top_k_mean(sims: &[f32], k: usize, skip: Option<usize>) -> f64 {
+/// Mean of the `k` largest values of `sims`, skipping the indices where `skip(j)`.
+fn top_k_mean(sims: &[f32], k: usize, skip: impl Fn(usize) -> bool) -> f64 {
     let mut top: Vec<f32> = Vec::with_capacity(k + 1);
     for (j, &s) in sims.iter().enumerate() {
-        if Some(j) == skip {
+        if skip(j) {
             continue;
         }
         if top.len() < k {
@@ -85,13 +85,22 @@ impl Aesop {
         self.m
     }
 
-    /// Scores many queries; `skip[i]` is the bank index of query i itself (leave-one-out
-    /// scoring of training decisions that are in the bank), if any.
+    /// Scores many queries. With `groups = Some((bank_groups, query_groups))`, bank entries
+    /// of the query's own group are skipped: leave-one-scene-out scoring of training
+    /// decisions, whose scene neighbours are near duplicates of themselves.
     pub fn score_batch(
         &self,
         queries: &[&[f32]],
-        skip: Option<&[Option<usize>]>,
+        groups: Option<(&[u32], &[u32])>,
     ) -> Result<Vec<f64>, GovernorError> {
+        if let Some((b, q)) = groups {
+            if b.len() != self.m || q.len() != queries.len() {
+                return Err(GovernorError::Length {
+                    scores: q.len(),
+                    labels: queries.len(),
+                });
+            }
+        }
         let bank_t = Tensor::from_slice(&self.bank, (self.m, self.d), &Device::Cpu)?
             .t()?
             .contiguous()?;
@@ -110,8 +119,9 @@ impl Aesop {
             }
             let sims = matmul_f32(&q, qs.len(), self.d, &bank_t)?;
             for (i, row) in sims.chunks(self.m).enumerate() {
-                let s = skip.and_then(|s| s.get(c * chunk + i).copied().flatten());
-                out.push(1.0 - top_k_mean(row, self.k, s));
+                let qi = c * chunk + i;
+                let skip = |j: usize| groups.is_some_and(|(b, q)| b[j] == q[qi]);
+                out.push(1.0 - top_k_mean(row, self.k, skip));
             }
         }
         Ok(out)
@@ -131,7 +141,7 @@ impl Aesop {
             .chunks(self.d)
             .map(|b| b.iter().zip(&q).map(|(a, c)| a * c).sum())
             .collect();
-        Ok(1.0 - top_k_mean(&sims, self.k, None))
+        Ok(1.0 - top_k_mean(&sims, self.k, |_| false))
     }
 }
 
@@ -141,14 +151,16 @@ mod tests {
 
     #[test]
     fn top_k_and_leave_one_out_by_hand() {
-        assert!((top_k_mean(&[0.1, 0.9, 0.5, 0.7], 2, None) - 0.8).abs() < 1e-6);
-        assert!((top_k_mean(&[0.1, 0.9, 0.5, 0.7], 2, Some(1)) - 0.6).abs() < 1e-6);
+        assert!((top_k_mean(&[0.1, 0.9, 0.5, 0.7], 2, |_| false) - 0.8).abs() < 1e-6);
+        assert!((top_k_mean(&[0.1, 0.9, 0.5, 0.7], 2, |j| j == 1) - 0.6).abs() < 1e-6);
         let bank: Vec<Vec<f32>> = vec![vec![1.0, 0.0], vec![0.0, 1.0], vec![1.0, 1.0]];
         let refs: Vec<&[f32]> = bank.iter().map(|v| v.as_slice()).collect();
         let a = Aesop::fit(&refs, 1).unwrap();
         // Query along x: nearest is [1, 0] with similarity 1 → score 0; scaled copies equal.
         assert!(a.score(&[3.0, 0.0]).unwrap().abs() < 1e-6);
-        let b = a.score_batch(&[&[3.0, 0.0]], Some(&[Some(0)])).unwrap();
+        let b = a
+            .score_batch(&[&[3.0, 0.0]], Some((&[7, 8, 9], &[7])))
+            .unwrap();
         // Without itself, the nearest is [1,1]/√2: similarity 1/√2.
         assert!((b[0] - (1.0 - 0.5f64.sqrt())).abs() < 1e-6);
     }
