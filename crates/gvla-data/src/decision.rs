@@ -1,4 +1,6 @@
+use crate::DataError;
 use gvla_core::{SceneFacts, Waypoint};
+use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 /// One decision sample (GovernorVLA §III): what the policy sees at time t and what the
@@ -20,4 +22,26 @@ pub struct Decision {
     pub image_png: Vec<u8>,
     /// Privileged facts at t (simulated scenes; imported logs carry defaults).
     pub facts: SceneFacts,
+}
+
+impl Decision {
+    /// Decodes [`Decision::image_png`].
+    pub fn image(&self) -> Result<RgbImage, DataError> {
+        decode_image(&self.image_png)
+    }
+}
+
+/// Decodes PNG (or JPEG) bytes into an RGB image.
+pub fn decode_image(png: &[u8]) -> Result<RgbImage, DataError> {
+    image::load_from_memory(png)
+        .map(|img| img.to_rgb8())
+        .map_err(|e| DataError::ImageBytes(e.to_string()))
+}
+
+/// Encodes an RGB image as PNG (deterministic: same pixels, same bytes).
+pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>, DataError> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| DataError::ImageBytes(e.to_string()))?;
+    Ok(out.into_inner())
 }

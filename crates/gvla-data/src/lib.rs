@@ -1,7 +1,21 @@
 //! Driving data: the built-in scenario generator, front-view rasteriser, decision and scored-decision Parquet datasets, log importer.
 
+mod atomic;
+mod canvas;
+mod dataset;
 mod decision;
+mod error;
+mod meta;
 mod scored;
+mod sim;
 
-pub use decision::Decision;
+pub use atomic::{write_atomic, write_atomic_with};
+pub use dataset::{load_decisions, write_dataset};
+pub use decision::{decode_image, encode_png, Decision};
+pub use error::DataError;
+pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{read_scored, validate_scored, write_scored, ScoredDecision, ScoredError};
+pub use sim::{
+    audit, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir, AuditReport, EventMix,
+    MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SceneOutput, SimConfig,
+};

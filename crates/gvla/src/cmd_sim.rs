@@ -1,8 +1,90 @@
-//! `gvla sim` (being built; see the issue that owns it).
+//! `gvla sim`: generate a decision dataset with the built-in scenario generator, or audit the
+//! expert (collisions, throughput) over many scenes.
+
+use anyhow::Context;
+use gvla_data::{Region, SimConfig};
+use std::path::PathBuf;
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    /// Region: `us` (training) or `de` (withheld transfer region).
+    #[arg(long, default_value = "us")]
+    pub region: String,
+    /// Number of 20 s scenes.
+    #[arg(long, default_value_t = 200)]
+    pub scenes: usize,
+    /// Master seed; the same seed gives byte-identical output.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Output dataset directory (required unless --audit).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Generator configuration (JSON, any subset of fields; defaults otherwise).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Simulate without writing a dataset: count expert collisions and measure throughput;
+    /// fails when the expert collided.
+    #[arg(long)]
+    pub audit: bool,
+    /// Print the audit report as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla sim` is not built yet")
+pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<SimConfig> {
+    match path {
+        None => Ok(SimConfig::default()),
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: invalid generator config", p.display()))
+        }
+    }
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let region: Region = args.region.parse()?;
+    let cfg = load_config(args.config.as_ref())?;
+    if args.audit {
+        let r = gvla_data::audit(&cfg, region, args.scenes, args.seed, !args.quiet)?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&r)?);
+        } else {
+            println!(
+                "{}: {} scenes, {} decisions, {} expert collisions; {:.0} simulated s in {:.2} wall s = {:.0} sim-s/s on {} threads (images included)",
+                r.region, r.scenes, r.decisions, r.collisions, r.simulated_s, r.wall_s, r.simulated_s_per_wall_s, r.threads
+            );
+            for (k, n) in &r.events_drawn {
+                println!(
+                    "  event {k}: drawn {n}, fired {}",
+                    r.events_fired.get(k).copied().unwrap_or(0)
+                );
+            }
+            for (scene, what) in &r.collision_scenes {
+                println!("  collision in scene {scene}: {}", what.join(", "));
+            }
+        }
+        anyhow::ensure!(
+            r.collisions == 0,
+            "the expert collided {} times",
+            r.collisions
+        );
+        return Ok(());
+    }
+    let out = args.out.context("--out DIR is required (or use --audit)")?;
+    let start = std::time::Instant::now();
+    let meta = gvla_data::simulate_to_dir(&cfg, region, args.scenes, args.seed, &out, !args.quiet)?;
+    eprintln!(
+        "wrote {} decisions from {} {} scenes to {} in {:.1} s",
+        meta.decisions,
+        meta.scenes,
+        meta.region,
+        out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

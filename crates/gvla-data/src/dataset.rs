@@ -1,0 +1,355 @@
+//! The decision dataset on disk: `decisions.parquet` (one row per [`Decision`]) and
+//! `meta.json` ([`DatasetMeta`]). Columns (schema version 1):
+//!
+//! | column | type | |
+//! |---|---|---|
+//! | `id`, `scene_id`, `region` | utf8 | |
+//! | `t_s` | float64 | decision time in its scene |
+//! | `history` | list<float64> | H_past × (Δx, Δy, Δθ), index k = u_{t−k|t} |
+//! | `future` | list<float64> | H × (Δx, Δy, Δθ), index k−1 = u_{t+k|t} |
+//! | `image_png` | binary | o_t as PNG |
+//! | `event`, `maneuver` | utf8 | copies of the facts, for quick filtering |
+//! | `ego_speed_mps` | float64 | copy of the facts |
+//! | `facts_json` | utf8 | [`gvla_core::SceneFacts`] as JSON |
+
+use crate::atomic::write_atomic_with;
+use crate::{DataError, DatasetMeta, Decision, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
+use arrow_array::builder::{BinaryBuilder, Float64Builder, ListBuilder, StringBuilder};
+use arrow_array::{
+    Array, ArrayRef, BinaryArray, Float64Array, ListArray, RecordBatch, StringArray,
+};
+use arrow_schema::{DataType, Field, Schema};
+use gvla_core::{SceneFacts, Waypoint};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use std::path::Path;
+use std::sync::Arc;
+
+const ROWS_PER_GROUP: usize = 1024;
+const VERSION_KEY: &str = "gvla.schema_version";
+
+fn schema() -> Schema {
+    let list = |name: &str| {
+        Field::new(
+            name,
+            DataType::List(Arc::new(Field::new("item", DataType::Float64, true))),
+            false,
+        )
+    };
+    Schema::new(vec![
+        Field::new("id", DataType::Utf8, false),
+        Field::new("scene_id", DataType::Utf8, false),
+        Field::new("region", DataType::Utf8, false),
+        Field::new("t_s", DataType::Float64, false),
+        list("history"),
+        list("future"),
+        Field::new("image_png", DataType::Binary, false),
+        Field::new("event", DataType::Utf8, false),
+        Field::new("maneuver", DataType::Utf8, false),
+        Field::new("ego_speed_mps", DataType::Float64, false),
+        Field::new("facts_json", DataType::Utf8, false),
+    ])
+}
+
+/// Writes `meta.json` and `decisions.parquet` into `dir` (created if missing). Both files are
+/// written to temp files first; the old `meta.json` is removed before the new Parquet file
+/// is renamed into place and the new `meta.json` is renamed last, so a failure at any point
+/// leaves no `meta.json` that describes the wrong table.
+pub fn write_dataset(
+    dir: &Path,
+    meta: &DatasetMeta,
+    decisions: &[Decision],
+) -> Result<(), DataError> {
+    if meta.schema_version != SCHEMA_VERSION {
+        return Err(DataError::Config(format!(
+            "meta.schema_version is {}, this build writes {SCHEMA_VERSION}",
+            meta.schema_version
+        )));
+    }
+    if meta.decisions != decisions.len() {
+        return Err(DataError::Config(format!(
+            "meta.decisions is {} but {} decisions were given",
+            meta.decisions,
+            decisions.len()
+        )));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    let meta_path = dir.join(META_FILE);
+    let table_path = dir.join(DECISIONS_FILE);
+    let meta_json = serde_json::to_vec_pretty(meta).map_err(|e| DataError::Json {
+        path: meta_path.clone(),
+        source: e,
+    })?;
+    match std::fs::remove_file(&meta_path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(DataError::io(&meta_path, e)),
+    }
+    write_atomic_with(&table_path, |file| {
+        write_table(&table_path, file, decisions)
+    })?;
+    write_atomic_with(&meta_path, |file| {
+        use std::io::Write;
+        file.write_all(&meta_json)
+            .map_err(|e| DataError::io(&meta_path, e))
+    })
+}
+
+fn write_table(
+    path: &Path,
+    file: &mut std::fs::File,
+    decisions: &[Decision],
+) -> Result<(), DataError> {
+    let schema = Arc::new(schema());
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_max_row_group_row_count(Some(ROWS_PER_GROUP))
+        .set_key_value_metadata(Some(vec![KeyValue::new(
+            VERSION_KEY.to_string(),
+            SCHEMA_VERSION.to_string(),
+        )]))
+        .build();
+    let pq = |e| DataError::Parquet {
+        path: path.into(),
+        source: e,
+    };
+    let mut writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(pq)?;
+    for chunk in decisions.chunks(ROWS_PER_GROUP) {
+        let batch = to_batch(path, &schema, chunk)?;
+        writer.write(&batch).map_err(pq)?;
+    }
+    writer.close().map_err(pq)?;
+    Ok(())
+}
+
+fn push_waypoints(b: &mut ListBuilder<Float64Builder>, ws: &[Waypoint]) {
+    for w in ws {
+        b.values().append_value(w.dx);
+        b.values().append_value(w.dy);
+        b.values().append_value(w.dtheta);
+    }
+    b.append(true);
+}
+
+fn to_batch(
+    path: &Path,
+    schema: &Arc<Schema>,
+    chunk: &[Decision],
+) -> Result<RecordBatch, DataError> {
+    let mut id = StringBuilder::new();
+    let mut scene = StringBuilder::new();
+    let mut region = StringBuilder::new();
+    let mut t = Float64Builder::new();
+    let mut hist = ListBuilder::new(Float64Builder::new());
+    let mut fut = ListBuilder::new(Float64Builder::new());
+    let mut img = BinaryBuilder::new();
+    let mut event = StringBuilder::new();
+    let mut man = StringBuilder::new();
+    let mut speed = Float64Builder::new();
+    let mut facts = StringBuilder::new();
+    for d in chunk {
+        id.append_value(&d.id);
+        scene.append_value(&d.scene_id);
+        region.append_value(&d.region);
+        t.append_value(d.t_s);
+        push_waypoints(&mut hist, &d.history);
+        push_waypoints(&mut fut, &d.future);
+        img.append_value(&d.image_png);
+        event.append_value(d.facts.event.as_str());
+        man.append_value(d.facts.maneuver.as_str());
+        speed.append_value(d.facts.ego_speed_mps);
+        let json = serde_json::to_string(&d.facts).map_err(|e| DataError::Json {
+            path: path.into(),
+            source: e,
+        })?;
+        facts.append_value(json);
+    }
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(id.finish()),
+        Arc::new(scene.finish()),
+        Arc::new(region.finish()),
+        Arc::new(t.finish()),
+        Arc::new(hist.finish()),
+        Arc::new(fut.finish()),
+        Arc::new(img.finish()),
+        Arc::new(event.finish()),
+        Arc::new(man.finish()),
+        Arc::new(speed.finish()),
+        Arc::new(facts.finish()),
+    ];
+    RecordBatch::try_new(schema.clone(), cols).map_err(|e| DataError::Arrow {
+        path: path.into(),
+        source: e,
+    })
+}
+
+/// Reads a dataset directory: checks `meta.json` (schema version, horizons), the Parquet
+/// schema and every row (waypoint counts, finite values, facts JSON).
+pub fn load_decisions(dir: &Path) -> Result<(DatasetMeta, Vec<Decision>), DataError> {
+    let meta_path = dir.join(META_FILE);
+    if !meta_path.exists() {
+        return Err(DataError::schema(
+            &meta_path,
+            "missing: not a decision dataset (or an interrupted write)",
+        ));
+    }
+    let meta = DatasetMeta::read(&meta_path)?;
+    let path = dir.join(DECISIONS_FILE);
+    let file = std::fs::File::open(&path).map_err(|e| DataError::io(&path, e))?;
+    let pq = |e| DataError::Parquet {
+        path: path.clone(),
+        source: e,
+    };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
+    check_table_version(
+        &path,
+        builder.metadata().file_metadata().key_value_metadata(),
+    )?;
+    let reader = builder
+        .with_batch_size(ROWS_PER_GROUP)
+        .build()
+        .map_err(pq)?;
+    let mut out = Vec::with_capacity(meta.decisions);
+    for batch in reader {
+        let batch = batch.map_err(|e| DataError::Arrow {
+            path: path.clone(),
+            source: e,
+        })?;
+        let first_row = out.len();
+        read_batch(&path, &meta, &batch, first_row, &mut out)?;
+    }
+    if out.len() != meta.decisions {
+        return Err(DataError::schema(
+            &path,
+            format!("{} rows, but meta.json says {}", out.len(), meta.decisions),
+        ));
+    }
+    Ok((meta, out))
+}
+
+fn check_table_version(path: &Path, kv: Option<&Vec<KeyValue>>) -> Result<(), DataError> {
+    let found = kv
+        .into_iter()
+        .flatten()
+        .find(|k| k.key == VERSION_KEY)
+        .and_then(|k| k.value.clone());
+    match found {
+        Some(v) if v == SCHEMA_VERSION.to_string() => Ok(()),
+        Some(v) => Err(DataError::schema(
+            path,
+            format!("schema version {v} is not supported (this build reads {SCHEMA_VERSION})"),
+        )),
+        None => Err(DataError::schema(
+            path,
+            format!("no `{VERSION_KEY}` key: not a gvla table"),
+        )),
+    }
+}
+
+fn column<'a, T: Array + 'static>(
+    path: &Path,
+    batch: &'a RecordBatch,
+    name: &str,
+) -> Result<&'a T, DataError> {
+    let col = batch
+        .column_by_name(name)
+        .ok_or_else(|| DataError::schema(path, format!("missing column `{name}`")))?;
+    if col.null_count() > 0 {
+        return Err(DataError::schema(
+            path,
+            format!("column `{name}` has nulls"),
+        ));
+    }
+    col.as_any().downcast_ref::<T>().ok_or_else(|| {
+        DataError::schema(
+            path,
+            format!("column `{name}` has type {}", col.data_type()),
+        )
+    })
+}
+
+struct Columns<'a> {
+    id: &'a StringArray,
+    scene: &'a StringArray,
+    region: &'a StringArray,
+    t: &'a Float64Array,
+    hist: &'a ListArray,
+    fut: &'a ListArray,
+    img: &'a BinaryArray,
+    facts: &'a StringArray,
+}
+
+fn read_batch(
+    path: &Path,
+    meta: &DatasetMeta,
+    batch: &RecordBatch,
+    first_row: usize,
+    out: &mut Vec<Decision>,
+) -> Result<(), DataError> {
+    let c = Columns {
+        id: column(path, batch, "id")?,
+        scene: column(path, batch, "scene_id")?,
+        region: column(path, batch, "region")?,
+        t: column(path, batch, "t_s")?,
+        hist: column(path, batch, "history")?,
+        fut: column(path, batch, "future")?,
+        img: column(path, batch, "image_png")?,
+        facts: column(path, batch, "facts_json")?,
+    };
+    for i in 0..batch.num_rows() {
+        let row = first_row + i;
+        let err = |column: &str, message: String| DataError::Row {
+            path: path.into(),
+            row,
+            column: column.into(),
+            message,
+        };
+        let history =
+            waypoints(c.hist, i, meta.horizons.past_steps()).map_err(|m| err("history", m))?;
+        let future =
+            waypoints(c.fut, i, meta.horizons.future_steps).map_err(|m| err("future", m))?;
+        let t_s = c.t.value(i);
+        if !t_s.is_finite() {
+            return Err(err("t_s", format!("non-finite time {t_s}")));
+        }
+        let facts: SceneFacts =
+            serde_json::from_str(c.facts.value(i)).map_err(|e| err("facts_json", e.to_string()))?;
+        out.push(Decision {
+            id: c.id.value(i).to_string(),
+            scene_id: c.scene.value(i).to_string(),
+            region: c.region.value(i).to_string(),
+            t_s,
+            history,
+            future,
+            image_png: c.img.value(i).to_vec(),
+            facts,
+        });
+    }
+    Ok(())
+}
+
+fn waypoints(list: &ListArray, i: usize, expected: usize) -> Result<Vec<Waypoint>, String> {
+    let values = list.value(i);
+    let values = values
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .ok_or_else(|| format!("items have type {}", values.data_type()))?;
+    if values.len() != 3 * expected || values.null_count() > 0 {
+        return Err(format!(
+            "expected {} non-null values ({expected} waypoints × 3), got {} ({} null)",
+            3 * expected,
+            values.len(),
+            values.null_count()
+        ));
+    }
+    let v = values.values();
+    if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+        return Err(format!("non-finite value at index {k}"));
+    }
+    Ok(v.chunks_exact(3)
+        .map(|w| Waypoint::new(w[0], w[1], w[2]))
+        .collect())
+}

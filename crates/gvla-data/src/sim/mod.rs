@@ -1,0 +1,17 @@
+//! The built-in driving scenario generator (regions `us` and `de`).
+
+mod agents;
+mod config;
+mod events;
+mod facts;
+mod mobil;
+mod render;
+mod road;
+mod run;
+mod scene;
+mod setup;
+mod world;
+
+pub use config::{EventMix, MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SimConfig};
+pub use run::{audit, simulate_scenes, simulate_to_dir, AuditReport};
+pub use scene::{scene_seed, simulate_scene, SceneOutput};

@@ -1,0 +1,144 @@
+//! Many scenes: in parallel (rayon) but byte-identical for a seed, since every scene has its
+//! own seed and results are collected in index order.
+
+use super::scene::{simulate_scene, SceneOutput};
+use crate::{write_dataset, DataError, DatasetMeta, Region, SimConfig, SCHEMA_VERSION};
+use gvla_core::EventKind;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+fn bar(n: usize, progress: bool, what: &str) -> ProgressBar {
+    if !progress {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(n as u64);
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})")
+    {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// Simulates scenes `0..scenes` of `region`.
+pub fn simulate_scenes(
+    cfg: &SimConfig,
+    region: Region,
+    scenes: usize,
+    seed: u64,
+    progress: bool,
+) -> Result<Vec<SceneOutput>, DataError> {
+    cfg.validate()?;
+    let pb = bar(scenes, progress, region.as_str());
+    let out: Result<Vec<SceneOutput>, DataError> = (0..scenes)
+        .into_par_iter()
+        .map(|i| {
+            let r = simulate_scene(cfg, region, i, seed);
+            pb.inc(1);
+            r
+        })
+        .collect();
+    pb.finish_and_clear();
+    out
+}
+
+/// Generates a decision dataset of `scenes` scenes into `out` (written atomically).
+pub fn simulate_to_dir(
+    cfg: &SimConfig,
+    region: Region,
+    scenes: usize,
+    seed: u64,
+    out: &Path,
+    progress: bool,
+) -> Result<DatasetMeta, DataError> {
+    let results = simulate_scenes(cfg, region, scenes, seed, progress)?;
+    let collisions: usize = results.iter().map(|r| r.collisions.len()).sum();
+    if collisions > 0 {
+        tracing::warn!(
+            collisions,
+            "the expert collided in the generated scenes (see `gvla sim --audit`)"
+        );
+    }
+    let decisions: Vec<_> = results.into_iter().flat_map(|r| r.decisions).collect();
+    let meta = DatasetMeta {
+        schema_version: SCHEMA_VERSION,
+        source: "sim".into(),
+        region: region.as_str().into(),
+        horizons: cfg.horizons.clone(),
+        image_width: cfg.raster.width,
+        image_height: cfg.raster.height,
+        seed: Some(seed),
+        scenes,
+        decisions: decisions.len(),
+        generator: Some(cfg.clone()),
+        import: None,
+    };
+    write_dataset(out, &meta, &decisions)?;
+    Ok(meta)
+}
+
+/// What `gvla sim --audit` measures: expert collisions and throughput.
+#[derive(Debug, Clone, Serialize)]
+pub struct AuditReport {
+    pub region: String,
+    pub scenes: usize,
+    pub decisions: usize,
+    pub collisions: usize,
+    /// Scene index and what the expert hit, for every scene with a collision.
+    pub collision_scenes: Vec<(usize, Vec<String>)>,
+    /// Scenes per drawn event kind, and how many of them fired.
+    pub events_drawn: BTreeMap<String, usize>,
+    pub events_fired: BTreeMap<String, usize>,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    pub simulated_s_per_wall_s: f64,
+    pub threads: usize,
+}
+
+/// Simulates `scenes` scenes (images included) and counts expert collisions.
+pub fn audit(
+    cfg: &SimConfig,
+    region: Region,
+    scenes: usize,
+    seed: u64,
+    progress: bool,
+) -> Result<AuditReport, DataError> {
+    let start = Instant::now();
+    let results = simulate_scenes(cfg, region, scenes, seed, progress)?;
+    let wall_s = start.elapsed().as_secs_f64();
+    let simulated_s: f64 = results.iter().map(|r| r.simulated_s).sum();
+    let mut drawn = BTreeMap::new();
+    let mut fired = BTreeMap::new();
+    for r in &results {
+        if r.event != EventKind::None {
+            *drawn.entry(r.event.as_str().to_string()).or_insert(0) += 1;
+            if r.event_fired {
+                *fired.entry(r.event.as_str().to_string()).or_insert(0) += 1;
+            }
+        }
+    }
+    let collision_scenes: Vec<(usize, Vec<String>)> = results
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| !r.collisions.is_empty())
+        .map(|(i, r)| (i, r.collisions.clone()))
+        .collect();
+    Ok(AuditReport {
+        region: region.as_str().into(),
+        scenes,
+        decisions: results.iter().map(|r| r.decisions.len()).sum(),
+        collisions: collision_scenes.iter().map(|c| c.1.len()).sum(),
+        collision_scenes,
+        events_drawn: drawn,
+        events_fired: fired,
+        simulated_s,
+        wall_s,
+        simulated_s_per_wall_s: simulated_s / wall_s.max(1e-9),
+        threads: rayon::current_num_threads(),
+    })
+}
