@@ -18,4 +18,4 @@ pub use error::ServerError;
 pub use request::{
     build_context, parse_plan_request, FieldError, PlanRequest, MAX_IMAGE_SIDE, REQUEST_FIELDS,
 };
-pub use server::{Server, ServerBuilder, ServerHandle};
+pub use server::{serve_until_signal, shutdown_signal, Server, ServerBuilder, ServerHandle};

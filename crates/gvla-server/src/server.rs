@@ -127,3 +127,48 @@ impl ServerHandle {
         self.wait().await
     }
 }
+
+/// Resolves on Ctrl-C or (on Unix) SIGTERM: the signals a service manager sends.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::warn!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+}
+
+/// Serves on `addr` until Ctrl-C/SIGTERM, then drains: the whole of `gvla serve`.
+pub fn serve_until_signal(
+    hybrid: Arc<HybridPolicy>,
+    config: ServerConfig,
+    addr: &str,
+) -> Result<(), ServerError> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("gvla-serve")
+        .build()?;
+    rt.block_on(async {
+        let handle = Server::builder(hybrid).config(config).bind(addr).await?;
+        eprintln!("gvla serve: listening on http://{}", handle.local_addr());
+        handle.run_until(shutdown_signal()).await
+    })
+}
