@@ -12,6 +12,7 @@ use crate::report::{atomic_write, EvalReport};
 use crate::EvalError;
 
 type PlotResult = Result<(), Box<dyn Error>>;
+type Draw = fn(&EvalReport, &mut String) -> PlotResult;
 const SIZE: (u32, u32) = (900, 650);
 const COLORS: [RGBColor; 7] = [
     RGBColor(31, 119, 180),
@@ -200,7 +201,7 @@ fn cdf(report: &EvalReport, out: &mut String) -> PlotResult {
 /// Draws the three pictures into `dir`.
 pub(crate) fn write_all(report: &EvalReport, dir: &Path) -> Result<(), EvalError> {
     fonts();
-    let plots: [(&str, fn(&EvalReport, &mut String) -> PlotResult); 3] = [
+    let plots: [(&str, Draw); 3] = [
         ("roc.svg", roc),
         ("fig2_scatter.svg", scatter),
         ("ade_cdf.svg", cdf),

@@ -61,8 +61,8 @@ pub struct StrategyMetrics {
     pub per_decision_ade: Vec<f64>,
 }
 
-fn slow<'a>(
-    r: &'a ScoredDecision,
+fn slow(
+    r: &ScoredDecision,
     row: usize,
     name: &str,
     column: &'static str,

@@ -1,5 +1,8 @@
 //! The whole evaluation on a synthetic shifted region (see gvla_governor::synthetic_scored).
 
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
 use gvla_eval::{evaluate, EvalConfig, EvalError};
 use gvla_governor::{synthetic_scored, train_governor, GovernorConfig, SyntheticConfig};
 

@@ -1,5 +1,8 @@
 //! Table I recomputed by hand on a 10-row fixture (values in the comments).
 
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
 use gvla_data::ScoredDecision;
 use gvla_eval::{strategy_metrics, EvalError, LatencyRule, RoutedLatency};
 

@@ -27,6 +27,8 @@ pub enum CalibrationMethod {
     Rate { target_rate: f64 },
     /// Split-conformal: α = k-th smallest negative score, k = ⌈(n+1)(1−δ)⌉.
     Conformal { delta: f64 },
+    /// Set by hand (or an untrained benchmark network); `achieved` is unknown (NaN).
+    Manual,
 }
 
 /// A calibrated threshold and what it achieves on the calibration set.

@@ -25,4 +25,4 @@ pub use labels::{epsilon_90, labels};
 pub use mahalanobis::{Mahalanobis, MahalanobisStats};
 pub use roc::{auroc, rates_at, roc_curve, Rates, Roc};
 pub use synthetic::{synthetic_scored, SyntheticConfig};
-pub use train::train_governor;
+pub use train::{train_governor, untrained_governor};

@@ -17,7 +17,8 @@ use crate::governor::{meta_format, EpochLog, Governor, GovernorConfig, GovernorM
 use crate::labels::{epsilon_90, labels};
 use crate::mlp::{sigmoid, MlpTensors};
 use crate::roc::auroc;
-use crate::{calibrate_fpr, GovernorError};
+use crate::roc::Rates;
+use crate::{calibrate_fpr, Calibration, CalibrationMethod, GovernorError};
 
 fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
     let bad = |field, problem: &str| {
@@ -347,6 +348,62 @@ pub fn train_governor(
         training: report.clone(),
     };
     Ok((Governor::from_parts(meta, best, mean, std)?, report))
+}
+
+/// A randomly initialised, untrained governor of the given shape (threshold 0.5): for
+/// latency benchmarks only, its scores mean nothing.
+pub fn untrained_governor(d: usize, hidden: usize, seed: u64) -> Result<Governor, GovernorError> {
+    if d == 0 || hidden == 0 {
+        return Err(GovernorError::Config {
+            field: "hidden",
+            problem: "d and hidden must be ≥ 1".into(),
+        });
+    }
+    let nan = f64::NAN;
+    let calibration = Calibration {
+        method: CalibrationMethod::Manual,
+        threshold: 0.5,
+        achieved: Rates {
+            tpr: nan,
+            fpr: nan,
+            activation: nan,
+            positives: 0,
+            negatives: 0,
+        },
+        fpr_bound: None,
+        calibration_set: "none (untrained benchmark network)".into(),
+    };
+    let report = TrainReport {
+        n_train: 0,
+        n_val: 0,
+        train_scenes: 0,
+        val_scenes: 0,
+        train_positives: 0,
+        val_positives: 0,
+        pos_weight: nan,
+        epsilon_90: nan,
+        best_epoch: 0,
+        best_val_auroc: nan,
+        epochs_run: 0,
+        seconds: 0.0,
+        history: vec![],
+    };
+    let cfg = GovernorConfig {
+        hidden,
+        seed,
+        ..Default::default()
+    };
+    let meta = GovernorMeta {
+        format: meta_format(),
+        d,
+        hidden,
+        epsilon_90: nan,
+        calibration,
+        config: cfg,
+        training: report,
+    };
+    let raw = Vars::init(d, hidden, seed)?.snapshot()?;
+    Governor::from_parts(meta, raw, vec![0.0; d], vec![1.0; d])
 }
 
 #[cfg(test)]

@@ -1,6 +1,9 @@
 //! Metrics against scikit-learn / numpy on the committed fixtures of
 //! `scripts/governor/make_fixtures.py`.
 
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
 use gvla_governor::{roc_curve, Aesop, Mahalanobis};
 use serde_json::Value;
 

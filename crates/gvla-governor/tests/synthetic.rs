@@ -2,6 +2,9 @@
 //! it must beat the anomaly detectors on the shifted region, and find nothing where the
 //! embedding carries no signal.
 
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
 use gvla_data::ScoredDecision;
 use gvla_governor::{
     auroc, epsilon_90, labels, synthetic_scored, train_governor, Aesop, CalibrationTarget,
