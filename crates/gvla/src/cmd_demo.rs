@@ -1,8 +1,3 @@
-//! `gvla demo` (being built; see the issue that owns it).
+//! `gvla demo`: the whole GovernorVLA loop on the embedded default (see `demo/`).
 
-#[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
-
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla demo` is not built yet")
-}
+pub use crate::demo::{run, Args};

@@ -10,6 +10,7 @@ mod cmd_score;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_train;
+mod demo;
 
 // The default allocator costs 25–50% of training throughput (shared/notes).
 #[global_allocator]

@@ -1,0 +1,226 @@
+//! Example decisions for the report: the front-view image enlarged, the ground truth, the
+//! fast and the slow plans drawn in, the governor's score and the chain of thought beside it.
+
+use super::pipeline::Layout;
+use anyhow::{anyhow, Result};
+use gvla_core::Waypoint;
+use gvla_data::{
+    decode_image, load_decisions, read_scored, Decision, RasterConfig, ScoredDecision,
+};
+use gvla_governor::Governor;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+
+const SCALE: u32 = 4;
+const PANEL: (u32, u32) = (1000, 420);
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Example {
+    pub decision_id: String,
+    pub kind: String,
+    pub event: String,
+    pub governor_score: f64,
+    pub routed: bool,
+    pub base_ade: f64,
+    pub slow_ade: Option<f64>,
+    pub reasoning: Option<String>,
+    /// Relative to the report directory.
+    pub image: String,
+}
+
+/// Picks hits, mundane decisions, false alarms and misses of the governor on `de`, in that
+/// order of preference, and draws each one.
+pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
+    let rows = read_scored(&l.scored("de"))?;
+    let (meta, ds) = load_decisions(&l.data("de"))?;
+    let by_id: HashMap<&str, &Decision> = ds.iter().map(|d| (d.id.as_str(), d)).collect();
+    let raster = meta.generator.map(|g| g.raster).unwrap_or_default();
+    let alpha = f64::from(g.threshold());
+    let eps = g.epsilon_90();
+    let mut scored: Vec<(f64, &ScoredDecision)> = Vec::new();
+    for r in &rows {
+        scored.push((f64::from(g.score(&r.embedding)?), r));
+    }
+    // Highest score first, ties broken by id so the choice is deterministic.
+    scored.sort_by(|a, b| {
+        b.0.total_cmp(&a.0)
+            .then(a.1.decision_id.cmp(&b.1.decision_id))
+    });
+    let kinds: [(&str, Box<dyn Fn(f64, &ScoredDecision) -> bool>); 4] = [
+        (
+            "caught long tail",
+            Box::new(|s, r| s > alpha && r.base_ade >= eps),
+        ),
+        (
+            "mundane, kept fast",
+            Box::new(|s, r| s <= alpha && r.base_ade < eps),
+        ),
+        (
+            "false alarm",
+            Box::new(|s, r| s > alpha && r.base_ade < eps),
+        ),
+        (
+            "missed long tail",
+            Box::new(|s, r| s <= alpha && r.base_ade >= eps),
+        ),
+    ];
+    let dir = l.root.join("examples");
+    std::fs::create_dir_all(&dir)?;
+    let mut out = Vec::new();
+    for (kind, pred) in kinds.iter().cycle().take(n.max(1) * 4) {
+        if out.len() >= n {
+            break;
+        }
+        let pick = scored.iter().find(|(s, r)| {
+            pred(*s, r) && !out.iter().any(|e: &Example| e.decision_id == r.decision_id)
+        });
+        let Some((s, r)) = pick else { continue };
+        let d = by_id.get(r.decision_id.as_str()).ok_or_else(|| {
+            anyhow!(
+                "decision {} is scored but not in the de dataset",
+                r.decision_id
+            )
+        })?;
+        let file = format!("{}.png", r.decision_id);
+        panel(d, r, *s, alpha, kind, &raster, &dir.join(&file))?;
+        out.push(Example {
+            decision_id: r.decision_id.clone(),
+            kind: (*kind).to_string(),
+            event: d.facts.event.as_str().to_string(),
+            governor_score: *s,
+            routed: *s > alpha,
+            base_ade: r.base_ade,
+            slow_ade: r.slow_ade,
+            reasoning: r.reasoning.clone(),
+            image: format!("examples/{file}"),
+        });
+    }
+    Ok(out)
+}
+
+/// Body-frame metres → pixels of the enlarged raster (ego reference at `behind_m` from the
+/// bottom, heading up, left is −x in the image).
+fn to_px(w: &Waypoint, r: &RasterConfig) -> (i32, i32) {
+    let (wd, ht) = (f64::from(r.width * SCALE), f64::from(r.height * SCALE));
+    let px = wd / 2.0 - w.dy / r.half_width_m * wd / 2.0;
+    let py = ht * (r.ahead_m - w.dx) / (r.ahead_m + r.behind_m);
+    (px.round() as i32, py.round() as i32)
+}
+
+fn wrap(text: &str, width: usize) -> Vec<String> {
+    let mut lines = vec![String::new()];
+    for word in text.split_whitespace() {
+        let cur = lines.last_mut().map(|l| l.len()).unwrap_or(0);
+        if cur + word.len() + 1 > width {
+            lines.push(String::new());
+        }
+        if let Some(l) = lines.last_mut() {
+            if !l.is_empty() {
+                l.push(' ');
+            }
+            l.push_str(word);
+        }
+    }
+    lines
+}
+
+#[allow(clippy::too_many_arguments)]
+fn panel(
+    d: &Decision,
+    r: &ScoredDecision,
+    score: f64,
+    alpha: f64,
+    kind: &str,
+    raster: &RasterConfig,
+    path: &std::path::Path,
+) -> Result<()> {
+    let _ =
+        plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
+    let img = decode_image(&d.image_png)?;
+    let root = BitMapBackend::new(path, PANEL).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
+    root.fill(&WHITE).map_err(e)?;
+    for (x, y, p) in img.enumerate_pixels() {
+        let c = RGBColor(p[0], p[1], p[2]);
+        let (x0, y0) = ((x * SCALE) as i32, (y * SCALE) as i32);
+        let s = SCALE as i32;
+        root.draw(&Rectangle::new([(x0, y0), (x0 + s, y0 + s)], c.filled()))
+            .map_err(e)?;
+    }
+    let mut history: Vec<Waypoint> = d.history.clone();
+    history.reverse();
+    let lines: [(&[Waypoint], RGBColor, &str); 4] = [
+        (&history, RGBColor(120, 120, 120), "history"),
+        (&d.future, RGBColor(0, 200, 0), "ground truth"),
+        (
+            r.base_waypoints.as_deref().unwrap_or(&[]),
+            RGBColor(30, 110, 255),
+            "fast plan",
+        ),
+        (
+            r.slow_waypoints.as_deref().unwrap_or(&[]),
+            RGBColor(255, 140, 0),
+            "slow plan",
+        ),
+    ];
+    for (pts, c, _) in &lines {
+        let px: Vec<(i32, i32)> = std::iter::once(Waypoint::ZERO)
+            .chain(pts.iter().copied())
+            .map(|w| to_px(&w, raster))
+            .collect();
+        root.draw(&PathElement::new(px, c.stroke_width(3)))
+            .map_err(e)?;
+    }
+    let x0 = (raster.width * SCALE + 20) as i32;
+    let mut y = 10;
+    let mut text = |s: &str, size: u32, c: &RGBColor| -> Result<()> {
+        root.draw(&Text::new(
+            s.to_string(),
+            (x0, y),
+            ("sans-serif", size).into_font().color(c),
+        ))
+        .map_err(e)?;
+        y += size as i32 + 6;
+        Ok(())
+    };
+    text(&format!("{} — {kind}", d.id), 20, &BLACK)?;
+    text(
+        &format!(
+            "event: {}   expert: {}",
+            d.facts.event.as_str(),
+            d.facts.maneuver.as_str()
+        ),
+        15,
+        &BLACK,
+    )?;
+    let route = if score > alpha {
+        "slow (routed)"
+    } else {
+        "fast"
+    };
+    text(
+        &format!("governor r = {score:.3}   α = {alpha:.3}   → {route}"),
+        15,
+        &BLACK,
+    )?;
+    let slow = r
+        .slow_ade
+        .map(|a| format!("{a:.2} m"))
+        .unwrap_or_else(|| "—".into());
+    text(
+        &format!("ADE fast {:.2} m   slow {slow}", r.base_ade),
+        15,
+        &BLACK,
+    )?;
+    for (_, c, name) in &lines {
+        text(&format!("━━ {name}"), 14, c)?;
+    }
+    text("chain of thought (slow policy):", 15, &BLACK)?;
+    for l in wrap(r.reasoning.as_deref().unwrap_or("(none)"), 70) {
+        text(&l, 13, &RGBColor(60, 60, 60))?;
+    }
+    root.present().map_err(e)?;
+    Ok(())
+}

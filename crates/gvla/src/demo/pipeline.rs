@@ -1,0 +1,336 @@
+//! The demo's stages, in the paper's order (§IV-D, §V).
+
+use super::preset::DemoConfig;
+use super::stages::{write_atomic, Stages};
+use super::{examples, report, summary};
+use anyhow::{Context as _, Result};
+use gvla_data::{
+    load_decisions, read_scored, simulate_to_dir, write_scored, Decision, Region, ScoredDecision,
+};
+use gvla_governor::{epsilon_90, train_governor, CalibrationTarget, Governor};
+use gvla_policy::{
+    label_cot, score_decisions, split_by_scene, train_base, train_reasoner, ConstantVelocity,
+    MeanTrajectory, MicroVla, Policy, ScoreMode, ScoreOptions, TemplateLabeller,
+};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+const STAGES: usize = 12;
+
+/// Where every artifact of a demo run lives.
+pub struct Layout {
+    pub root: PathBuf,
+}
+
+impl Layout {
+    pub fn data(&self, region: &str) -> PathBuf {
+        self.root.join("data").join(region)
+    }
+    pub fn model(&self, name: &str) -> PathBuf {
+        self.root.join("models").join(name)
+    }
+    pub fn scored(&self, name: &str) -> PathBuf {
+        self.root.join("scored").join(format!("{name}.parquet"))
+    }
+    pub fn shards(&self, name: &str) -> PathBuf {
+        self.root.join("scored").join(format!("{name}.shards"))
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+pub struct Curation {
+    pub epsilon_90: f64,
+    pub long_tail: usize,
+    pub population: usize,
+}
+
+fn load(dir: &Path) -> Result<Vec<Decision>> {
+    Ok(load_decisions(dir)?.1)
+}
+
+fn us_split(cfg: &DemoConfig, l: &Layout) -> Result<(Vec<Decision>, Vec<Decision>)> {
+    Ok(split_by_scene(
+        load(&l.data("us"))?,
+        cfg.val_fraction,
+        cfg.seed,
+    ))
+}
+
+fn ids(ds: &[Decision]) -> std::collections::HashSet<String> {
+    ds.iter().map(|d| d.id.clone()).collect()
+}
+
+/// Scores `ds` with `fast` (and `slow`, in `Both` mode) into `name.parquet`, resumable by shard.
+fn score_into(
+    l: &Layout,
+    name: &str,
+    fast: &dyn Policy,
+    slow: Option<&dyn Policy>,
+    ds: &[Decision],
+    opts: &ScoreOptions,
+    progress: bool,
+) -> Result<gvla_policy::ScoreSummary> {
+    std::fs::create_dir_all(l.root.join("scored"))?;
+    let (rows, s) = score_decisions(fast, slow, ds, opts, Some(&l.shards(name)), progress)?;
+    write_scored(&l.scored(name), &rows)?;
+    Ok(s)
+}
+
+pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    write_atomic(
+        &out.join("demo_config.json"),
+        &serde_json::to_vec_pretty(cfg)?,
+    )?;
+    let l = Layout {
+        root: out.to_path_buf(),
+    };
+    let mut st = Stages::new(out, STAGES)?;
+    let fast_opts = ScoreOptions {
+        mode: ScoreMode::Fast,
+        ..cfg.score.clone()
+    };
+    let both_opts = ScoreOptions {
+        mode: ScoreMode::Both,
+        ..cfg.score.clone()
+    };
+
+    let sim = |region: Region, scenes: usize, seed: u64| {
+        let dir = l.data(region.as_str());
+        move || {
+            Ok(simulate_to_dir(
+                &cfg.sim, region, scenes, seed, &dir, progress,
+            )?)
+        }
+    };
+    let us = st.run(
+        "simulate-us",
+        &(&cfg.sim, cfg.us_scenes, cfg.seed),
+        sim(Region::Us, cfg.us_scenes, cfg.seed),
+    )?;
+    let de_seed = cfg.seed.wrapping_add(1_000_003);
+    let de = st.run(
+        "simulate-de",
+        &(&cfg.sim, cfg.de_scenes, de_seed),
+        sim(Region::De, cfg.de_scenes, de_seed),
+    )?;
+
+    let base = st.run(
+        "train-base",
+        &(&us.fingerprint, &cfg.base, cfg.val_fraction),
+        || {
+            let (train, val) = us_split(cfg, &l)?;
+            let mt = MeanTrajectory::fit(us.summary.horizons.clone(), &train)?;
+            std::fs::create_dir_all(l.root.join("models"))?;
+            mt.save(&l.model("mean_trajectory.json"))?;
+            Ok(train_base(
+                &cfg.base,
+                &train,
+                &val,
+                &l.model("base"),
+                progress,
+            )?)
+        },
+    )?;
+
+    let score_us = st.run("score-us-fast", &(&base.fingerprint, &fast_opts), || {
+        let policy = MicroVla::load(&l.model("base"))?;
+        score_into(
+            &l,
+            "us_fast",
+            &policy,
+            None,
+            &load(&l.data("us"))?,
+            &fast_opts,
+            progress,
+        )
+    })?;
+
+    let curate = st.run("curate-long-tail", &score_us.fingerprint, || {
+        curate(&l, cfg)
+    })?;
+
+    let reasoner = st.run(
+        "train-reasoner",
+        &(&curate.fingerprint, &cfg.reasoner),
+        || {
+            let (train, val) = us_split(cfg, &l)?;
+            let scored = read_scored(&l.scored("us_fast"))?;
+            let (rep, tail) = train_reasoner(
+                &cfg.reasoner,
+                &l.model("base"),
+                &train,
+                Some(&scored),
+                &val,
+                &TemplateLabeller,
+                &l.model("reasoner"),
+                progress,
+            )?;
+            Ok((rep, tail))
+        },
+    )?;
+
+    let score_eval = st.run(
+        "score-us-val-and-de",
+        &(&reasoner.fingerprint, &de.fingerprint, &both_opts),
+        || {
+            let fast = MicroVla::load(&l.model("base"))?;
+            let slow = MicroVla::load(&l.model("reasoner"))?;
+            let cv = ConstantVelocity::new(us.summary.horizons.clone());
+            let mt = MeanTrajectory::load(&l.model("mean_trajectory.json"))?;
+            let (_, val) = us_split(cfg, &l)?;
+            let de_ds = load(&l.data("de"))?;
+            let mut summaries = Vec::new();
+            for (name, ds) in [("us_val", &val), ("de", &de_ds)] {
+                summaries.push(score_into(
+                    &l,
+                    name,
+                    &fast,
+                    Some(&slow),
+                    ds,
+                    &both_opts,
+                    progress,
+                )?);
+                score_into(
+                    &l,
+                    &format!("{name}_cv"),
+                    &cv,
+                    None,
+                    ds,
+                    &fast_opts,
+                    progress,
+                )?;
+                score_into(
+                    &l,
+                    &format!("{name}_mean_traj"),
+                    &mt,
+                    None,
+                    ds,
+                    &fast_opts,
+                    progress,
+                )?;
+            }
+            Ok(summaries)
+        },
+    )?;
+
+    let gov = st.run(
+        "train-governor",
+        &(&score_us.fingerprint, &cfg.governor),
+        || {
+            let rows = governor_train_rows(cfg, &l)?;
+            let (g, rep) = train_governor(&rows, &cfg.governor, progress)?;
+            g.save(&l.root.join("governor"))?;
+            Ok(rep)
+        },
+    )?;
+
+    let cal = st.run(
+        "calibrate-governor",
+        &(&gov.fingerprint, &score_eval.fingerprint, cfg.target_fpr),
+        || {
+            let dir = l.root.join("governor");
+            let mut g = Governor::load(&dir)?;
+            let val = read_scored(&l.scored("us_val"))?;
+            let conformal = g.calibrate(
+                &val,
+                CalibrationTarget::Conformal(cfg.target_fpr),
+                "us validation scenes",
+            )?;
+            let c = g.calibrate(
+                &val,
+                CalibrationTarget::Fpr(cfg.target_fpr),
+                "us validation scenes",
+            )?;
+            g.set_calibration(c.clone());
+            g.save(&dir)?;
+            Ok((c, conformal))
+        },
+    )?;
+
+    let eval = st.run("evaluate-de", &(&cal.fingerprint, &cfg.eval), || {
+        let g = Governor::load(&l.root.join("governor"))?;
+        let train = governor_train_rows(cfg, &l)?;
+        let test = read_scored(&l.scored("de"))?;
+        let rep = gvla_eval::evaluate(&train, &test, &g, &cfg.eval)?;
+        rep.write(&l.root.join("eval"))?;
+        Ok(rep)
+    })?;
+
+    let stage_log = st.log().to_vec();
+    let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
+        let g = Governor::load(&l.root.join("governor"))?;
+        let eps = g.epsilon_90();
+        let mut regions = Vec::new();
+        for name in ["us_val", "de"] {
+            let rows = read_scored(&l.scored(name))?;
+            let cv = read_scored(&l.scored(&format!("{name}_cv")))?;
+            let mt = read_scored(&l.scored(&format!("{name}_mean_traj")))?;
+            regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
+        }
+        let ex = examples::draw(&l, &g, cfg.examples)?;
+        let doc = report::Report {
+            config: cfg,
+            eval: &eval.summary,
+            regions: &regions,
+            base: &base.summary,
+            reasoner: &reasoner.summary,
+            governor: &gov.summary,
+            calibration: &cal.summary,
+            examples: &ex,
+            curation: &curate.summary,
+            stages: &stage_log,
+        };
+        doc.write(&l.root)?;
+        Ok(doc.terminal())
+    })?;
+    println!("{}", rep.summary);
+    println!("report: {}", l.root.join("report.md").display());
+    Ok(())
+}
+
+/// The governor trains on the `us` scenes the base policy trained on; the held-out `us`
+/// scenes stay unseen by every model and are used to calibrate α.
+fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecision>> {
+    let (train, _) = us_split(cfg, l)?;
+    let keep = ids(&train);
+    Ok(read_scored(&l.scored("us_fast"))?
+        .into_iter()
+        .filter(|r| keep.contains(&r.decision_id))
+        .collect())
+}
+
+/// ε_90 of the base policy on the `us` training scenes and the chain-of-thought labels of the
+/// top 10% (§IV-D), written to `curated/long_tail.jsonl` for people to read.
+fn curate(l: &Layout, cfg: &DemoConfig) -> Result<Curation> {
+    let rows = governor_train_rows(cfg, l)?;
+    let eps = epsilon_90(&rows)?;
+    let hard: std::collections::HashMap<&str, f64> = rows
+        .iter()
+        .filter(|r| r.base_ade >= eps)
+        .map(|r| (r.decision_id.as_str(), r.base_ade))
+        .collect();
+    let (train, _) = us_split(cfg, l)?;
+    let mut lines = Vec::new();
+    for d in &train {
+        let Some(ade) = hard.get(d.id.as_str()) else {
+            continue;
+        };
+        let line = serde_json::json!({
+            "decision_id": d.id, "event": d.facts.event.as_str(),
+            "maneuver": d.facts.maneuver.as_str(), "base_ade": ade, "cot": label_cot(d),
+        });
+        lines.push(line.to_string());
+    }
+    let dir = l.root.join("curated");
+    std::fs::create_dir_all(&dir)?;
+    write_atomic(
+        &dir.join("long_tail.jsonl"),
+        (lines.join("\n") + "\n").as_bytes(),
+    )?;
+    Ok(Curation {
+        epsilon_90: eps,
+        long_tail: hard.len(),
+        population: rows.len(),
+    })
+}

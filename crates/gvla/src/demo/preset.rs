@@ -1,0 +1,95 @@
+//! Demo presets: `full` (the README's run, ≤ 20 min on 2 cores) and `quick` (CI, ≤ 4 min).
+//! The whole config is saved as `demo_config.json` beside the artifacts it produced.
+
+use gvla_data::SimConfig;
+use gvla_eval::EvalConfig;
+use gvla_governor::GovernorConfig;
+use gvla_policy::{ReasonerConfig, ScoreOptions, TrainConfig};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DemoConfig {
+    pub preset: String,
+    pub seed: u64,
+    /// Scenes of the training region `us` and of the withheld region `de`.
+    pub us_scenes: usize,
+    pub de_scenes: usize,
+    /// Share of `us` scenes held out from training (policy validation and calibration).
+    pub val_fraction: f64,
+    /// Target FPR of the governor's threshold α, calibrated on the held-out `us` scenes.
+    pub target_fpr: f64,
+    pub sim: SimConfig,
+    pub base: TrainConfig,
+    pub reasoner: ReasonerConfig,
+    pub governor: GovernorConfig,
+    pub eval: EvalConfig,
+    pub score: ScoreOptions,
+    /// Example decisions drawn in the report.
+    pub examples: usize,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        Self::full()
+    }
+}
+
+impl DemoConfig {
+    pub fn full() -> Self {
+        Self {
+            preset: "full".into(),
+            seed: 1,
+            us_scenes: 800,
+            de_scenes: 400,
+            val_fraction: 0.15,
+            target_fpr: 0.05,
+            sim: SimConfig::default(),
+            base: TrainConfig::full(),
+            reasoner: ReasonerConfig::full(),
+            governor: GovernorConfig::default(),
+            eval: EvalConfig::default(),
+            score: ScoreOptions::default(),
+            examples: 4,
+        }
+    }
+
+    pub fn quick() -> Self {
+        Self {
+            preset: "quick".into(),
+            us_scenes: 120,
+            de_scenes: 60,
+            val_fraction: 0.2,
+            base: TrainConfig::quick(),
+            reasoner: ReasonerConfig::quick(),
+            governor: GovernorConfig {
+                epochs: 20,
+                ..GovernorConfig::default()
+            },
+            score: ScoreOptions {
+                calibration_calls: 4,
+                ..ScoreOptions::default()
+            },
+            examples: 2,
+            ..Self::full()
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "full" => Some(Self::full()),
+            "quick" => Some(Self::quick()),
+            _ => None,
+        }
+    }
+
+    /// Applies the master seed to every seeded stage, so `--seed` changes the whole run.
+    pub fn with_seed(mut self, seed: u64) -> Self {
+        self.seed = seed;
+        self.base.seed = seed.wrapping_mul(31).wrapping_add(17);
+        self.reasoner.train.seed = seed.wrapping_mul(31).wrapping_add(29);
+        self.governor.seed = seed;
+        self.eval.seed = seed;
+        self
+    }
+}

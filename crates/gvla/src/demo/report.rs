@@ -1,0 +1,128 @@
+//! `report.md` and `metrics.json` of a demo run: Table I, the governor's AUROC and operating
+//! point, the per-region policy summary, the plots and the example decisions.
+
+use super::examples::Example;
+use super::pipeline::Curation;
+use super::preset::DemoConfig;
+use super::stages::{write_atomic, StageLog};
+use super::summary::{RegionSummary, SubsetStats};
+use anyhow::Result;
+use gvla_eval::EvalReport;
+use gvla_governor::{Calibration, TrainReport as GovernorReport};
+use gvla_policy::{LongTailReport, TrainReport};
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::Path;
+
+#[derive(Serialize)]
+pub struct Report<'a> {
+    pub config: &'a DemoConfig,
+    pub eval: &'a EvalReport,
+    pub regions: &'a [RegionSummary],
+    pub base: &'a TrainReport,
+    pub reasoner: &'a (TrainReport, LongTailReport),
+    pub governor: &'a GovernorReport,
+    /// (FPR calibration used for routing, split-conformal variant for reference).
+    pub calibration: &'a (Calibration, Calibration),
+    pub examples: &'a [Example],
+    pub curation: &'a Curation,
+    /// Stages before the report (seconds as they ran; `cached` where this run reused them).
+    pub stages: &'a [StageLog],
+}
+
+fn subset_rows(out: &mut String, name: &str, s: &SubsetStats) {
+    for (label, a) in [
+        ("π_b (fast)", &s.base),
+        ("π_s (slow)", &s.slow),
+        ("constant velocity", &s.constant_velocity),
+        ("mean training trajectory", &s.mean_trajectory),
+    ] {
+        let _ = writeln!(
+            out,
+            "| {name} | {label} | {} | {:.3} | {:.3} |",
+            a.n, a.mean, a.median
+        );
+    }
+}
+
+impl Report<'_> {
+    /// What the terminal shows at the end of the run.
+    pub fn terminal(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "\nTable I — routing strategies on the withheld region `de` (n = {})\n",
+            self.eval.n_test
+        );
+        s.push_str(&self.eval.table_markdown());
+        let (c, _) = self.calibration;
+        let _ = writeln!(
+            s,
+            "\nε_90 = {:.3} m (us training scenes); α = {:.4} calibrated to FPR {:.1}% on {} (achieved TPR {:.1}%, FPR {:.1}%)",
+            self.eval.epsilon_90, c.threshold, self.config.target_fpr * 100.0, c.calibration_set,
+            c.achieved.tpr * 100.0, c.achieved.fpr * 100.0
+        );
+        s
+    }
+
+    fn markdown(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "# GovernorVLA demo report (preset `{}`, seed {})\n",
+            self.config.preset, self.config.seed
+        );
+        s.push_str(&self.terminal());
+        let _ = writeln!(
+            s,
+            "\n## How latency is counted\n\n{}\n",
+            self.eval.latency_accounting()
+        );
+        let _ = writeln!(s, "## Pictures\n\n![ROC](eval/roc.svg)\n\n![Fig. 2](eval/fig2_scatter.svg)\n\n![ADE CDF](eval/ade_cdf.svg)\n");
+        let _ = writeln!(
+            s,
+            "## Policies per region\n\nLong tail = base ADE ≥ ε_90 of `us` ({:.3} m).\n",
+            self.curation.epsilon_90
+        );
+        let _ = writeln!(s, "| region / subset | policy | n | mean ADE (m) | median ADE (m) |\n|---|---|---|---|---|");
+        for r in self.regions {
+            subset_rows(&mut s, &format!("{} all", r.region), &r.population);
+            subset_rows(&mut s, &format!("{} long tail", r.region), &r.long_tail);
+        }
+        let _ = writeln!(
+            s,
+            "\n## Training\n\n- π_b: {} parameters, {} training decisions, {:.0} s, final `us` validation ADE {:.3} m (constant velocity {:.3} m; codebook alone {:.3} m).\n- π_s: post-trained from π_b, {:.0} s; data mix: {}.\n- Curation: {} of {} `us` training decisions at or above ε_90 labelled with a chain of thought (`curated/long_tail.jsonl`).\n- Governor: {} epochs (best validation AUROC {:.3} at epoch {}), {:.1} s.\n",
+            self.base.params, self.base.train_decisions, self.base.total_s, self.base.final_val_ade,
+            self.base.val_cv_ade, self.base.codebook_ade, self.reasoner.0.total_s,
+            self.reasoner.0.mix.as_deref().unwrap_or("see demo_config.json"),
+            self.curation.long_tail, self.curation.population,
+            self.governor.epochs_run, self.governor.best_val_auroc, self.governor.best_epoch, self.governor.seconds,
+        );
+        let _ = writeln!(
+            s,
+            "## Stages\n\n| stage | seconds | this run |\n|---|---|---|"
+        );
+        for st in self.stages {
+            let how = if st.cached { "cached" } else { "ran" };
+            let _ = writeln!(s, "| {} | {:.1} | {how} |", st.stage, st.seconds);
+        }
+        let _ = writeln!(s, "\n## Example decisions (`de`)\n");
+        for e in self.examples {
+            let _ = writeln!(
+                s,
+                "### {} — {}\n\nevent `{}`, governor r = {:.3} ({}), ADE fast {:.2} m, slow {}\n\n![{}]({})\n\n> {}\n",
+                e.decision_id, e.kind, e.event, e.governor_score,
+                if e.routed { "routed slow" } else { "kept fast" }, e.base_ade,
+                e.slow_ade.map(|a| format!("{a:.2} m")).unwrap_or_else(|| "—".into()),
+                e.decision_id, e.image, e.reasoning.as_deref().unwrap_or("(no reasoning)"),
+            );
+        }
+        s
+    }
+
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        write_atomic(&dir.join("report.md"), self.markdown().as_bytes())?;
+        write_atomic(&dir.join("metrics.json"), &serde_json::to_vec_pretty(self)?)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,167 @@
+//! Stage caching for the demo: each stage records a fingerprint of everything it depends
+//! on (its own settings and the fingerprints of the stages before it) next to a small JSON
+//! summary. A rerun whose fingerprint matches skips the stage and prints the stored summary,
+//! so an interrupted demo resumes where it stopped.
+
+use anyhow::{Context as _, Result};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Serialize, Deserialize)]
+struct Record<T> {
+    fingerprint: String,
+    seconds: f64,
+    summary: T,
+}
+
+/// The outcome of a stage: its summary and the fingerprint later stages chain on.
+pub struct Done<T> {
+    pub summary: T,
+    pub fingerprint: String,
+}
+
+/// How long a stage took when it ran, and whether this run took it from the cache.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StageLog {
+    pub stage: String,
+    pub seconds: f64,
+    pub cached: bool,
+}
+
+pub struct Stages {
+    dir: PathBuf,
+    total: usize,
+    index: usize,
+    log: Vec<StageLog>,
+}
+
+/// FNV-1a over the JSON of a value: stable across runs and platforms.
+pub fn fingerprint(parts: &impl Serialize) -> Result<String> {
+    let bytes = serde_json::to_vec(parts)?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    Ok(format!("{h:016x}"))
+}
+
+impl Stages {
+    pub fn new(out: &Path, total: usize) -> Result<Self> {
+        let dir = out.join("stages");
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok(Self {
+            dir,
+            total,
+            index: 0,
+            log: Vec::new(),
+        })
+    }
+
+    /// Runs `f` unless a record with the same fingerprint exists. `deps` are the settings
+    /// and upstream fingerprints the stage's result depends on.
+    pub fn run<T, F>(&mut self, name: &str, deps: &impl Serialize, f: F) -> Result<Done<T>>
+    where
+        T: Serialize + DeserializeOwned,
+        F: FnOnce() -> Result<T>,
+    {
+        self.index += 1;
+        let fp = fingerprint(&(name, deps))?;
+        let path = self.dir.join(format!("{name}.json"));
+        if let Some(rec) = read_record::<T>(&path).filter(|r| r.fingerprint == fp) {
+            eprintln!(
+                "[{}/{}] {name}: cached ({:.1} s when it ran)",
+                self.index, self.total, rec.seconds
+            );
+            self.log.push(StageLog {
+                stage: name.into(),
+                seconds: rec.seconds,
+                cached: true,
+            });
+            return Ok(Done {
+                summary: rec.summary,
+                fingerprint: fp,
+            });
+        }
+        eprintln!("[{}/{}] {name} …", self.index, self.total);
+        let start = Instant::now();
+        let summary = f().with_context(|| format!("demo stage `{name}`"))?;
+        let seconds = start.elapsed().as_secs_f64();
+        let rec = Record {
+            fingerprint: fp.clone(),
+            seconds,
+            summary,
+        };
+        write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
+        eprintln!(
+            "[{}/{}] {name}: done in {seconds:.1} s",
+            self.index, self.total
+        );
+        self.log.push(StageLog {
+            stage: name.into(),
+            seconds,
+            cached: false,
+        });
+        Ok(Done {
+            summary: rec.summary,
+            fingerprint: fp,
+        })
+    }
+
+    /// Every stage run so far, in order.
+    pub fn log(&self) -> &[StageLog] {
+        &self.log
+    }
+}
+
+fn read_record<T: DeserializeOwned>(path: &Path) -> Option<Record<T>> {
+    let bytes = std::fs::read(path).ok()?;
+    serde_json::from_slice(&bytes).ok()
+}
+
+/// Writes a file through a temporary sibling and a rename, so readers never see half of it.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cached_stage_is_skipped_and_changed_settings_rerun() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut calls = 0;
+        let mut s = Stages::new(dir.path(), 3).unwrap();
+        let a: Done<u32> = s
+            .run("a", &1, || {
+                calls += 1;
+                Ok(7)
+            })
+            .unwrap();
+        assert!(!s.log()[0].cached);
+        let mut s = Stages::new(dir.path(), 3).unwrap();
+        let b: Done<u32> = s
+            .run("a", &1, || {
+                calls += 1;
+                Ok(8)
+            })
+            .unwrap();
+        assert!(s.log()[0].cached);
+        assert_eq!(b.summary, 7);
+        assert_eq!(b.fingerprint, a.fingerprint);
+        let c: Done<u32> = s
+            .run("a", &2, || {
+                calls += 1;
+                Ok(9)
+            })
+            .unwrap();
+        assert!(!s.log()[1].cached);
+        assert_eq!(c.summary, 9);
+        assert_eq!(calls, 2);
+    }
+}
