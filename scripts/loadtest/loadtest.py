@@ -8,7 +8,8 @@ fixed schedule, whatever the answers, so the server must shed load (503) instead
 without bound. Pass criteria: every answer is 200 or 503, no connection error, `/healthz`
 still answers 200 afterwards. Prints one JSON summary; exit status 1 when a criterion fails.
 
-    python3 scripts/loadtest/loadtest.py --url http://127.0.0.1:8080 --image scene.png
+    gvla serve --write-requests req.jsonl --bench-data DATASET --bench-n 64 --policy P --governor G
+    python3 scripts/loadtest/loadtest.py --url http://127.0.0.1:8080 --requests req.jsonl
 """
 
 import argparse
@@ -80,6 +81,18 @@ class Client:
         return None, 0.0, b"unreachable"
 
 
+class Bodies:
+    """Request bodies handed out in turn, thread-safely."""
+
+    def __init__(self, bodies):
+        self.bodies, self.i, self.lock = bodies, 0, threading.Lock()
+
+    def next(self):
+        with self.lock:
+            self.i += 1
+            return self.bodies[self.i % len(self.bodies)]
+
+
 def percentile(xs, p):
     if not xs:
         return None
@@ -95,7 +108,7 @@ def closed_loop(client, body, workers, seconds):
 
     def worker():
         while time.perf_counter() < stop:
-            status, ms, _ = client.post("/v1/plan", body)
+            status, ms, _ = client.post("/v1/plan", body.next())
             with lock:
                 statuses[status] = statuses.get(status, 0) + 1
                 if status == 200:
@@ -119,7 +132,7 @@ def open_loop(client, body, rate, seconds, threads):
 
     def one(scheduled):
         late.append(time.perf_counter() - scheduled)
-        status, ms, data = client.post("/v1/plan", body)
+        status, ms, data = client.post("/v1/plan", body.next())
         with lock:
             results.append((status, ms, data[:200] if status not in (200, 503) else b""))
 
@@ -148,7 +161,8 @@ def open_loop(client, body, rate, seconds, threads):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--url", default="http://127.0.0.1:8080")
-    ap.add_argument("--image", help="PNG/JPEG file to send (default: a generated 64x64 PNG)")
+    ap.add_argument("--requests", help="JSON Lines of /v1/plan bodies, sent in turn (gvla serve --write-requests)")
+    ap.add_argument("--image", help="without --requests: PNG/JPEG file to send (default: a generated 64x64 PNG)")
     ap.add_argument("--mode", default="auto", choices=["auto", "fast", "slow"])
     ap.add_argument("--deadline-ms", type=float, default=None)
     ap.add_argument("--workers", type=int, default=4, help="closed-loop clients for the probe")
@@ -166,8 +180,15 @@ def main():
     if args.duration_s > 600:
         sys.exit("refusing a load test longer than 600 s")
     port = url.port or 80
-    image = open(args.image, "rb").read() if args.image else tiny_png()
-    body = request_body(image, args.mode, args.deadline_ms)
+    if args.requests:
+        with open(args.requests, "rb") as f:
+            bodies = [line.strip() for line in f if line.strip()]
+        if not bodies:
+            sys.exit(f"{args.requests}: no requests")
+    else:
+        image = open(args.image, "rb").read() if args.image else tiny_png()
+        bodies = [request_body(image, args.mode, args.deadline_ms)]
+    body = Bodies(bodies)
     client = Client(url.hostname, port, args.timeout_s)
 
     probe = closed_loop(client, body, args.workers, args.probe_s)
@@ -180,7 +201,7 @@ def main():
     except OSError:
         healthy = False
     passed = healthy and not load["bad"] and set(load["statuses"]) <= {"200", "503"}
-    summary = {"mode": args.mode, "probe": probe, "load": load, "healthz_after": healthy, "passed": passed}
+    summary = {"requests_file": args.requests, "distinct_bodies": len(body.bodies), "mode": args.mode, "probe": probe, "load": load, "healthz_after": healthy, "passed": passed}
     print(json.dumps(summary, indent=2))
     sys.exit(0 if passed else 1)
 

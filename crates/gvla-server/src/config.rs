@@ -24,7 +24,7 @@ impl Default for ServerConfig {
         Self {
             max_body_bytes: 8 << 20,
             max_concurrency: std::thread::available_parallelism().map_or(2, |n| n.get()),
-            max_queue: 32,
+            max_queue: 8,
             request_timeout_ms: 30_000,
             shutdown_grace_ms: 30_000,
             horizons: Horizons::default(),

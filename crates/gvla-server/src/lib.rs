@@ -16,6 +16,7 @@ pub use app::OPENAPI_JSON;
 pub use config::ServerConfig;
 pub use error::ServerError;
 pub use request::{
-    build_context, parse_plan_request, FieldError, PlanRequest, MAX_IMAGE_SIDE, REQUEST_FIELDS,
+    build_context, parse_plan_request, plan_request_json, FieldError, PlanRequest, MAX_IMAGE_SIDE,
+    REQUEST_FIELDS,
 };
 pub use server::{serve_until_signal, shutdown_signal, Server, ServerBuilder, ServerHandle};

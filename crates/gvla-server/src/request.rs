@@ -150,6 +150,25 @@ fn parse_deadline(obj: &Map<String, Value>) -> Result<Option<Duration>, FieldErr
     }
 }
 
+/// The client side of the wire format: a `/v1/plan` body for an encoded image (PNG or
+/// JPEG bytes) and a history (used by the load test's request files and by clients).
+pub fn plan_request_json(
+    image: &[u8],
+    history: &[Waypoint],
+    mode: RouteMode,
+    deadline_ms: Option<f64>,
+) -> Value {
+    let mut body = serde_json::json!({
+        "image": base64::engine::general_purpose::STANDARD.encode(image),
+        "history": history.iter().map(|w| [w.dx, w.dy, w.dtheta]).collect::<Vec<_>>(),
+        "mode": mode.as_str(),
+    });
+    if let Some(ms) = deadline_ms {
+        body["deadline_ms"] = serde_json::json!(ms);
+    }
+    body
+}
+
 /// Decodes the image (PNG or JPEG, sides <= [`MAX_IMAGE_SIDE`]) and builds the policy
 /// context. Errors name `image` or `history`.
 pub fn build_context(
@@ -231,6 +250,24 @@ mod tests {
         assert_eq!(req.history[3], Waypoint::new(-3.0, 0.0, 0.0));
         let ctx = build_context(&req.image_bytes, req.history, &h).unwrap();
         assert_eq!(ctx.image().dimensions(), (4, 3));
+    }
+
+    #[test]
+    fn client_body_round_trips_through_the_parser() {
+        let h = Horizons::default();
+        let img = image::RgbImage::from_pixel(4, 3, image::Rgb([1, 2, 3]));
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let hist: Vec<Waypoint> = (0..9)
+            .map(|k| Waypoint::new(-0.5 * k as f64, 0.01, -0.002))
+            .collect();
+        let body = plan_request_json(&png, &hist, RouteMode::Fast, Some(25.0));
+        let req = parse_plan_request(&serde_json::to_vec(&body).unwrap(), &h).unwrap();
+        assert_eq!(req.image_bytes, png);
+        assert_eq!(req.history, hist);
+        assert_eq!(req.mode, RouteMode::Fast);
+        assert_eq!(req.deadline, Some(Duration::from_millis(25)));
     }
 
     #[test]

@@ -1,8 +1,217 @@
-//! `gvla serve` (being built; see the issue that owns it).
+//! `gvla serve`: the hybrid policy over HTTP (see docs/server.md), or with `--bench` the
+//! runtime's latency benchmark (routed slow with KV reuse vs a fresh slow call, the
+//! governor's share of a fast decision).
+
+use anyhow::{bail, Context as _};
+use gvla_core::{Context, Horizons};
+use gvla_data::Decision;
+use gvla_governor::Governor;
+use gvla_hybrid::{
+    bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
+};
+use gvla_policy::{decision_context, load_policy, DecodeOptions, Policy};
+use gvla_server::{plan_request_json, serve_until_signal, ServerConfig};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    /// Base (fast) policy: a micro VLA checkpoint directory, `constant-velocity`, or a
+    /// mean-trajectory .json file.
+    #[arg(long)]
+    pub policy: String,
+    /// Separate slow policy (theta_s != theta_b). Without it the base's own slow mode runs
+    /// on shared weights, reusing the fast prefill's KV cache.
+    #[arg(long)]
+    pub reasoner: Option<String>,
+    /// Governor directory (`gvla governor train` output).
+    #[arg(long)]
+    pub governor: PathBuf,
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: String,
+    /// Decisions running at once (default: the number of cores).
+    #[arg(long)]
+    pub max_concurrency: Option<usize>,
+    /// Admitted requests that may wait for a worker; beyond that, 503.
+    #[arg(long, default_value_t = 8)]
+    pub max_queue: usize,
+    /// Per-request limit from arrival, ms (504 after).
+    #[arg(long, default_value_t = 30_000)]
+    pub timeout_ms: u64,
+    #[arg(long, default_value_t = 8 << 20)]
+    pub max_body_bytes: usize,
+    /// How long in-flight requests may take to drain after Ctrl-C/SIGTERM, ms.
+    #[arg(long, default_value_t = 30_000)]
+    pub shutdown_grace_ms: u64,
+    /// When a slow decision decodes its fast fallback plan: eager, lazy, or
+    /// eager-under-deadline (eager only when the request has a deadline).
+    #[arg(long, default_value = "eager-under-deadline")]
+    pub fast_plan: String,
+    /// Cap on chain-of-thought tokens.
+    #[arg(long, default_value_t = 96)]
+    pub max_reasoning_tokens: usize,
+    /// Run the latency benchmark instead of serving.
+    #[arg(long)]
+    pub bench: bool,
+    /// Decision dataset directory (`gvla sim` output) for --bench.
+    #[arg(long)]
+    pub bench_data: Option<PathBuf>,
+    /// Decisions from --bench-data to measure.
+    #[arg(long, default_value_t = 24)]
+    pub bench_n: usize,
+    #[arg(long, default_value_t = 3)]
+    pub bench_reps: usize,
+    /// Write the benchmark report (JSON) here as well.
+    #[arg(long)]
+    pub bench_out: Option<PathBuf>,
+    /// Write one `/v1/plan` body per line (JSON Lines) for --bench-n decisions of
+    /// --bench-data to this file and exit (request files for scripts/loadtest).
+    #[arg(long)]
+    pub write_requests: Option<PathBuf>,
+    /// Mode of the requests written by --write-requests.
+    #[arg(long, default_value = "auto")]
+    pub requests_mode: String,
+    /// TEST INSTRUMENTATION: delay every slow path by this many ms (stops at the request's
+    /// deadline). For exercising fallbacks, overload and draining; never in production.
+    #[arg(long, hide = true)]
+    pub test_slow_delay_ms: Option<u64>,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla serve` is not built yet")
+fn fast_plan(s: &str) -> anyhow::Result<FastPlanPolicy> {
+    Ok(match s {
+        "eager" => FastPlanPolicy::Eager,
+        "lazy" => FastPlanPolicy::Lazy,
+        "eager-under-deadline" => FastPlanPolicy::EagerUnderDeadline,
+        other => bail!("--fast-plan {other:?}: expected eager, lazy or eager-under-deadline"),
+    })
+}
+
+fn open_policy(spec: &str, what: &str) -> anyhow::Result<Arc<dyn Policy>> {
+    let p = load_policy(spec).with_context(|| format!("loading {what} {spec:?}"))?;
+    Ok(Arc::from(p))
+}
+
+fn build(args: &Args, config: HybridConfig) -> anyhow::Result<HybridPolicy> {
+    let base = open_policy(&args.policy, "--policy")?;
+    let governor = Governor::load(&args.governor)
+        .with_context(|| format!("loading --governor {}", args.governor.display()))?;
+    let dim = base.info().embedding_dim;
+    if governor.dim() != dim {
+        bail!(
+            "--governor {} expects embeddings of dimension {}, but --policy {} produces {dim}",
+            args.governor.display(),
+            governor.dim(),
+            args.policy
+        );
+    }
+    let mut b = HybridPolicy::builder(base, Arc::new(governor)).config(config);
+    if let Some(r) = &args.reasoner {
+        b = b.reasoner(open_policy(r, "--reasoner")?);
+    }
+    if let Some(ms) = args.test_slow_delay_ms {
+        tracing::warn!(ms, "TEST INSTRUMENTATION: every slow path is delayed");
+        b = b.inject_slow_delay(Duration::from_millis(ms));
+    }
+    Ok(b.build()?)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = HybridConfig {
+        fast_plan: fast_plan(&args.fast_plan)?,
+        decode: DecodeOptions {
+            max_reasoning_tokens: args.max_reasoning_tokens,
+            ..DecodeOptions::default()
+        },
+    };
+    if let Some(out) = &args.write_requests {
+        return write_requests(&args, out);
+    }
+    if args.bench {
+        return bench(&args, &config);
+    }
+    let hybrid = Arc::new(build(&args, config)?);
+    let mut server = ServerConfig {
+        max_queue: args.max_queue,
+        request_timeout_ms: args.timeout_ms,
+        max_body_bytes: args.max_body_bytes,
+        shutdown_grace_ms: args.shutdown_grace_ms,
+        ..ServerConfig::default()
+    };
+    if let Some(n) = args.max_concurrency {
+        server.max_concurrency = n;
+    }
+    serve_until_signal(hybrid, server, &args.addr)?;
+    Ok(())
+}
+
+/// `n` decisions spread over the whole dataset (not just its first scene).
+fn sample_decisions(dir: &Path, n: usize) -> anyhow::Result<(Horizons, Vec<Decision>)> {
+    let (meta, decisions) = gvla_data::load_decisions(dir)
+        .with_context(|| format!("loading --bench-data {}", dir.display()))?;
+    if decisions.is_empty() {
+        bail!("--bench-data {}: no decisions", dir.display());
+    }
+    let step = (decisions.len() / n.max(1)).max(1);
+    let sample = decisions.into_iter().step_by(step).take(n).collect();
+    Ok((meta.horizons, sample))
+}
+
+fn bench_contexts(dir: &Path, n: usize) -> anyhow::Result<Vec<Context>> {
+    let (horizons, decisions) = sample_decisions(dir, n)?;
+    decisions
+        .iter()
+        .map(|d| decision_context(d, &horizons).with_context(|| format!("decision {}", d.id)))
+        .collect()
+}
+
+fn write_requests(args: &Args, out: &Path) -> anyhow::Result<()> {
+    let dir = args
+        .bench_data
+        .as_ref()
+        .context("--write-requests needs --bench-data DIR")?;
+    let mode = RouteMode::parse(&args.requests_mode).with_context(|| {
+        format!(
+            "--requests-mode {:?}: expected auto, fast or slow",
+            args.requests_mode
+        )
+    })?;
+    let (_, decisions) = sample_decisions(dir, args.bench_n)?;
+    let mut text = String::new();
+    for d in &decisions {
+        let body = plan_request_json(&d.image_png, &d.history, mode, None);
+        text.push_str(&serde_json::to_string(&body)?);
+        text.push('\n');
+    }
+    let tmp = out.with_extension("tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
+    eprintln!("wrote {} requests to {}", decisions.len(), out.display());
+    Ok(())
+}
+
+fn bench(args: &Args, config: &HybridConfig) -> anyhow::Result<()> {
+    let dir = args
+        .bench_data
+        .as_ref()
+        .context("--bench needs --bench-data DIR (a `gvla sim` dataset)")?;
+    let contexts = bench_contexts(dir, args.bench_n)?;
+    let lazy = build(args, with_fast_plan(config, FastPlanPolicy::Lazy))?;
+    let eager = build(args, with_fast_plan(config, FastPlanPolicy::Eager))?;
+    eprintln!(
+        "gvla serve --bench: {} decisions x {} reps, slow path {}",
+        contexts.len(),
+        args.bench_reps,
+        lazy.slow_path().as_str()
+    );
+    let report = bench_routing(&lazy, &eager, &contexts, args.bench_reps)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    println!("{json}");
+    if let Some(out) = &args.bench_out {
+        let tmp = out.with_extension("json.tmp");
+        std::fs::write(&tmp, format!("{json}\n"))
+            .with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok(())
 }
