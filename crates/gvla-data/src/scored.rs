@@ -383,6 +383,12 @@ pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), ScoredEr
         w.write(&batch).map_err(pq)?;
     }
     w.close().map_err(pq)?;
+    // Temp files are created 0600; a table is an ordinary readable file.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644)).map_err(io)?;
+    }
     tmp.persist(path).map_err(|e| io(e.error))?;
     Ok(())
 }

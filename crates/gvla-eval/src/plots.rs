@@ -5,6 +5,7 @@ use std::error::Error;
 use std::path::Path;
 use std::sync::Once;
 
+use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -12,7 +13,6 @@ use crate::report::{atomic_write, EvalReport};
 use crate::EvalError;
 
 type PlotResult = Result<(), Box<dyn Error>>;
-type Draw = fn(&EvalReport, &mut String) -> PlotResult;
 const SIZE: (u32, u32) = (900, 650);
 const COLORS: [RGBColor; 7] = [
     RGBColor(31, 119, 180),
@@ -36,10 +36,12 @@ fn fonts() {
     });
 }
 
-fn roc(report: &EvalReport, out: &mut String) -> PlotResult {
-    let root = SVGBackend::with_string(out, SIZE).into_drawing_area();
+fn roc<DB: DrawingBackend>(report: &EvalReport, root: &DrawingArea<DB, Shift>) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             "ROC on the test region (labels: base ADE ≥ ε_90)",
             ("sans-serif", 20),
@@ -89,11 +91,13 @@ fn upper(xs: impl Iterator<Item = f64>, q: f64) -> f64 {
     gvla_core::percentile(&v, q).unwrap_or(1.0).max(1e-9)
 }
 
-fn scatter(report: &EvalReport, out: &mut String) -> PlotResult {
-    let root = SVGBackend::with_string(out, SIZE).into_drawing_area();
+fn scatter<DB: DrawingBackend>(report: &EvalReport, root: &DrawingArea<DB, Shift>) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
     let xmax = upper(report.scatter.iter().map(|p| p.base_ade), 99.5).max(report.epsilon_90 * 1.2);
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             "Governor probability vs base ADE on the test region (Fig. 2)",
             ("sans-serif", 20),
@@ -147,8 +151,10 @@ fn scatter(report: &EvalReport, out: &mut String) -> PlotResult {
     Ok(())
 }
 
-fn cdf(report: &EvalReport, out: &mut String) -> PlotResult {
-    let root = SVGBackend::with_string(out, SIZE).into_drawing_area();
+fn cdf<DB: DrawingBackend>(report: &EvalReport, root: &DrawingArea<DB, Shift>) -> PlotResult
+where
+    DB::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
     let xmax = upper(
         report
@@ -157,7 +163,7 @@ fn cdf(report: &EvalReport, out: &mut String) -> PlotResult {
             .flat_map(|m| m.per_decision_ade.iter().copied()),
         99.0,
     );
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption(
             "ADE distribution per routing strategy (test region)",
             ("sans-serif", 20),
@@ -198,22 +204,37 @@ fn cdf(report: &EvalReport, out: &mut String) -> PlotResult {
     Ok(())
 }
 
-/// Draws the three pictures into `dir`.
+macro_rules! both {
+    ($draw:ident, $report:expr, $dir:expr, $name:expr) => {{
+        let svg_path = $dir.join(format!("{}.svg", $name));
+        let plot_err = |path: &Path, e: Box<dyn Error>| EvalError::Plot {
+            path: path.to_path_buf(),
+            problem: e.to_string(),
+        };
+        let mut s = String::new();
+        $draw(
+            $report,
+            &SVGBackend::with_string(&mut s, SIZE).into_drawing_area(),
+        )
+        .map_err(|e| plot_err(&svg_path, e))?;
+        atomic_write(&svg_path, s.as_bytes())?;
+        // The bitmap backend writes the file itself: draw into a temp name, then rename.
+        let png_path = $dir.join(format!("{}.png", $name));
+        let tmp = $dir.join(format!(".{}.tmp.png", $name));
+        $draw($report, &BitMapBackend::new(&tmp, SIZE).into_drawing_area())
+            .map_err(|e| plot_err(&png_path, e))?;
+        std::fs::rename(&tmp, &png_path).map_err(|source| EvalError::Io {
+            path: png_path.clone(),
+            source,
+        })?;
+    }};
+}
+
+/// Draws the three pictures into `dir`, each as SVG and PNG.
 pub(crate) fn write_all(report: &EvalReport, dir: &Path) -> Result<(), EvalError> {
     fonts();
-    let plots: [(&str, Draw); 3] = [
-        ("roc.svg", roc),
-        ("fig2_scatter.svg", scatter),
-        ("ade_cdf.svg", cdf),
-    ];
-    for (name, draw) in plots {
-        let path = dir.join(name);
-        let mut s = String::new();
-        draw(report, &mut s).map_err(|e| EvalError::Plot {
-            path: path.clone(),
-            problem: e.to_string(),
-        })?;
-        atomic_write(&path, s.as_bytes())?;
-    }
+    both!(roc, report, dir, "roc");
+    both!(scatter, report, dir, "fig2_scatter");
+    both!(cdf, report, dir, "ade_cdf");
     Ok(())
 }

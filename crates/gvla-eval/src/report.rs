@@ -199,7 +199,7 @@ impl EvalReport {
         s
     }
 
-    /// Writes table.md, table.csv, config.json, roc.svg, fig2_scatter.svg, ade_cdf.svg and,
+    /// Writes table.md, table.csv, config.json, roc, fig2_scatter and ade_cdf (.svg and .png) and,
     /// last, metrics.json into `dir`; every file atomically.
     pub fn write(&self, dir: &Path) -> Result<(), EvalError> {
         let io = |source| EvalError::Io {
@@ -231,6 +231,12 @@ pub(crate) fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
     let dir = path.parent().unwrap_or(Path::new("."));
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
     std::io::Write::write_all(&mut tmp, bytes).map_err(io)?;
+    // Temp files are created 0600; a report is an ordinary readable file.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644)).map_err(io)?;
+    }
     tmp.persist(path).map_err(|e| io(e.error))?;
     Ok(())
 }

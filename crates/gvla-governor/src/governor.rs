@@ -255,6 +255,7 @@ impl Governor {
         let wpath = dir.join(WEIGHTS);
         let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(wpath.clone()))?;
         candle_core::safetensors::save(&map, tmp.path())?;
+        readable(tmp.path()).map_err(io(wpath.clone()))?;
         tmp.persist(&wpath)
             .map_err(|e| io(wpath.clone())(e.error))?;
         let mpath = dir.join(META);
@@ -264,6 +265,7 @@ impl Governor {
         })?;
         let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(mpath.clone()))?;
         std::io::Write::write_all(&mut tmp, &json).map_err(io(mpath.clone()))?;
+        readable(tmp.path()).map_err(io(mpath.clone()))?;
         tmp.persist(&mpath)
             .map_err(|e| io(mpath.clone())(e.error))?;
         Ok(())
@@ -322,6 +324,18 @@ impl Governor {
         }
         Self::from_parts(meta, raw, mean, std)
     }
+}
+
+/// Temp files are created 0600; artifacts are ordinary readable files.
+fn readable(path: &Path) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))?;
+    }
+    #[cfg(not(unix))]
+    let _ = path;
+    Ok(())
 }
 
 pub(crate) fn meta_format() -> String {

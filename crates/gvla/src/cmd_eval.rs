@@ -1,8 +1,140 @@
-//! `gvla eval` (being built; see the issue that owns it).
+//! `gvla eval`: every routing strategy of Table I on a withheld test region (or on a
+//! synthetic table pair, for benchmarks), written as table.md, table.csv, metrics.json and
+//! pictures.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use gvla_data::{read_scored, ScoredDecision};
+use gvla_eval::{evaluate, EvalConfig, RoutedLatency};
+use gvla_governor::{synthetic_scored, train_governor, Governor, GovernorConfig, SyntheticConfig};
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    /// Scored decisions of the training region (ε_90, detector calibration, governor training).
+    #[arg(long, required_unless_present = "synthetic")]
+    pub train: Option<PathBuf>,
+    /// Scored decisions of the withheld test region.
+    #[arg(long, required_unless_present = "synthetic")]
+    pub test: Option<PathBuf>,
+    /// A saved governor; without it one is trained on --train with default settings and
+    /// saved to OUT/governor.
+    #[arg(long)]
+    pub governor: Option<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// An EvalConfig JSON; flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub target_fpr: Option<f64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Activation rate of the random router (default: the oracle's rate).
+    #[arg(long)]
+    pub random_rate: Option<f64>,
+    /// Cost of a routed decision: base prefill + router + slow call, or router + slow call.
+    #[arg(long, value_enum)]
+    pub routed_latency: Option<RoutedLatencyArg>,
+    /// Instead of --train/--test: a synthetic pair of N decisions in all (N/2 training,
+    /// N/2 shifted test) with embedding length --synthetic-d.
+    #[arg(long)]
+    pub synthetic: Option<usize>,
+    #[arg(long, default_value_t = 2560)]
+    pub synthetic_d: usize,
+    #[arg(long, default_value_t = false)]
+    pub quiet: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla eval` is not built yet")
+#[derive(clap::ValueEnum, Debug, Clone, Copy)]
+pub enum RoutedLatencyArg {
+    PrefillPlusSlow,
+    SlowOnly,
+}
+
+fn config(a: &Args) -> anyhow::Result<EvalConfig> {
+    let mut cfg: EvalConfig = match &a.config {
+        Some(p) => serde_json::from_slice(
+            &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("parsing {}", p.display()))?,
+        None => EvalConfig::default(),
+    };
+    cfg.target_fpr = a.target_fpr.unwrap_or(cfg.target_fpr);
+    cfg.seed = a.seed.unwrap_or(cfg.seed);
+    cfg.random_rate = a.random_rate.or(cfg.random_rate);
+    if let Some(r) = a.routed_latency {
+        cfg.routed_latency = match r {
+            RoutedLatencyArg::PrefillPlusSlow => RoutedLatency::PrefillPlusSlow,
+            RoutedLatencyArg::SlowOnly => RoutedLatency::SlowOnly,
+        };
+    }
+    Ok(cfg)
+}
+
+fn tables(a: &Args) -> anyhow::Result<(Vec<ScoredDecision>, Vec<ScoredDecision>)> {
+    if let Some(n) = a.synthetic {
+        let cfg = SyntheticConfig {
+            d: a.synthetic_d,
+            n_train: n / 2,
+            n_test: n - n / 2,
+            ..Default::default()
+        };
+        return Ok(synthetic_scored(&cfg));
+    }
+    let (Some(tr), Some(te)) = (&a.train, &a.test) else {
+        anyhow::bail!("--train and --test are required without --synthetic");
+    };
+    Ok((read_scored(tr)?, read_scored(te)?))
+}
+
+/// Peak resident memory of this process (Linux VmHWM), MiB.
+fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let cfg = config(&a)?;
+    let (train, test) = tables(&a)?;
+    let t_load = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let governor = match &a.governor {
+        Some(p) => Governor::load(p)?,
+        None => {
+            let (g, rep) = train_governor(&train, &GovernorConfig::default(), !a.quiet)?;
+            g.save(&a.out.join("governor"))?;
+            eprintln!(
+                "trained a governor (val AUROC {:.4}, epoch {}/{}); saved to {}",
+                rep.best_val_auroc,
+                rep.best_epoch,
+                rep.epochs_run,
+                a.out.join("governor").display()
+            );
+            g
+        }
+    };
+    let t_gov = t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let report = evaluate(&train, &test, &governor, &cfg)?;
+    let t_eval = t2.elapsed().as_secs_f64();
+    let t3 = Instant::now();
+    report.write(&a.out)?;
+    let t_write = t3.elapsed().as_secs_f64();
+    println!("{}", report.table_markdown());
+    println!("{}", report.latency_accounting());
+    println!(
+        "\n{} train + {} test decisions, d = {}: load/generate {t_load:.1} s, governor {t_gov:.1} s, evaluate {t_eval:.1} s, write {t_write:.1} s; total {:.1} s; peak RSS {} MiB. Report in {}",
+        train.len(),
+        test.len(),
+        governor.dim(),
+        t0.elapsed().as_secs_f64(),
+        peak_rss_mib().map_or("?".into(), |m| format!("{m:.0}")),
+        a.out.display()
+    );
+    Ok(())
 }
