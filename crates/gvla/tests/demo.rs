@@ -1,0 +1,149 @@
+//! The demo end to end: the quick preset writes every artifact with the structure Table I
+//! requires, and the same seed reproduces the same numbers.
+
+use gvla_data::read_scored;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+fn gvla(args: &[&str]) {
+    let out = Command::new(env!("CARGO_BIN_EXE_gvla"))
+        .args(args)
+        .output()
+        .expect("running gvla");
+    assert!(
+        out.status.success(),
+        "gvla {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn json(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+const STRATEGIES: [&str; 7] = [
+    "π_b only",
+    "π_s only",
+    "Random",
+    "Mahalanobis",
+    "AESOP",
+    "Governor (ours)",
+    "Oracle",
+];
+
+#[test]
+fn quick_preset_writes_a_complete_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let out_s = out.to_str().unwrap();
+    gvla(&["demo", "--preset", "quick", "--out", out_s, "--no-progress"]);
+
+    for f in [
+        "report.md",
+        "metrics.json",
+        "demo_config.json",
+        "eval/table.md",
+        "eval/table.csv",
+        "eval/metrics.json",
+        "eval/roc.svg",
+        "eval/fig2_scatter.svg",
+        "eval/ade_cdf.svg",
+        "curated/long_tail.jsonl",
+        "governor/governor.json",
+        "governor/governor.safetensors",
+    ] {
+        let p = out.join(f);
+        assert!(
+            p.is_file() && std::fs::metadata(&p).unwrap().len() > 0,
+            "{f} missing or empty"
+        );
+    }
+    let m = json(&out.join("metrics.json"));
+    let strategies = m["eval"]["strategies"].as_array().unwrap();
+    let names: Vec<&str> = strategies
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, STRATEGIES);
+
+    // The oracle activates exactly where base ADE ≥ ε_90 of the training region.
+    let eps = m["eval"]["epsilon_90"].as_f64().unwrap();
+    let test = read_scored(&out.join("scored/de.parquet")).unwrap();
+    let want = test.iter().filter(|r| r.base_ade >= eps).count();
+    let oracle = &strategies[6];
+    assert_eq!(oracle["n_routed"].as_u64().unwrap() as usize, want);
+    assert_eq!(oracle["n"].as_u64().unwrap() as usize, test.len());
+    assert_eq!(strategies[0]["activation"].as_f64().unwrap(), 0.0);
+    assert_eq!(strategies[1]["activation"].as_f64().unwrap(), 1.0);
+
+    for s in strategies.iter().filter(|s| !s["router"].is_null()) {
+        let auroc = s["router"]["test_auroc"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&auroc), "{}: AUROC {auroc}", s["name"]);
+    }
+    // Both regions summarised, with the long tail a strict subset of the population.
+    let regions = m["regions"].as_array().unwrap();
+    assert_eq!(regions.len(), 2);
+    for r in regions {
+        let all = r["population"]["base"]["n"].as_u64().unwrap();
+        let tail = r["long_tail"]["base"]["n"].as_u64().unwrap();
+        assert!(all > 0 && tail > 0 && tail < all, "{r}");
+    }
+    let examples = m["examples"].as_array().unwrap();
+    assert!(!examples.is_empty());
+    for e in examples {
+        assert!(out.join(e["image"].as_str().unwrap()).is_file());
+    }
+    // A rerun resumes from the cache and rewrites nothing.
+    let before = std::fs::read(out.join("eval/table.csv")).unwrap();
+    gvla(&["demo", "--preset", "quick", "--out", out_s, "--no-progress"]);
+    assert_eq!(before, std::fs::read(out.join("eval/table.csv")).unwrap());
+}
+
+/// Table I without its latency columns (measured wall time varies run to run).
+fn table_without_latency(path: &Path) -> Vec<Vec<String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !header[i].contains("latency") && !header[i].contains("cost"))
+        .collect();
+    lines
+        .map(|l| {
+            let cells: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| cells[i].to_string()).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn same_seed_same_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("tiny.json");
+    let tiny = serde_json::json!({
+        "preset": "tiny", "seed": 3, "us_scenes": 40, "de_scenes": 20, "val_fraction": 0.25,
+        "base": { "preset": "tiny", "model": { "d_model": 32, "n_layers": 1, "n_heads": 2,
+                  "mlp_ratio": 2, "image_size": 16, "patch": 8, "max_seq": 160 },
+                  "epochs": 1, "batch_size": 16, "warmup_steps": 5, "val_max": 32 },
+        "reasoner": { "train": { "epochs": 1, "batch_size": 16, "warmup_steps": 5, "val_max": 32 } },
+        "governor": { "epochs": 5, "hidden": 32 },
+        "score": { "calibration_calls": 2 },
+        "examples": 1
+    });
+    std::fs::write(&cfg, tiny.to_string()).unwrap();
+    let mut tables = Vec::new();
+    for run in ["a", "b"] {
+        let out = dir.path().join(run);
+        gvla(&[
+            "demo",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-progress",
+        ]);
+        tables.push(table_without_latency(&out.join("eval/table.csv")));
+    }
+    assert_eq!(tables[0], tables[1]);
+    assert_eq!(tables[0].len(), 7);
+}
