@@ -4,6 +4,7 @@ mod adam;
 mod api;
 mod base;
 mod baselines;
+mod bench;
 mod codebook;
 mod cot;
 mod decode;
@@ -26,6 +27,7 @@ pub use api::{
 };
 pub use base::{codebook_ade, cv_ade, train_base};
 pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};
+pub use bench::{bench_latency, bench_train, LatencyBench, ModeLatency, TrainBench};
 pub use codebook::{CodeDecoder, Codebook};
 pub use cot::{label_cot, CotLabeller, TemplateLabeller};
 pub use examples::decision_context;

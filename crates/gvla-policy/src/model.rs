@@ -31,12 +31,12 @@ pub struct ModelConfig {
 impl Default for ModelConfig {
     fn default() -> Self {
         Self {
-            d_model: 128,
-            n_layers: 4,
+            d_model: 96,
+            n_layers: 3,
             n_heads: 4,
             mlp_ratio: 4,
             image_size: 48,
-            patch: 8,
+            patch: 12,
             history_tokens: 8,
             history_features: 6,
             vocab_size: 512,

@@ -54,12 +54,13 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// The demo's default: ~0.8M parameters, converges in a few minutes on 2 cores.
+    /// The demo's default: ~0.41M parameters, 48-token fast sequences; about 6 minutes
+    /// on 2 cores for ~10k decisions.
     pub fn full() -> Self {
         Self {
             preset: "full".into(),
             model: ModelConfig::default(),
-            epochs: 6,
+            epochs: 4,
             batch_size: 32,
             lr: 2e-3,
             min_lr_frac: 0.05,
@@ -85,7 +86,7 @@ impl TrainConfig {
             epochs: 3,
             warmup_steps: 30,
             val_max: 128,
-            max_train: 2000,
+            max_train: 2500,
             ..Self::full()
         }
     }

@@ -1,8 +1,124 @@
-//! `gvla score` (being built; see the issue that owns it).
+//! `gvla score`: run a policy over a decision dataset and write the scored-decisions
+//! table (ADE, latency, embeddings, waypoints, reasoning). Resumable: finished shards are
+//! kept in `<out>.parts/` until the table is written.
+
+use anyhow::Context as _;
+use clap::ValueEnum;
+use gvla_policy::{
+    is_val_scene, load_policy, merge_slow, score_decisions, write_summary, ScoreMode, ScoreOptions,
+};
+use std::path::PathBuf;
+
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModeArg {
+    /// Base columns (π_b under l_b).
+    Fast,
+    /// Slow columns (π_s under l_s), merged into the table given by `--merge`.
+    Slow,
+    /// Base and slow columns in one run.
+    Both,
+}
+
+#[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SplitArg {
+    All,
+    Train,
+    Val,
+}
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    /// `constant-velocity`, a mean-trajectory .json, or a micro VLA checkpoint directory.
+    #[arg(long)]
+    pub policy: String,
+    /// Separate slow weights (θ_b ≠ θ_s); default: `--policy` answers l_s too.
+    #[arg(long)]
+    pub slow_policy: Option<String>,
+    #[arg(long, value_enum, default_value = "fast")]
+    pub mode: ModeArg,
+    /// Decision dataset directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output Parquet file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// With `--mode slow`: the fast table whose rows receive the slow columns.
+    #[arg(long)]
+    pub merge: Option<PathBuf>,
+    /// Decisions per forward batch (1 = every row carries its own measured wall times).
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Score only one side of the scene split used in training.
+    #[arg(long, value_enum, default_value = "all")]
+    pub split: SplitArg,
+    #[arg(long, default_value_t = 0.1)]
+    pub val_frac: f64,
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    /// Score at most this many decisions (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max: usize,
+    #[arg(long, default_value_t = 96)]
+    pub max_reasoning_tokens: usize,
+    #[arg(long)]
+    pub no_progress: bool,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla score` is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.mode != ModeArg::Slow || args.merge.is_some(),
+        "--mode slow needs --merge FAST.parquet (the base columns), or use --mode both"
+    );
+    let (_meta, mut decisions) = gvla_data::load_decisions(&args.data)
+        .with_context(|| format!("loading {}", args.data.display()))?;
+    decisions.retain(|d| match args.split {
+        SplitArg::All => true,
+        SplitArg::Val => is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
+        SplitArg::Train => !is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
+    });
+    if args.max > 0 {
+        decisions.truncate(args.max);
+    }
+    let policy = load_policy(&args.policy)?;
+    let slow = args.slow_policy.as_deref().map(load_policy).transpose()?;
+    let mode = match args.mode {
+        ModeArg::Fast => ScoreMode::Fast,
+        ModeArg::Slow => ScoreMode::Slow,
+        ModeArg::Both => ScoreMode::Both,
+    };
+    let mut opts = ScoreOptions {
+        mode,
+        batch: args.batch,
+        ..ScoreOptions::default()
+    };
+    opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;
+    let parts = PathBuf::from(format!("{}.parts", args.out.display()));
+    // In slow-only mode the slow policy is the one that runs.
+    let (first, second) = match (mode, &slow) {
+        (ScoreMode::Slow, Some(s)) => (s.as_ref(), None),
+        _ => (policy.as_ref(), slow.as_deref()),
+    };
+    let (mut rows, summary) = score_decisions(
+        first,
+        second,
+        &decisions,
+        &opts,
+        Some(&parts),
+        !args.no_progress,
+    )?;
+    if let Some(m) = &args.merge {
+        let mut fast =
+            gvla_data::read_scored(m).with_context(|| format!("reading {}", m.display()))?;
+        let keep: std::collections::HashSet<&str> =
+            rows.iter().map(|r| r.decision_id.as_str()).collect();
+        fast.retain(|r| keep.contains(r.decision_id.as_str()));
+        merge_slow(&mut fast, &rows)?;
+        rows = fast;
+    }
+    gvla_data::write_scored(&args.out, &rows)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    write_summary(&args.out.with_extension("summary.json"), &summary)?;
+    std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }

@@ -1,8 +1,250 @@
-//! `gvla train` (being built; see the issue that owns it).
+//! `gvla train base|reasoner|mean`: train the fast base policy π_b, post-train the slow
+//! reasoner π_s from it, or fit the mean-trajectory baseline.
+
+use anyhow::Context as _;
+use clap::Subcommand;
+use gvla_policy::{
+    split_by_scene, train_base, train_reasoner, MeanTrajectory, ReasonerConfig, TemplateLabeller,
+    TrainConfig,
+};
+use std::path::PathBuf;
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub cmd: TrainCmd,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla train` is not built yet")
+/// Options shared by every stage.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Common {
+    /// Decision dataset directory (`gvla sim` output).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output directory (model, config, tokenizer, codebook, report; `checkpoint/` to resume).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Size/epochs preset: full, quick (CI) or tiny (tests).
+    #[arg(long, default_value = "full")]
+    pub preset: String,
+    /// A JSON training config overriding the preset (fields default to the preset's).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Share of scenes held out for validation (split by a seeded hash of the scene id).
+    #[arg(long, default_value_t = 0.1)]
+    pub val_frac: f64,
+    /// Seed of the scene split (the demo and `gvla score --split` must use the same).
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+#[derive(Subcommand, Debug, Clone)]
+pub enum TrainCmd {
+    /// Train the fast base policy π_b from scratch.
+    Base(Common),
+    /// Post-train the slow reasoner π_s from a base checkpoint with chain-of-thought data.
+    Reasoner {
+        #[command(flatten)]
+        common: Common,
+        /// The base checkpoint directory.
+        #[arg(long)]
+        base: PathBuf,
+        /// Scored table of the training decisions (base ADE for curation); else the base is run.
+        #[arg(long)]
+        scored: Option<PathBuf>,
+    },
+    /// Fit the mean-trajectory baseline (writes a JSON file).
+    Mean(Common),
+    /// Benchmark: training-step throughput of a preset's network on synthetic batches.
+    BenchStep {
+        #[arg(long, default_value = "full")]
+        preset: String,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        /// Tokens after the prompt prefix (24 = a fast sequence).
+        #[arg(long, default_value_t = 24)]
+        tokens: usize,
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Vocabulary size of the synthetic batches.
+        #[arg(long, default_value_t = 400)]
+        vocab: usize,
+        /// JSON overriding fields of the preset's model config.
+        #[arg(long)]
+        model: Option<String>,
+    },
+    /// Benchmark: single-call latency of a policy, fast and slow, prefill/decode split.
+    BenchLatency {
+        #[arg(long)]
+        policy: String,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value_t = 50)]
+        calls: usize,
+        /// Skip the slow mode.
+        #[arg(long)]
+        fast_only: bool,
+    },
+}
+
+fn load_split(c: &Common) -> anyhow::Result<(Vec<gvla_data::Decision>, Vec<gvla_data::Decision>)> {
+    let (_meta, decisions) = gvla_data::load_decisions(&c.data)
+        .with_context(|| format!("loading {}", c.data.display()))?;
+    let (train, val) = split_by_scene(decisions, c.val_frac, c.split_seed);
+    anyhow::ensure!(
+        !train.is_empty() && !val.is_empty(),
+        "split left an empty side (val_frac {})",
+        c.val_frac
+    );
+    tracing::info!(train = train.len(), val = val.len(), "scene split");
+    Ok((train, val))
+}
+
+fn overlay<T: serde::de::DeserializeOwned + serde::Serialize>(
+    base: T,
+    path: &Option<PathBuf>,
+) -> anyhow::Result<T> {
+    let Some(p) = path else { return Ok(base) };
+    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+    let mut v = serde_json::to_value(&base)?;
+    let over: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    merge(&mut v, over);
+    serde_json::from_value(v).with_context(|| format!("config {}", p.display()))
+}
+
+fn merge(a: &mut serde_json::Value, b: serde_json::Value) {
+    match (a, b) {
+        (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+            for (k, v) in b {
+                merge(a.entry(k).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (a, b) => *a = b,
+    }
+}
+
+fn train_cfg(c: &Common, base: TrainConfig) -> anyhow::Result<TrainConfig> {
+    let mut cfg = overlay(base, &c.config)?;
+    if let Some(e) = c.epochs {
+        cfg.epochs = e;
+    }
+    if let Some(s) = c.seed {
+        cfg.seed = s;
+    }
+    Ok(cfg)
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.cmd {
+        TrainCmd::Base(c) => {
+            let preset = TrainConfig::preset(&c.preset)
+                .with_context(|| format!("unknown preset {:?}", c.preset))?;
+            let cfg = train_cfg(&c, preset)?;
+            let (train, val) = load_split(&c)?;
+            let rep = train_base(&cfg, &train, &val, &c.out, !c.no_progress)?;
+            println!("{}", serde_json::to_string_pretty(&rep)?);
+        }
+        TrainCmd::Reasoner {
+            common: c,
+            base,
+            scored,
+        } => {
+            let mut cfg = ReasonerConfig::preset(&c.preset)
+                .with_context(|| format!("unknown preset {:?}", c.preset))?;
+            cfg = overlay(cfg, &c.config)?;
+            cfg.train = train_cfg(
+                &Common {
+                    config: None,
+                    ..c.clone()
+                },
+                cfg.train,
+            )?;
+            let (train, val) = load_split(&c)?;
+            let rows = match &scored {
+                Some(p) => Some(
+                    gvla_data::read_scored(p)
+                        .with_context(|| format!("reading {}", p.display()))?,
+                ),
+                None => None,
+            };
+            let (rep, lt) = train_reasoner(
+                &cfg,
+                &base,
+                &train,
+                rows.as_deref(),
+                &val,
+                &TemplateLabeller,
+                &c.out,
+                !c.no_progress,
+            )?;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&serde_json::json!({"train": rep, "long_tail": lt}))?
+            );
+        }
+        TrainCmd::Mean(c) => {
+            let (train, _) = load_split(&c)?;
+            let horizons = gvla_core::Horizons {
+                future_steps: train.first().map_or(24, |d| d.future.len()),
+                ..gvla_core::Horizons::default()
+            };
+            let m = MeanTrajectory::fit(horizons, &train)?;
+            m.save(&c.out)?;
+            println!(
+                "mean trajectory of {} decisions written to {}",
+                train.len(),
+                c.out.display()
+            );
+        }
+        TrainCmd::BenchStep {
+            preset,
+            batch,
+            tokens,
+            steps,
+            vocab,
+            model,
+        } => {
+            let mut cfg = TrainConfig::preset(&preset)
+                .with_context(|| format!("unknown preset {preset:?}"))?
+                .model;
+            if let Some(m) = model {
+                let mut v = serde_json::to_value(&cfg)?;
+                merge(&mut v, serde_json::from_str(&m).context("--model JSON")?);
+                cfg = serde_json::from_value(v).context("--model JSON")?;
+            }
+            cfg.vocab_size = vocab;
+            let b = gvla_policy::bench_train(&cfg, batch, tokens, steps)?;
+            println!("{}", serde_json::to_string_pretty(&b)?);
+        }
+        TrainCmd::BenchLatency {
+            policy,
+            data,
+            calls,
+            fast_only,
+        } => {
+            let (meta, decisions) = gvla_data::load_decisions(&data)
+                .with_context(|| format!("loading {}", data.display()))?;
+            let ctxs = decisions
+                .iter()
+                .take(calls)
+                .map(|d| gvla_policy::decision_context(d, &meta.horizons))
+                .collect::<Result<Vec<_>, _>>()?;
+            let p = gvla_policy::load_policy(&policy)?;
+            let b = gvla_policy::bench_latency(
+                p.as_ref(),
+                &ctxs,
+                &gvla_policy::DecodeOptions::default(),
+                !fast_only,
+            )?;
+            println!("{}", serde_json::to_string_pretty(&b)?);
+        }
+    }
+    Ok(())
 }
