@@ -46,6 +46,8 @@ pub use train::{EpochReport, TrainConfig, TrainReport};
 pub use vla::{MicroVla, PolicyMeta};
 
 #[cfg(test)]
+mod score_tests;
+#[cfg(test)]
 mod testutil;
 #[cfg(test)]
 mod vla_tests;
