@@ -1,0 +1,122 @@
+//! `gvla governor synth|train|calibrate` and `gvla eval` end to end on a tiny synthetic pair.
+
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::Command;
+
+fn gvla(args: &[&str], cwd: &Path) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_gvla"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "gvla {args:?} failed:\n{text}");
+    text
+}
+
+#[test]
+fn synth_train_calibrate_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    gvla(
+        &[
+            "governor",
+            "synth",
+            "--out",
+            "syn",
+            "--n-train",
+            "3000",
+            "--n-test",
+            "1500",
+            "--d",
+            "16",
+        ],
+        d,
+    );
+    gvla(
+        &[
+            "governor",
+            "train",
+            "--scored",
+            "syn/train.parquet",
+            "--out",
+            "gov",
+            "--epochs",
+            "8",
+            "--quiet",
+        ],
+        d,
+    );
+    let before: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("gov/governor.json")).unwrap()).unwrap();
+    let out = gvla(
+        &[
+            "governor",
+            "calibrate",
+            "--governor",
+            "gov",
+            "--scored",
+            "syn/test.parquet",
+            "--target-rate",
+            "0.2",
+        ],
+        d,
+    );
+    assert!(out.contains("activation 20.00%"), "{out}");
+    let after: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("gov/governor.json")).unwrap()).unwrap();
+    assert_ne!(
+        before["calibration"]["threshold"],
+        after["calibration"]["threshold"]
+    );
+    assert_eq!(after["calibration"]["method"]["method"], "rate");
+
+    let out = gvla(
+        &[
+            "eval",
+            "--train",
+            "syn/train.parquet",
+            "--test",
+            "syn/test.parquet",
+            "--governor",
+            "gov",
+            "--out",
+            "rep",
+            "--quiet",
+        ],
+        d,
+    );
+    assert!(
+        out.contains("| Governor (ours) |") && out.contains("| Oracle |"),
+        "{out}"
+    );
+    for f in [
+        "table.md",
+        "table.csv",
+        "metrics.json",
+        "config.json",
+        "roc.svg",
+        "roc.png",
+        "fig2_scatter.png",
+        "ade_cdf.svg",
+    ] {
+        assert!(d.join("rep").join(f).is_file(), "missing {f}");
+    }
+    // The governor's threshold calibrated at 20% activation on the test set routes 20% there.
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(d.join("rep/metrics.json")).unwrap()).unwrap();
+    let gov = m["strategies"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == "Governor (ours)")
+        .unwrap();
+    assert!((gov["activation"].as_f64().unwrap() - 0.2).abs() < 1e-9);
+}
