@@ -31,19 +31,36 @@ pub struct BenchReport {
     /// A routed slow decision: prefill (l_b) + governor + slow decode reusing the prefix
     /// cache (or the reasoner's call), fast plan lazily (not decoded).
     pub routed_slow_ms: f64,
+    /// The slow attempt of that decision alone: prefill + governor + slow decode, without
+    /// the fast plan a failed attempt then adds. Equal to `routed_slow_ms` when the slow
+    /// text parses; the like-for-like comparison with a fresh slow call either way.
+    pub routed_slow_attempt_ms: f64,
+    /// routed_slow_attempt / fresh_slow.
+    pub attempt_over_fresh: f64,
     /// The same routed slow decision holding the fast plan eagerly (anytime fallback).
     pub routed_slow_eager_ms: f64,
     /// A fresh slow call `plan(ctx, Slow)` on the model that runs the slow path.
     pub fresh_slow_ms: f64,
+    /// The routed decision without KV reuse: the base prefill (for the governor), the
+    /// governor, then a complete fresh slow call (what a runtime that cannot reuse the
+    /// cache pays; with a separate reasoner this *is* the routed path).
+    pub routed_no_reuse_ms: f64,
+    /// routed_slow_attempt / routed_no_reuse: what KV reuse saves on a routed decision.
+    pub reuse_over_no_reuse: f64,
     /// routed_slow / fresh_slow.
     pub routed_over_fresh: f64,
     /// routed_slow_eager / routed_slow: what the eager fast plan costs.
     pub eager_over_lazy: f64,
-    /// Decisions whose routed slow plan equals the fresh slow plan (greedy decoding: the
-    /// KV reuse must not change the answer).
+    /// Decisions whose routed slow outcome equals the fresh slow call's (greedy decoding:
+    /// the KV reuse must not change the answer): same waypoints and reasoning, or the same
+    /// failure message.
     pub routed_equals_fresh: usize,
     /// Slow decisions that fell back (e.g. unparseable text) in the routed runs.
     pub routed_fallbacks: usize,
+    /// Fresh slow calls that failed (e.g. unparseable text), first repetition.
+    pub fresh_failures: usize,
+    /// The first failure's message, if any (to tell a weak reasoner from a runtime bug).
+    pub first_failure: Option<String>,
     pub reasoning_tokens_median: f64,
 }
 
@@ -66,8 +83,10 @@ struct Samples {
     governor: Vec<f64>,
     share: Vec<f64>,
     routed: Vec<f64>,
+    attempt: Vec<f64>,
     eager: Vec<f64>,
     fresh: Vec<f64>,
+    no_reuse: Vec<f64>,
     reasoning: Vec<f64>,
 }
 
@@ -82,7 +101,8 @@ pub fn bench_routing(
     let slow_model = lazy.reasoner().unwrap_or(lazy.base()).clone();
     let opts = lazy.config().decode.clone();
     let mut s = Samples::default();
-    let (mut equal, mut fallbacks) = (0, 0);
+    let (mut equal, mut fallbacks, mut fresh_failures) = (0, 0, 0);
+    let mut first_failure = None;
     for rep in 0..reps.max(1) {
         for ctx in contexts {
             let t = Instant::now();
@@ -99,21 +119,45 @@ pub fn bench_routing(
 
             let routed = lazy.plan(ctx, RouteMode::Slow, None)?;
             s.routed.push(routed.timings.total_ms);
+            let t = &routed.timings;
+            s.attempt
+                .push(t.prefill_ms + t.governor_ms + t.decode_slow_ms.unwrap_or(0.0));
             s.eager
                 .push(eager.plan(ctx, RouteMode::Slow, None)?.timings.total_ms);
 
             let t = Instant::now();
             let fresh = slow_model.plan(ctx, Mode::Slow, &opts);
             s.fresh.push(ms_since(t));
+            let t = Instant::now();
+            {
+                let pre = lazy.base().prefill(ctx).map_err(HybridError::Base)?;
+                lazy.router().score(pre.embedding())?;
+            }
+            // Same outcome as `fresh` (greedy); only its time is of interest here.
+            let _ = slow_model.plan(ctx, Mode::Slow, &opts);
+            s.no_reuse.push(ms_since(t));
+
             if rep == 0 {
                 fallbacks += usize::from(routed.fallback.is_some());
                 s.reasoning.push(routed.tokens.reasoning as f64);
-                if let Ok(f) = &fresh {
-                    equal += usize::from(
-                        routed.fallback.is_none()
-                            && f.waypoints == routed.waypoints
-                            && f.reasoning == routed.reasoning,
-                    );
+                match &fresh {
+                    Ok(f) => {
+                        equal += usize::from(
+                            routed.fallback.is_none()
+                                && f.waypoints == routed.waypoints
+                                && f.reasoning == routed.reasoning,
+                        );
+                    }
+                    Err(e) => {
+                        equal += usize::from(
+                            routed
+                                .fallback
+                                .as_ref()
+                                .is_some_and(|f| f.detail == e.to_string()),
+                        );
+                        fresh_failures += 1;
+                        first_failure.get_or_insert_with(|| e.to_string());
+                    }
                 }
             }
         }
@@ -130,12 +174,18 @@ pub fn bench_routing(
         governor_share_of_fast: m(&s.share),
         fast_overhead_ratio: ratio(m(&s.hybrid_fast), m(&s.raw_fast)),
         routed_slow_ms: m(&s.routed),
+        routed_slow_attempt_ms: m(&s.attempt),
+        attempt_over_fresh: ratio(m(&s.attempt), m(&s.fresh)),
         routed_slow_eager_ms: m(&s.eager),
         fresh_slow_ms: m(&s.fresh),
         routed_over_fresh: ratio(m(&s.routed), m(&s.fresh)),
+        routed_no_reuse_ms: m(&s.no_reuse),
+        reuse_over_no_reuse: ratio(m(&s.attempt), m(&s.no_reuse)),
         eager_over_lazy: ratio(m(&s.eager), m(&s.routed)),
         routed_equals_fresh: equal,
         routed_fallbacks: fallbacks,
+        fresh_failures,
+        first_failure,
         reasoning_tokens_median: m(&s.reasoning),
     })
 }
