@@ -7,7 +7,9 @@ mod decision;
 mod error;
 mod meta;
 mod scored;
+mod show;
 mod sim;
+mod stats;
 
 pub use atomic::{write_atomic, write_atomic_with};
 pub use dataset::{load_decisions, write_dataset};
@@ -15,7 +17,9 @@ pub use decision::{decode_image, encode_png, Decision};
 pub use error::DataError;
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{read_scored, validate_scored, write_scored, ScoredDecision, ScoredError};
+pub use show::{fact_lines, show_decisions};
 pub use sim::{
     audit, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir, AuditReport, EventMix,
     MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SceneOutput, SimConfig,
 };
+pub use stats::{dataset_stats, DatasetStats, Share, Summary};

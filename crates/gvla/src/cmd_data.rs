@@ -1,8 +1,107 @@
-//! `gvla data` (being built; see the issue that owns it).
+//! `gvla data`: import logs recorded elsewhere, summarise a dataset, draw decisions.
+
+use anyhow::Context;
+use std::path::PathBuf;
 
 #[derive(clap::Args, Debug, Clone)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub cmd: DataCmd,
+}
 
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("`gvla data` is not built yet")
+#[derive(clap::Subcommand, Debug, Clone)]
+pub enum DataCmd {
+    /// Counts, event and manoeuvre frequencies, speed/curvature/motion distributions.
+    Stats(StatsArgs),
+    /// Draw decisions: image enlarged with history and future, facts beside.
+    Show(ShowArgs),
+    /// Import logs in the interchange layout (docs/data.md) into a decision dataset.
+    Import(ImportArgs),
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct StatsArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ShowArgs {
+    /// Dataset directory.
+    pub dir: PathBuf,
+    /// Decision ids (repeatable); without any, the first decision.
+    #[arg(long = "decision")]
+    pub decisions: Vec<String>,
+    /// Or pick decisions tagged with this event (`none`, `cut_in`, ...).
+    #[arg(long)]
+    pub event: Option<String>,
+    /// How many decisions to pick with --event (or from the start).
+    #[arg(long, default_value_t = 1)]
+    pub count: usize,
+    /// Output PNG.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ImportArgs {
+    /// Interchange directory: one folder per scene with poses.csv, frames.csv, optional meta.json.
+    #[arg(long)]
+    pub from: PathBuf,
+    /// Output dataset directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Region for scenes whose meta.json declares none.
+    #[arg(long, default_value = "imported")]
+    pub region: String,
+    /// Image width and height of the dataset (frames are resized).
+    #[arg(long, default_value_t = 96)]
+    pub image_size: u32,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.cmd {
+        DataCmd::Stats(a) => {
+            let (meta, decisions) = gvla_data::load_decisions(&a.dir)?;
+            let stats = gvla_data::dataset_stats(&meta, &decisions);
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&stats)?);
+            } else {
+                print!("{}", stats.to_text());
+            }
+            Ok(())
+        }
+        DataCmd::Show(a) => {
+            let (meta, decisions) = gvla_data::load_decisions(&a.dir)?;
+            let picked: Vec<&gvla_data::Decision> = if let Some(ev) = &a.event {
+                decisions
+                    .iter()
+                    .filter(|d| d.facts.event.as_str() == ev)
+                    .take(a.count)
+                    .collect()
+            } else if a.decisions.is_empty() {
+                decisions.iter().take(a.count).collect()
+            } else {
+                a.decisions
+                    .iter()
+                    .map(|id| {
+                        decisions
+                            .iter()
+                            .find(|d| &d.id == id)
+                            .with_context(|| format!("no decision `{id}` in {}", a.dir.display()))
+                    })
+                    .collect::<anyhow::Result<_>>()?
+            };
+            gvla_data::show_decisions(&meta, &picked, &a.out)?;
+            eprintln!("wrote {}", a.out.display());
+            Ok(())
+        }
+        DataCmd::Import(a) => {
+            let _ = a;
+            anyhow::bail!("`gvla data import` is not built yet")
+        }
+    }
 }

@@ -104,10 +104,9 @@ impl Vehicle {
     /// Lateral interval the vehicle occupies or is moving into.
     pub fn band(&self, lane_width: f64) -> (f64, f64) {
         let target = (self.lane as f64 + 0.5) * lane_width;
-        (
-            self.d.min(target) - self.width / 2.0,
-            self.d.max(target) + self.width / 2.0,
-        )
+        // A yawed box reaches further sideways than its width.
+        let half = self.width / 2.0 * self.yaw.cos() + self.length / 2.0 * self.yaw.sin().abs();
+        (self.d.min(target) - half, self.d.max(target) + half)
     }
 
     pub fn rear(&self) -> f64 {
@@ -165,6 +164,9 @@ pub(crate) struct Pedestrian {
 }
 
 pub(crate) const PED_RADIUS: f64 = 0.35;
+
+/// Largest heading relative to the road during a lane change (slow vehicles change slowly).
+pub(crate) const MAX_LC_YAW: f64 = 0.2;
 
 /// Quintic smoothstep and its derivative.
 pub(crate) fn smoothstep(p: f64) -> (f64, f64) {

@@ -2,7 +2,7 @@
 //! manoeuvre label, read from what it did over the next seconds.
 
 use super::agents::Constraint;
-use super::world::{overlaps, World};
+use super::world::World;
 use gvla_core::{
     AgentFact, LeadFact, LightFact, Maneuver, ObstacleFact, PedestrianFact, SceneFacts,
 };
@@ -43,7 +43,11 @@ pub(crate) fn scene_facts(w: &World) -> SceneFacts {
             speed_mps: o.v,
             lane_offset: w.road.lane_at(o.s, o.d) - lane,
             braking: o.braking(),
-            cutting_in: o.lc.is_some() && overlaps(o.band(lw), ego.band(lw)),
+            // Moving into the ego's lane from another, level with or ahead of the ego.
+            cutting_in: o.lc.is_some()
+                && o.lane == ego.lane
+                && (o.d - ego.d).abs() > 0.5
+                && o.front() > ego.rear(),
         })
         .filter(|a| a.lane_offset.abs() <= 1)
         .collect();

@@ -76,9 +76,14 @@ fn incentive(world: &World, i: usize, lane: i32, a_now: f64, mandatory: bool) ->
     let (a_new, _) = world.accel_in(i, band);
     if let Some((j, gap)) = world.leader_in(i, band) {
         let o = &world.vehicles[j];
-        if gap < p.min_lead_gap
-            || (me.ego && o.v < me.v && (me.v - o.v).powi(2) / (2.0 * (gap - 2.0).max(0.1)) > 1.5)
-        {
+        // Kinematic braking the changer would need behind its new leader.
+        let need = if o.v < me.v {
+            (me.v - o.v).powi(2) / (2.0 * (gap - 2.0).max(0.1))
+        } else {
+            0.0
+        };
+        let limit = if me.ego { 1.5 } else { p.b_safe };
+        if gap < p.min_lead_gap || need > limit {
             return None;
         }
     }

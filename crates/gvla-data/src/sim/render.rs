@@ -100,7 +100,7 @@ pub(crate) fn render(world: &World, cfg: &RasterConfig, marks: &MarkingStyle) ->
     vehicles(&mut v);
     for p in &world.peds {
         let (bx, by) = v.body(p.s, p.d);
-        v.canvas.fill_disc(bx, by, 0.6, PED);
+        v.canvas.fill_disc(bx, by, 0.8, PED);
     }
     v.canvas.finish()
 }
@@ -118,20 +118,20 @@ fn road_surface(v: &mut View<'_>, m: &MarkingStyle) {
     }
     let (ramp_lo, ramp_hi) = road.ramp.map_or((0.0, 0.0), |r| (r.s_start, r.s_end));
     // Right edge (interrupted where the ramp joins).
-    v.strip(lo, ramp_lo.max(lo), 0.1, 0.35, m.right_edge);
-    v.strip(ramp_hi.max(lo), hi, 0.1, 0.35, m.right_edge);
+    v.strip(lo, ramp_lo.max(lo), 0.1, 0.5, m.right_edge);
+    v.strip(ramp_hi.max(lo), hi, 0.1, 0.5, m.right_edge);
     if m.double_left_edge {
-        v.strip(lo, hi, w - 0.35, w - 0.1, m.left_edge);
-        v.strip(lo, hi, w - 0.8, w - 0.55, m.left_edge);
+        v.strip(lo, hi, w - 0.5, w - 0.1, m.left_edge);
+        v.strip(lo, hi, w - 1.2, w - 0.8, m.left_edge);
     } else {
-        v.strip(lo, hi, w - 0.35, w - 0.1, m.left_edge);
+        v.strip(lo, hi, w - 0.5, w - 0.1, m.left_edge);
     }
     for i in 1..lanes {
         v.dashed(
             lo,
             hi,
             i as f64 * lw,
-            0.15,
+            0.22,
             (m.dash_m, m.gap_m),
             m.lane_line,
         );

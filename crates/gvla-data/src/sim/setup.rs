@@ -191,6 +191,29 @@ pub(crate) fn insert_ego(world: &mut World, lane: i32) {
         .min(((lead_gap - 3.0) / 1.5).max(0.0));
     let ego = make_ego(&world.road, lane, v);
     world.vehicles.insert(0, ego);
+    settle_speeds(&mut world.vehicles, lw);
+}
+
+/// Caps every vehicle's speed, front to back per lane, at what its gap allows: the IDM
+/// equilibrium and a closing speed it can shed at 2 m/s². Without it, fast followers would
+/// start right behind a slower ego.
+fn settle_speeds(vs: &mut [Vehicle], lw: f64) {
+    let mut order: Vec<usize> = (0..vs.len()).collect();
+    order.sort_by(|&a, &b| vs[b].s.total_cmp(&vs[a].s));
+    for (k, &f) in order.iter().enumerate() {
+        let band = vs[f].band(lw);
+        let lead = order[..k]
+            .iter()
+            .rev()
+            .copied()
+            .find(|&l| super::world::overlaps(band, vs[l].band(lw)));
+        if let Some(l) = lead {
+            let gap = (vs[l].rear() - vs[f].front() - vs[f].idm.s0).max(0.0);
+            let eq = gap / vs[f].idm.t;
+            let closing = vs[l].v + (2.0 * 2.0 * gap).sqrt();
+            vs[f].v = vs[f].v.min(eq).min(closing);
+        }
+    }
 }
 
 fn overlap_lane(v: &Vehicle, c: f64, lw: f64) -> bool {

@@ -2,7 +2,7 @@
 //! lights, crosswalks and pedestrians; lane-change progress; expert collision counting.
 
 use super::agents::{
-    smoothstep, Constraint, Idm, Obstacle, Pedestrian, Vehicle, MAX_DECEL, PED_RADIUS,
+    smoothstep, Constraint, Idm, Obstacle, Pedestrian, Vehicle, MAX_DECEL, MAX_LC_YAW, PED_RADIUS,
 };
 use super::road::Road;
 use gvla_core::LightState;
@@ -310,7 +310,11 @@ impl World {
             }
             if let Some(mut lc) = v.lc {
                 // Lateral motion slows with the vehicle, so nobody slides sideways at standstill.
-                let rate = (v.v / 3.0).min(1.0) / lc.duration;
+                let span = (lc.to_d - lc.from_d).abs().max(1e-6);
+                let (_, df_now) = smoothstep(lc.progress);
+                // Progress rate so that the lateral speed stays within tan(MAX_LC_YAW) · v.
+                let cap = v.v * MAX_LC_YAW.tan() / (span * df_now.max(0.3));
+                let rate = (1.0 / lc.duration).min(cap);
                 lc.progress = (lc.progress + rate * dt).min(1.0);
                 let (f, df) = smoothstep(lc.progress);
                 v.d = lc.from_d + (lc.to_d - lc.from_d) * f;
@@ -342,24 +346,44 @@ impl World {
         let mut hits = Vec::new();
         for o in &self.vehicles[1..] {
             if (o.s - ego.s).abs() < 12.0 && obb_overlap(&ego, o) {
-                hits.push(format!("vehicle {}", o.id));
+                let what = if o.cutting_in {
+                    "cutting-in "
+                } else if o.lc.is_some() {
+                    "lane-changing "
+                } else {
+                    ""
+                };
+                hits.push(format!(
+                    "{what}vehicle {} at t={:.2}s (ego s={:.1} d={:.2} v={:.1} lc={}; other s={:.1} d={:.2} v={:.1} lane {})",
+                    o.id, self.t, ego.s, ego.d, ego.v, ego.lc.is_some(), o.s, o.d, o.v, o.lane
+                ));
             }
         }
         let ego_box = corners(ego.s, ego.d, ego.length, ego.width, ego.yaw);
         for (k, o) in self.obstacles.iter().enumerate() {
             let b = [(o.s0, o.d0), (o.s1, o.d0), (o.s1, o.d1), (o.s0, o.d1)];
             if sat(&ego_box, &b) {
-                hits.push(format!("obstacle {k}"));
+                hits.push(format!(
+                    "{} {k} at t={:.2}s (ego v={:.1})",
+                    o.kind.as_str(),
+                    self.t,
+                    ego.v
+                ));
             }
         }
         for (k, p) in self.peds.iter().enumerate() {
             let b = corners(p.s, p.d, 2.0 * PED_RADIUS, 2.0 * PED_RADIUS, 0.0);
             if sat(&ego_box, &b) {
-                hits.push(format!("pedestrian {k}"));
+                hits.push(format!(
+                    "pedestrian {k} at t={:.2}s (ego v={:.1})",
+                    self.t, ego.v
+                ));
             }
         }
+        // One entry per other party: the first contact.
         for h in hits {
-            if !self.collisions.contains(&h) {
+            let party: String = h.split(" at t=").next().unwrap_or("").to_string();
+            if !self.collisions.iter().any(|c| c.starts_with(&party)) {
                 self.collisions.push(h);
             }
         }
