@@ -62,6 +62,8 @@ pub struct ImportInfo {
     pub from: String,
     /// Region used for scenes whose `meta.json` declares none.
     pub default_region: String,
+    /// The free-form `tags` of each scene's `meta.json`, by scene.
+    pub scene_tags: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
 /// The contents of `meta.json`.

@@ -100,8 +100,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         }
         DataCmd::Import(a) => {
-            let _ = a;
-            anyhow::bail!("`gvla data import` is not built yet")
+            let cfg = gvla_data::ImportConfig {
+                image_width: a.image_size,
+                image_height: a.image_size,
+                default_region: a.region.clone(),
+                ..gvla_data::ImportConfig::default()
+            };
+            let meta = gvla_data::import_logs(&a.from, &a.out, &cfg)?;
+            eprintln!(
+                "imported {} decisions from {} scenes ({}) into {}",
+                meta.decisions,
+                meta.scenes,
+                meta.region,
+                a.out.display()
+            );
+            Ok(())
         }
     }
 }

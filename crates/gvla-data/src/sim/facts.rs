@@ -76,7 +76,7 @@ pub(crate) fn scene_facts(w: &World) -> SceneFacts {
     let obstacles = w
         .obstacles
         .iter()
-        .filter(|o| o.s1 > ego.s && o.s0 - ego.s < 120.0)
+        .filter(|o| o.s1 > ego.rear() && o.s0 - ego.s < 120.0)
         .map(|o| ObstacleFact {
             kind: o.kind.as_str().to_string(),
             ahead_m: o.s0 - ego.s,

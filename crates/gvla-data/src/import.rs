@@ -1,0 +1,350 @@
+//! `gvla data import`: logs recorded elsewhere → the decision dataset. The interchange layout
+//! (one folder per scene) is documented in `docs/data.md`:
+//!
+//! ```text
+//! FROM/<scene>/poses.csv   t,x,y,heading   (s, m, m, rad; world frame; ≥ 4 Hz; t increasing)
+//! FROM/<scene>/frames.csv  t,path          (PNG/JPEG, path relative to the scene folder)
+//! FROM/<scene>/meta.json   {"region": "de", "tags": {...}}   (optional)
+//! ```
+//!
+//! Everything is parsed and checked before anything is written; the first bad row aborts the
+//! import with an error naming the file and line, and leaves no output behind.
+
+use crate::decision::encode_png;
+use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo, SCHEMA_VERSION};
+use gvla_core::{sample_decisions, Horizons, Maneuver, Pose, PoseLog, SceneFacts};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Largest gap allowed between two pose samples (4 Hz with some jitter), s.
+const MAX_POSE_GAP_S: f64 = 0.3;
+/// Largest distance between a decision time and the frame used for it, s.
+const MAX_FRAME_OFFSET_S: f64 = 0.5;
+
+/// Import settings (saved in `meta.json` under `import`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ImportConfig {
+    pub horizons: Horizons,
+    pub image_width: u32,
+    pub image_height: u32,
+    /// Region for scenes whose `meta.json` declares none.
+    pub default_region: String,
+}
+
+impl Default for ImportConfig {
+    fn default() -> Self {
+        Self {
+            horizons: Horizons::default(),
+            image_width: 96,
+            image_height: 96,
+            default_region: "imported".into(),
+        }
+    }
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(default)]
+struct SceneMeta {
+    region: Option<String>,
+    tags: Option<serde_json::Value>,
+}
+
+fn csv_err(path: &Path, line: usize, message: impl Into<String>) -> DataError {
+    DataError::Csv {
+        path: path.into(),
+        line,
+        message: message.into(),
+    }
+}
+
+/// Reads a CSV with exactly the given header; returns (line number, fields) per data row.
+fn read_csv(path: &Path, header: &[&str]) -> Result<Vec<(usize, Vec<String>)>, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let (_, head) = lines.next().ok_or_else(|| csv_err(path, 1, "empty file"))?;
+    let got: Vec<String> = head
+        .split(',')
+        .map(|s| s.trim().to_ascii_lowercase())
+        .collect();
+    if got != header {
+        return Err(csv_err(
+            path,
+            1,
+            format!("header must be `{}`, got `{head}`", header.join(",")),
+        ));
+    }
+    lines
+        .map(|(i, l)| {
+            let f: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
+            if f.len() != header.len() {
+                return Err(csv_err(
+                    path,
+                    i + 1,
+                    format!("expected {} fields, got {}", header.len(), f.len()),
+                ));
+            }
+            Ok((i + 1, f))
+        })
+        .collect()
+}
+
+fn number(path: &Path, line: usize, column: &str, s: &str) -> Result<f64, DataError> {
+    let v: f64 = s.parse().map_err(|_| {
+        csv_err(
+            path,
+            line,
+            format!("column `{column}`: `{s}` is not a number"),
+        )
+    })?;
+    if !v.is_finite() {
+        return Err(csv_err(
+            path,
+            line,
+            format!("column `{column}`: {s} is not finite"),
+        ));
+    }
+    Ok(v)
+}
+
+fn read_poses(path: &Path) -> Result<PoseLog, DataError> {
+    let rows = read_csv(path, &["t", "x", "y", "heading"])?;
+    let (mut ts, mut poses) = (
+        Vec::with_capacity(rows.len()),
+        Vec::with_capacity(rows.len()),
+    );
+    let mut prev: Option<f64> = None;
+    for (line, f) in &rows {
+        let t = number(path, *line, "t", &f[0])?;
+        if let Some(p) = prev {
+            if t <= p {
+                return Err(csv_err(
+                    path,
+                    *line,
+                    format!("t = {t} is not after the previous row's {p}"),
+                ));
+            }
+            if t - p > MAX_POSE_GAP_S {
+                return Err(csv_err(
+                    path,
+                    *line,
+                    format!(
+                        "gap of {:.3} s since the previous row: the log must be at least 4 Hz",
+                        t - p
+                    ),
+                ));
+            }
+        }
+        prev = Some(t);
+        ts.push(t);
+        let (x, y) = (
+            number(path, *line, "x", &f[1])?,
+            number(path, *line, "y", &f[2])?,
+        );
+        poses.push(Pose::new(x, y, number(path, *line, "heading", &f[3])?));
+    }
+    PoseLog::new(ts, poses).map_err(|e| csv_err(path, rows.len() + 1, e.to_string()))
+}
+
+struct Frame {
+    t: f64,
+    line: usize,
+    path: PathBuf,
+}
+
+fn read_frames(path: &Path, scene_dir: &Path) -> Result<Vec<Frame>, DataError> {
+    let rows = read_csv(path, &["t", "path"])?;
+    let mut out: Vec<Frame> = Vec::with_capacity(rows.len());
+    for (line, f) in rows {
+        let t = number(path, line, "t", &f[0])?;
+        if out.last().is_some_and(|p| t <= p.t) {
+            return Err(csv_err(
+                path,
+                line,
+                format!("t = {t} is not after the previous row"),
+            ));
+        }
+        if f[1].is_empty() {
+            return Err(csv_err(path, line, "empty `path`"));
+        }
+        out.push(Frame {
+            t,
+            line,
+            path: scene_dir.join(&f[1]),
+        });
+    }
+    if out.is_empty() {
+        return Err(csv_err(path, 2, "no frames"));
+    }
+    Ok(out)
+}
+
+fn load_frame(frames_csv: &Path, f: &Frame, cfg: &ImportConfig) -> Result<Vec<u8>, DataError> {
+    let bytes = std::fs::read(&f.path).map_err(|e| {
+        csv_err(
+            frames_csv,
+            f.line,
+            format!("frame {}: {e}", f.path.display()),
+        )
+    })?;
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| {
+            csv_err(
+                frames_csv,
+                f.line,
+                format!("frame {}: {e}", f.path.display()),
+            )
+        })?
+        .to_rgb8();
+    let img = image::imageops::resize(
+        &img,
+        cfg.image_width,
+        cfg.image_height,
+        image::imageops::FilterType::Triangle,
+    );
+    encode_png(&img)
+}
+
+/// Speed at grid index i from the neighbouring grid poses.
+fn grid_speed(grid: &[Pose], i: usize, dt: f64) -> f64 {
+    let (a, b) = (i.saturating_sub(1), (i + 1).min(grid.len() - 1));
+    if a == b {
+        return 0.0;
+    }
+    (grid[b].x - grid[a].x).hypot(grid[b].y - grid[a].y) / ((b - a) as f64 * dt)
+}
+
+/// Facts a pose log alone supports: speed, curvature and a kinematic manoeuvre label.
+fn log_facts(grid: &[Pose], i: usize, h: &Horizons) -> SceneFacts {
+    let v = grid_speed(grid, i, h.dt_s);
+    let j = (i + 1).min(grid.len() - 1);
+    let dtheta = gvla_core::wrap_angle(grid[j].theta - grid[i].theta);
+    let ds = (grid[j].x - grid[i].x).hypot(grid[j].y - grid[i].y);
+    let steps3 = ((3.0 / h.dt_s).round() as usize).min(grid.len() - 1 - i);
+    let v3 = grid_speed(grid, i + steps3, h.dt_s);
+    let stops =
+        (i..=(i + h.future_steps).min(grid.len() - 1)).any(|k| grid_speed(grid, k, h.dt_s) < 0.5);
+    let maneuver = if stops {
+        Maneuver::Stop
+    } else if v3 < v - 2.0 {
+        Maneuver::SlowDown
+    } else {
+        Maneuver::KeepLane
+    };
+    SceneFacts {
+        ego_speed_mps: v,
+        curvature: if ds > 1e-3 { dtheta / ds } else { 0.0 },
+        maneuver,
+        ..SceneFacts::default()
+    }
+}
+
+fn import_scene(
+    dir: &Path,
+    name: &str,
+    cfg: &ImportConfig,
+) -> Result<(String, Option<serde_json::Value>, Vec<Decision>), DataError> {
+    let meta_path = dir.join("meta.json");
+    let meta: SceneMeta = if meta_path.exists() {
+        let text = std::fs::read_to_string(&meta_path).map_err(|e| DataError::io(&meta_path, e))?;
+        serde_json::from_str(&text).map_err(|e| DataError::Json {
+            path: meta_path.clone(),
+            source: e,
+        })?
+    } else {
+        SceneMeta::default()
+    };
+    let region = meta.region.unwrap_or_else(|| cfg.default_region.clone());
+    let log = read_poses(&dir.join("poses.csv"))?;
+    let frames_csv = dir.join("frames.csv");
+    let frames = read_frames(&frames_csv, dir)?;
+    let (t0, grid) = log.resample(cfg.horizons.dt_s)?;
+    let mut out = Vec::new();
+    for (k, w) in sample_decisions(&grid, t0, &cfg.horizons)
+        .into_iter()
+        .enumerate()
+    {
+        let f = frames
+            .iter()
+            .min_by(|a, b| (a.t - w.t_s).abs().total_cmp(&(b.t - w.t_s).abs()))
+            .ok_or_else(|| csv_err(&frames_csv, 2, "no frames"))?;
+        if (f.t - w.t_s).abs() > MAX_FRAME_OFFSET_S {
+            return Err(csv_err(&frames_csv, f.line, format!("missing frame: none within {MAX_FRAME_OFFSET_S} s of decision time {:.2} s (nearest {:.2} s)", w.t_s, f.t)));
+        }
+        out.push(Decision {
+            id: format!("{name}-{k:02}"),
+            scene_id: name.to_string(),
+            region: region.clone(),
+            t_s: w.t_s,
+            facts: log_facts(&grid, w.grid_index, &cfg.horizons),
+            history: w.history,
+            future: w.future,
+            image_png: load_frame(&frames_csv, f, cfg)?,
+        });
+    }
+    Ok((region, meta.tags, out))
+}
+
+/// Imports every scene folder of `from` (sorted by name) into a dataset at `out`.
+pub fn import_logs(from: &Path, out: &Path, cfg: &ImportConfig) -> Result<DatasetMeta, DataError> {
+    cfg.horizons.validate()?;
+    if cfg.image_width == 0
+        || cfg.image_height == 0
+        || cfg.image_width > 1024
+        || cfg.image_height > 1024
+    {
+        return Err(DataError::Config("image size must be in 1..=1024".into()));
+    }
+    let mut scenes: Vec<(String, PathBuf)> = std::fs::read_dir(from)
+        .map_err(|e| DataError::io(from, e))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
+        .collect();
+    scenes.sort();
+    if scenes.is_empty() {
+        return Err(DataError::schema(
+            from,
+            "no scene folders (expected <scene>/poses.csv and <scene>/frames.csv)",
+        ));
+    }
+    let mut decisions = Vec::new();
+    let mut regions = std::collections::BTreeSet::new();
+    let mut tags = BTreeMap::new();
+    for (name, dir) in &scenes {
+        let (region, t, d) = import_scene(dir, name, cfg)?;
+        regions.insert(region);
+        if let Some(t) = t {
+            tags.insert(name.clone(), t);
+        }
+        decisions.extend(d);
+    }
+    let region = if regions.len() == 1 {
+        regions.into_iter().next().unwrap_or_default()
+    } else {
+        "mixed".into()
+    };
+    let meta = DatasetMeta {
+        schema_version: SCHEMA_VERSION,
+        source: "import".into(),
+        region,
+        horizons: cfg.horizons.clone(),
+        image_width: cfg.image_width,
+        image_height: cfg.image_height,
+        seed: None,
+        scenes: scenes.len(),
+        decisions: decisions.len(),
+        generator: None,
+        import: Some(ImportInfo {
+            from: from.display().to_string(),
+            default_region: cfg.default_region.clone(),
+            scene_tags: tags,
+        }),
+    };
+    write_dataset(out, &meta, &decisions)?;
+    Ok(meta)
+}

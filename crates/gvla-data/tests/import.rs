@@ -1,0 +1,181 @@
+//! The log importer: an analytic circle logged at 30 Hz imports to its analytic waypoints;
+//! bad input fails naming file and line and leaves no output.
+
+use gvla_data::{import_logs, load_decisions, ImportConfig};
+use std::fmt::Write as _;
+use std::path::Path;
+
+const R: f64 = 25.0;
+const V: f64 = 12.0;
+
+/// Writes one scene folder: a counter-clockwise circle at constant speed, frames at 10 Hz.
+fn write_scene(dir: &Path, hz: f64, secs: f64) {
+    std::fs::create_dir_all(dir.join("img")).unwrap();
+    let mut poses = String::from("t,x,y,heading\n");
+    let n = (secs * hz).round() as usize;
+    for i in 0..=n {
+        let t = i as f64 / hz;
+        let phi = V / R * t;
+        let heading = gvla_core::wrap_angle(phi + std::f64::consts::FRAC_PI_2);
+        writeln!(
+            poses,
+            "{t:.6},{:.6},{:.6},{heading:.6}",
+            R * phi.cos(),
+            R * phi.sin()
+        )
+        .unwrap();
+    }
+    std::fs::write(dir.join("poses.csv"), poses).unwrap();
+    let mut frames = String::from("t,path\n");
+    for k in 0..=(secs * 10.0) as usize {
+        let name = format!("img/{k:04}.png");
+        let img = image::RgbImage::from_pixel(40, 30, image::Rgb([(k * 5 % 256) as u8, 80, 160]));
+        img.save(dir.join(&name)).unwrap();
+        writeln!(frames, "{:.3},{name}", k as f64 / 10.0).unwrap();
+    }
+    std::fs::write(dir.join("frames.csv"), frames).unwrap();
+}
+
+#[test]
+fn circle_logged_at_30hz_imports_to_analytic_waypoints() {
+    let from = tempfile::tempdir().unwrap();
+    write_scene(&from.path().join("scene-a"), 30.0, 20.0);
+    write_scene(&from.path().join("scene-b"), 7.0, 12.0);
+    std::fs::write(
+        from.path().join("scene-b/meta.json"),
+        r#"{"region": "de", "tags": {"weather": "rain"}}"#,
+    )
+    .unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let meta = import_logs(from.path(), out.path(), &ImportConfig::default()).unwrap();
+    assert_eq!(meta.region, "mixed");
+    let (_, decisions) = load_decisions(out.path()).unwrap();
+    let a: Vec<_> = decisions
+        .iter()
+        .filter(|d| d.scene_id == "scene-a")
+        .collect();
+    let b: Vec<_> = decisions
+        .iter()
+        .filter(|d| d.scene_id == "scene-b")
+        .collect();
+    assert_eq!(a.len(), 13);
+    assert_eq!(b.len(), 5, "12 s: decisions at t = 2..6 s");
+    assert!(a.iter().all(|d| d.region == "imported") && b.iter().all(|d| d.region == "de"));
+    let w = V / R;
+    for d in &decisions {
+        for (k, u) in d.future.iter().enumerate() {
+            let tau = (k + 1) as f64 * 0.25;
+            let (ex, ey) = (R * (w * tau).sin(), R * (1.0 - (w * tau).cos()));
+            assert!(
+                (u.dx - ex).hypot(u.dy - ey) < 0.01,
+                "{} future {k}: {u:?}",
+                d.id
+            );
+        }
+        assert!(
+            (d.facts.ego_speed_mps - V).abs() < 0.05,
+            "{}",
+            d.facts.ego_speed_mps
+        );
+        assert!((d.facts.curvature - 1.0 / R).abs() < 1e-3);
+        let img = d.image().unwrap();
+        assert_eq!((img.width(), img.height()), (96, 96));
+        // The frame nearest t: frame index 10·t, red channel 5·index.
+        let k = (d.t_s * 10.0).round() as usize;
+        assert_eq!(img.get_pixel(48, 48).0[0], (k * 5 % 256) as u8, "{}", d.id);
+    }
+    let tags = &meta.import.unwrap().scene_tags;
+    assert_eq!(tags["scene-b"]["weather"], "rain");
+}
+
+/// Runs an import that must fail; returns its message and checks that nothing was written.
+fn failing_import(from: &Path) -> String {
+    let out = tempfile::tempdir().unwrap();
+    let target = out.path().join("ds");
+    let err = import_logs(from, &target, &ImportConfig::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        !target.exists(),
+        "a failed import left {}",
+        target.display()
+    );
+    err
+}
+
+fn replace_line(path: &Path, line: usize, with: &str) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    lines[line - 1] = with.to_string();
+    std::fs::write(path, lines.join("\n")).unwrap();
+}
+
+#[test]
+fn nan_in_poses_names_file_and_line() {
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("s");
+    write_scene(&scene, 30.0, 20.0);
+    replace_line(&scene.join("poses.csv"), 101, "3.333333,NaN,1.0,0.5");
+    let err = failing_import(from.path());
+    assert!(
+        err.contains("poses.csv") && err.contains("line 101") && err.contains("`x`"),
+        "{err}"
+    );
+}
+
+#[test]
+fn non_increasing_time_names_file_and_line() {
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("s");
+    write_scene(&scene, 30.0, 20.0);
+    replace_line(&scene.join("poses.csv"), 51, "1.0,0.0,0.0,0.0");
+    let err = failing_import(from.path());
+    assert!(
+        err.contains("poses.csv") && err.contains("line 51") && err.contains("not after"),
+        "{err}"
+    );
+}
+
+#[test]
+fn missing_frame_file_names_file_and_line() {
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("s");
+    write_scene(&scene, 30.0, 20.0);
+    // Frame at t = 5.0 s (line 52 of frames.csv) is used by the decision at t = 5 s.
+    std::fs::remove_file(scene.join("img/0050.png")).unwrap();
+    let err = failing_import(from.path());
+    assert!(
+        err.contains("frames.csv") && err.contains("line 52") && err.contains("0050.png"),
+        "{err}"
+    );
+}
+
+#[test]
+fn frames_too_far_from_a_decision_are_reported() {
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("s");
+    write_scene(&scene, 30.0, 20.0);
+    std::fs::write(
+        scene.join("frames.csv"),
+        "t,path\n0.0,img/0000.png\n19.0,img/0190.png\n",
+    )
+    .unwrap();
+    let err = failing_import(from.path());
+    assert!(
+        err.contains("frames.csv") && err.contains("missing frame"),
+        "{err}"
+    );
+}
+
+#[test]
+fn too_slow_log_and_bad_header_are_refused() {
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("s");
+    write_scene(&scene, 2.0, 20.0);
+    let err = failing_import(from.path());
+    assert!(err.contains("4 Hz") && err.contains("line 3"), "{err}");
+    write_scene(&scene, 30.0, 20.0);
+    replace_line(&scene.join("poses.csv"), 1, "time,x,y,yaw");
+    let err = failing_import(from.path());
+    assert!(err.contains("header") && err.contains("line 1"), "{err}");
+}
