@@ -1,4 +1,5 @@
 //! Dataset round trip, determinism and bad-input errors.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
 use gvla_data::{
     load_decisions, simulate_to_dir, write_dataset, DataError, Region, SimConfig, DECISIONS_FILE,

@@ -1,5 +1,6 @@
 //! The log importer: an analytic circle logged at 30 Hz imports to its analytic waypoints;
 //! bad input fails naming file and line and leaves no output.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
 use gvla_data::{import_logs, load_decisions, ImportConfig};
 use std::fmt::Write as _;

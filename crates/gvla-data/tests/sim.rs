@@ -1,5 +1,6 @@
 //! The scenario generator: the expert never collides, scenes are deterministic and
 //! order-independent, regions differ, facts agree with the event tags and the images.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
 use gvla_core::{EventKind, LightState};
 use gvla_data::{
