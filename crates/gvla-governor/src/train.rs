@@ -205,7 +205,22 @@ fn probabilities(t: &MlpTensors, x: &Tensor) -> Result<Vec<f64>, GovernorError> 
 
 /// Trains r_φ on the training region (module docs) and calibrates α at
 /// `cfg.target_fpr` on the held-out validation scenes.
+///
+/// Runs inside a one-thread rayon pool: candle splits every gemm over all cores, and for
+/// these matrix sizes the split costs more than it gains — measured 3× slower at d = 2560
+/// and 15× at d = 64 on the shared 2-core machine (BENCHMARKS.md). Results are identical.
 pub fn train_governor(
+    train: &[ScoredDecision],
+    cfg: &GovernorConfig,
+    progress: bool,
+) -> Result<(Governor, TrainReport), GovernorError> {
+    match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
+        Ok(pool) => pool.install(|| train_inner(train, cfg, progress)),
+        Err(_) => train_inner(train, cfg, progress),
+    }
+}
+
+fn train_inner(
     train: &[ScoredDecision],
     cfg: &GovernorConfig,
     progress: bool,

@@ -119,6 +119,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn train(a: TrainArgs) -> anyhow::Result<()> {
+    // candle splits every gemm over all cores; for the governor's sizes that is up to 3×
+    // slower than one thread (BENCHMARKS.md). Set before any thread exists; a user's
+    // RAYON_NUM_THREADS wins.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     let mut cfg: GovernorConfig = match &a.config {
         Some(p) => serde_json::from_slice(
             &std::fs::read(p).with_context(|| format!("reading {}", p.display()))?,
