@@ -4,11 +4,12 @@
 //! repetitions of one run, so ratios compare like with like on a noisy machine.
 
 use crate::hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy};
-use crate::output::RouteMode;
+use crate::output::{HybridOutput, RouteMode};
 use crate::HybridError;
 use gvla_core::{median, Context};
-use gvla_policy::Mode;
+use gvla_policy::{DecodeOptions, Mode, PlanOutput, Policy, PolicyError};
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Medians in milliseconds (shares and ratios are unitless).
@@ -88,6 +89,117 @@ struct Samples {
     fresh: Vec<f64>,
     no_reuse: Vec<f64>,
     reasoning: Vec<f64>,
+    equal: usize,
+    fallbacks: usize,
+    fresh_failures: usize,
+    first_failure: Option<String>,
+}
+
+/// The models one measurement runs.
+struct Setup<'a> {
+    lazy: &'a HybridPolicy,
+    eager: &'a HybridPolicy,
+    slow_model: Arc<dyn Policy>,
+    opts: DecodeOptions,
+}
+
+impl Samples {
+    /// Every measurement on one context, in a fixed interleaved order.
+    fn measure(
+        &mut self,
+        st: &Setup<'_>,
+        ctx: &Context,
+        first_rep: bool,
+    ) -> Result<(), HybridError> {
+        let (lazy, opts) = (st.lazy, &st.opts);
+        let t = Instant::now();
+        lazy.base()
+            .plan(ctx, Mode::Fast, opts)
+            .map_err(HybridError::Base)?;
+        self.raw_fast.push(ms_since(t));
+
+        let fast = lazy.plan(ctx, RouteMode::Fast, None)?;
+        self.hybrid_fast.push(fast.timings.total_ms);
+        self.governor.push(fast.timings.governor_ms);
+        self.share
+            .push(ratio(fast.timings.governor_ms, fast.timings.total_ms));
+
+        let routed = lazy.plan(ctx, RouteMode::Slow, None)?;
+        let rt = &routed.timings;
+        self.routed.push(rt.total_ms);
+        self.attempt
+            .push(rt.prefill_ms + rt.governor_ms + rt.decode_slow_ms.unwrap_or(0.0));
+        self.eager
+            .push(st.eager.plan(ctx, RouteMode::Slow, None)?.timings.total_ms);
+
+        let t = Instant::now();
+        let fresh = st.slow_model.plan(ctx, Mode::Slow, opts);
+        self.fresh.push(ms_since(t));
+
+        let t = Instant::now();
+        {
+            let pre = lazy.base().prefill(ctx).map_err(HybridError::Base)?;
+            lazy.router().score(pre.embedding())?;
+        }
+        // Same outcome as `fresh` (greedy); only its time is of interest here.
+        let _ = st.slow_model.plan(ctx, Mode::Slow, opts);
+        self.no_reuse.push(ms_since(t));
+
+        if first_rep {
+            self.outcome(&routed, &fresh);
+        }
+        Ok(())
+    }
+
+    fn outcome(&mut self, routed: &HybridOutput, fresh: &Result<PlanOutput, PolicyError>) {
+        self.fallbacks += usize::from(routed.fallback.is_some());
+        self.reasoning.push(routed.tokens.reasoning as f64);
+        let same = match fresh {
+            Ok(f) => {
+                routed.fallback.is_none()
+                    && f.waypoints == routed.waypoints
+                    && f.reasoning == routed.reasoning
+            }
+            Err(e) => {
+                self.fresh_failures += 1;
+                self.first_failure.get_or_insert_with(|| e.to_string());
+                routed
+                    .fallback
+                    .as_ref()
+                    .is_some_and(|f| f.detail == e.to_string())
+            }
+        };
+        self.equal += usize::from(same);
+    }
+
+    fn report(self, lazy: &HybridPolicy, contexts: usize, reps: usize) -> BenchReport {
+        let m = |v: &[f64]| median(v).unwrap_or(f64::NAN);
+        BenchReport {
+            contexts,
+            reps,
+            policy: lazy.base().info().name,
+            slow_path: lazy.slow_path().as_str().into(),
+            raw_fast_ms: m(&self.raw_fast),
+            hybrid_fast_ms: m(&self.hybrid_fast),
+            governor_ms: m(&self.governor),
+            governor_share_of_fast: m(&self.share),
+            fast_overhead_ratio: ratio(m(&self.hybrid_fast), m(&self.raw_fast)),
+            routed_slow_ms: m(&self.routed),
+            routed_slow_attempt_ms: m(&self.attempt),
+            attempt_over_fresh: ratio(m(&self.attempt), m(&self.fresh)),
+            routed_slow_eager_ms: m(&self.eager),
+            fresh_slow_ms: m(&self.fresh),
+            routed_over_fresh: ratio(m(&self.routed), m(&self.fresh)),
+            routed_no_reuse_ms: m(&self.no_reuse),
+            reuse_over_no_reuse: ratio(m(&self.attempt), m(&self.no_reuse)),
+            eager_over_lazy: ratio(m(&self.eager), m(&self.routed)),
+            routed_equals_fresh: self.equal,
+            routed_fallbacks: self.fallbacks,
+            fresh_failures: self.fresh_failures,
+            first_failure: self.first_failure,
+            reasoning_tokens_median: m(&self.reasoning),
+        }
+    }
 }
 
 /// Runs every measurement `reps` times over `contexts`, interleaved per context.
@@ -98,96 +210,20 @@ pub fn bench_routing(
     contexts: &[Context],
     reps: usize,
 ) -> Result<BenchReport, HybridError> {
-    let slow_model = lazy.reasoner().unwrap_or(lazy.base()).clone();
-    let opts = lazy.config().decode.clone();
+    let setup = Setup {
+        lazy,
+        eager,
+        slow_model: lazy.reasoner().unwrap_or(lazy.base()).clone(),
+        opts: lazy.config().decode.clone(),
+    };
+    let reps = reps.max(1);
     let mut s = Samples::default();
-    let (mut equal, mut fallbacks, mut fresh_failures) = (0, 0, 0);
-    let mut first_failure = None;
-    for rep in 0..reps.max(1) {
+    for rep in 0..reps {
         for ctx in contexts {
-            let t = Instant::now();
-            lazy.base()
-                .plan(ctx, Mode::Fast, &opts)
-                .map_err(HybridError::Base)?;
-            s.raw_fast.push(ms_since(t));
-
-            let fast = lazy.plan(ctx, RouteMode::Fast, None)?;
-            s.hybrid_fast.push(fast.timings.total_ms);
-            s.governor.push(fast.timings.governor_ms);
-            s.share
-                .push(ratio(fast.timings.governor_ms, fast.timings.total_ms));
-
-            let routed = lazy.plan(ctx, RouteMode::Slow, None)?;
-            s.routed.push(routed.timings.total_ms);
-            let t = &routed.timings;
-            s.attempt
-                .push(t.prefill_ms + t.governor_ms + t.decode_slow_ms.unwrap_or(0.0));
-            s.eager
-                .push(eager.plan(ctx, RouteMode::Slow, None)?.timings.total_ms);
-
-            let t = Instant::now();
-            let fresh = slow_model.plan(ctx, Mode::Slow, &opts);
-            s.fresh.push(ms_since(t));
-            let t = Instant::now();
-            {
-                let pre = lazy.base().prefill(ctx).map_err(HybridError::Base)?;
-                lazy.router().score(pre.embedding())?;
-            }
-            // Same outcome as `fresh` (greedy); only its time is of interest here.
-            let _ = slow_model.plan(ctx, Mode::Slow, &opts);
-            s.no_reuse.push(ms_since(t));
-
-            if rep == 0 {
-                fallbacks += usize::from(routed.fallback.is_some());
-                s.reasoning.push(routed.tokens.reasoning as f64);
-                match &fresh {
-                    Ok(f) => {
-                        equal += usize::from(
-                            routed.fallback.is_none()
-                                && f.waypoints == routed.waypoints
-                                && f.reasoning == routed.reasoning,
-                        );
-                    }
-                    Err(e) => {
-                        equal += usize::from(
-                            routed
-                                .fallback
-                                .as_ref()
-                                .is_some_and(|f| f.detail == e.to_string()),
-                        );
-                        fresh_failures += 1;
-                        first_failure.get_or_insert_with(|| e.to_string());
-                    }
-                }
-            }
+            s.measure(&setup, ctx, rep == 0)?;
         }
     }
-    let m = |v: &[f64]| median(v).unwrap_or(f64::NAN);
-    Ok(BenchReport {
-        contexts: contexts.len(),
-        reps: reps.max(1),
-        policy: lazy.base().info().name,
-        slow_path: lazy.slow_path().as_str().into(),
-        raw_fast_ms: m(&s.raw_fast),
-        hybrid_fast_ms: m(&s.hybrid_fast),
-        governor_ms: m(&s.governor),
-        governor_share_of_fast: m(&s.share),
-        fast_overhead_ratio: ratio(m(&s.hybrid_fast), m(&s.raw_fast)),
-        routed_slow_ms: m(&s.routed),
-        routed_slow_attempt_ms: m(&s.attempt),
-        attempt_over_fresh: ratio(m(&s.attempt), m(&s.fresh)),
-        routed_slow_eager_ms: m(&s.eager),
-        fresh_slow_ms: m(&s.fresh),
-        routed_over_fresh: ratio(m(&s.routed), m(&s.fresh)),
-        routed_no_reuse_ms: m(&s.no_reuse),
-        reuse_over_no_reuse: ratio(m(&s.attempt), m(&s.no_reuse)),
-        eager_over_lazy: ratio(m(&s.eager), m(&s.routed)),
-        routed_equals_fresh: equal,
-        routed_fallbacks: fallbacks,
-        fresh_failures,
-        first_failure,
-        reasoning_tokens_median: m(&s.reasoning),
-    })
+    Ok(s.report(lazy, contexts.len(), reps))
 }
 
 /// A config equal to `base` but with the given fast-plan policy (for the eager/lazy pair).
