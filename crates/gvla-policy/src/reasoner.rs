@@ -47,15 +47,15 @@ impl ReasonerConfig {
         Self {
             train: TrainConfig {
                 preset: "full".into(),
-                epochs: 3,
+                epochs: 2,
                 lr: 1e-3,
                 warmup_steps: 30,
                 ..TrainConfig::full()
             },
             long_tail_quantile: 0.9,
             long_tail_repeat: 3,
-            cot_ordinary_frac: 0.15,
-            fast_frac: 0.25,
+            cot_ordinary_frac: 0.1,
+            fast_frac: 0.15,
             cot_weight: 0.5,
         }
     }
@@ -65,10 +65,9 @@ impl ReasonerConfig {
             train: TrainConfig {
                 preset: "quick".into(),
                 epochs: 2,
+                val_max: 128,
                 ..Self::full().train
             },
-            cot_ordinary_frac: 0.1,
-            fast_frac: 0.15,
             ..Self::full()
         }
     }

@@ -348,7 +348,24 @@ pub fn score_decisions(
         gvla_core::mean(&rows.iter().map(|r| r.base_ade).collect::<Vec<_>>()).unwrap_or(f64::NAN);
     let slow: Vec<f64> = rows.iter().filter_map(|r| r.slow_ade).collect();
     summary.slow_ade_mean = gvla_core::mean(&slow);
+    long_tail_summary(&rows, &mut summary);
     Ok((rows, summary))
+}
+
+/// Base vs slow ADE on this table's own long tail (base ADE ≥ its 90th percentile).
+fn long_tail_summary(rows: &[ScoredDecision], s: &mut ScoreSummary) {
+    let base: Vec<f64> = rows.iter().map(|r| r.base_ade).collect();
+    let Some(thr) = gvla_core::percentile(&base, 90.0) else {
+        return;
+    };
+    let tail: Vec<&ScoredDecision> = rows.iter().filter(|r| r.base_ade >= thr).collect();
+    s.long_tail_threshold = Some(thr);
+    s.long_tail_n = tail.len();
+    s.long_tail_base_ade = gvla_core::mean(&tail.iter().map(|r| r.base_ade).collect::<Vec<_>>());
+    let slow: Vec<f64> = tail.iter().filter_map(|r| r.slow_ade).collect();
+    if slow.len() == tail.len() {
+        s.long_tail_slow_ade = gvla_core::mean(&slow);
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -367,6 +384,11 @@ pub struct ScoreSummary {
     pub slow_ade_mean: Option<f64>,
     pub fast_latency: LatencyModel,
     pub slow_latency: Option<LatencyModel>,
+    /// The table's own long tail: base ADE ≥ its 90th percentile (the oracle's subset).
+    pub long_tail_threshold: Option<f64>,
+    pub long_tail_n: usize,
+    pub long_tail_base_ade: Option<f64>,
+    pub long_tail_slow_ade: Option<f64>,
 }
 
 /// Fills the slow columns of `rows` (matched by decision id) from `slow_rows`.

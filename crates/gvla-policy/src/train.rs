@@ -54,13 +54,13 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
-    /// The demo's default: ~0.41M parameters, 48-token fast sequences; about 6 minutes
-    /// on 2 cores for ~10k decisions.
+    /// The demo's default: 0.41M parameters, 48-token fast sequences; 3 epochs of ~9.5k
+    /// decisions (≈ 28k samples at 55–95 samples/s on 2 cores).
     pub fn full() -> Self {
         Self {
             preset: "full".into(),
             model: ModelConfig::default(),
-            epochs: 4,
+            epochs: 3,
             batch_size: 32,
             lr: 2e-3,
             min_lr_frac: 0.05,
