@@ -91,6 +91,12 @@ pub struct GovernorMeta {
     pub calibration: Calibration,
     pub config: GovernorConfig,
     pub training: TrainReport,
+    /// Where the training data came from (a table path, a demo stage…), set by the caller.
+    #[serde(default)]
+    pub provenance: Option<String>,
+    /// gvla-governor version that trained it.
+    #[serde(default)]
+    pub version: String,
 }
 
 const WEIGHTS: &str = "governor.safetensors";
@@ -156,6 +162,10 @@ impl Governor {
     }
     pub fn epsilon_90(&self) -> f64 {
         self.meta.epsilon_90
+    }
+    /// Records where the training data came from (saved in `governor.json`).
+    pub fn set_provenance(&mut self, provenance: impl Into<String>) {
+        self.meta.provenance = Some(provenance.into());
     }
     /// Replaces the threshold in use (after [`Governor::calibrate`] or a manual choice).
     pub fn set_calibration(&mut self, c: Calibration) {

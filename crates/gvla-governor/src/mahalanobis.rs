@@ -2,7 +2,7 @@
 //! Ledoit–Wolf shrinkage covariance (the estimator of `sklearn.covariance.LedoitWolf`,
 //! checked against it on committed fixtures). Higher = more anomalous.
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::linalg::{cholesky, gram, lower_inverse_transposed, matmul_f64};
@@ -62,18 +62,21 @@ impl Mahalanobis {
             }
         }
         mean.iter_mut().for_each(|m| *m /= n as f64);
-        let mut xc = Vec::with_capacity(n * d);
+        // Centred rows go to the Gram accumulator chunk by chunk: the n×d f64 copy of the
+        // data is never held at once (1 GB at n = 50 000, d = 2560).
+        let mut acc = Tensor::zeros((d, d), DType::F64, &Device::Cpu)?;
         let mut sum_sq_norm2 = 0.0; // Σ_i ||x_i||⁴, the `beta_` term of Ledoit–Wolf
-        for r in rows {
-            let start = xc.len();
-            xc.extend(r.iter().zip(&mean).map(|(&x, m)| f64::from(x) - m));
-            let sq: f64 = xc[start..].iter().map(|v| v * v).sum();
-            sum_sq_norm2 += sq * sq;
+        for chunk in rows.chunks(2048) {
+            let mut xc = Vec::with_capacity(chunk.len() * d);
+            for r in chunk {
+                let start = xc.len();
+                xc.extend(r.iter().zip(&mean).map(|(&x, m)| f64::from(x) - m));
+                let sq: f64 = xc[start..].iter().map(|v| v * v).sum();
+                sum_sq_norm2 += sq * sq;
+            }
+            acc = (acc + gram(&xc, d)?)?;
         }
-        let emp = (gram(&xc, d)? / n as f64)?
-            .flatten_all()?
-            .to_vec1::<f64>()?;
-        drop(xc);
+        let emp = (acc / n as f64)?.flatten_all()?.to_vec1::<f64>()?;
         let (cov, shrinkage) = ledoit_wolf(&emp, d, n, sum_sq_norm2);
         let l = cholesky(&cov, d).ok_or_else(|| GovernorError::Empty {
             what: "Mahalanobis: shrunk covariance is singular (all embeddings identical?)".into(),

@@ -361,6 +361,8 @@ fn train_inner(
         calibration,
         config: cfg.clone(),
         training: report.clone(),
+        provenance: None,
+        version: env!("CARGO_PKG_VERSION").to_string(),
     };
     Ok((Governor::from_parts(meta, best, mean, std)?, report))
 }
@@ -416,6 +418,8 @@ pub fn untrained_governor(d: usize, hidden: usize, seed: u64) -> Result<Governor
         calibration,
         config: cfg,
         training: report,
+        provenance: Some("untrained benchmark network".into()),
+        version: env!("CARGO_PKG_VERSION").to_string(),
     };
     let raw = Vars::init(d, hidden, seed)?.snapshot()?;
     Governor::from_parts(meta, raw, vec![0.0; d], vec![1.0; d])

@@ -106,7 +106,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let governor = match &a.governor {
         Some(p) => Governor::load(p)?,
         None => {
-            let (g, rep) = train_governor(&train, &GovernorConfig::default(), !a.quiet)?;
+            let (mut g, rep) = train_governor(&train, &GovernorConfig::default(), !a.quiet)?;
+            g.set_provenance(match (a.synthetic, &a.train) {
+                (Some(n), _) => {
+                    format!("gvla eval --synthetic {n} --synthetic-d {}", a.synthetic_d)
+                }
+                (None, Some(p)) => format!("gvla eval --train {}", p.display()),
+                (None, None) => "gvla eval".into(),
+            });
             g.save(&a.out.join("governor"))?;
             eprintln!(
                 "trained a governor (val AUROC {:.4}, epoch {}/{}); saved to {}",

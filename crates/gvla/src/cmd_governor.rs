@@ -146,7 +146,13 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
             a.scored.display()
         );
     }
-    let (g, rep) = train_governor(&rows, &cfg, !a.quiet)?;
+    let (mut g, rep) = train_governor(&rows, &cfg, !a.quiet)?;
+    let region = a
+        .region
+        .as_deref()
+        .map(|r| format!(" (region `{r}`)"))
+        .unwrap_or_default();
+    g.set_provenance(format!("{}{region}", a.scored.display()));
     g.save(&a.out)?;
     let c = g.calibration();
     println!(
