@@ -23,6 +23,9 @@ pub struct BenchReport {
     pub raw_fast_ms: f64,
     /// A hybrid decision forced fast: prefill + governor + fast decode.
     pub hybrid_fast_ms: f64,
+    /// The base prefill (shared context + l_b) within those fast decisions: what KV reuse
+    /// can at most save on a routed decision.
+    pub prefill_ms: f64,
     /// The governor's score alone, within those fast decisions.
     pub governor_ms: f64,
     /// median over decisions of governor_ms / hybrid total.
@@ -82,6 +85,7 @@ struct Samples {
     raw_fast: Vec<f64>,
     hybrid_fast: Vec<f64>,
     governor: Vec<f64>,
+    prefill: Vec<f64>,
     share: Vec<f64>,
     routed: Vec<f64>,
     attempt: Vec<f64>,
@@ -121,6 +125,7 @@ impl Samples {
         let fast = lazy.plan(ctx, RouteMode::Fast, None)?;
         self.hybrid_fast.push(fast.timings.total_ms);
         self.governor.push(fast.timings.governor_ms);
+        self.prefill.push(fast.timings.prefill_ms);
         self.share
             .push(ratio(fast.timings.governor_ms, fast.timings.total_ms));
 
@@ -181,6 +186,7 @@ impl Samples {
             slow_path: lazy.slow_path().as_str().into(),
             raw_fast_ms: m(&self.raw_fast),
             hybrid_fast_ms: m(&self.hybrid_fast),
+            prefill_ms: m(&self.prefill),
             governor_ms: m(&self.governor),
             governor_share_of_fast: m(&self.share),
             fast_overhead_ratio: ratio(m(&self.hybrid_fast), m(&self.raw_fast)),
