@@ -21,7 +21,8 @@ pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEM
 pub use scored::{read_scored, validate_scored, write_scored, ScoredDecision, ScoredError};
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
-    audit, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir, AuditReport, EventMix,
-    MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SceneOutput, SimConfig,
+    audit, audit_on_threads, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir,
+    AuditReport, EventMix, MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SceneOutput,
+    SimConfig,
 };
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};

@@ -26,6 +26,10 @@ pub struct Args {
     /// fails when the expert collided.
     #[arg(long)]
     pub audit: bool,
+    /// With --audit: also run the same scenes on one thread first (the baseline) and report
+    /// the speed-up of the parallel run against it.
+    #[arg(long)]
+    pub bench: bool,
     /// Print the audit report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -50,7 +54,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let region: Region = args.region.parse()?;
     let cfg = load_config(args.config.as_ref())?;
     if args.audit {
+        let baseline = if args.bench {
+            Some(gvla_data::audit_on_threads(
+                &cfg,
+                region,
+                args.scenes,
+                args.seed,
+                1,
+                !args.quiet,
+            )?)
+        } else {
+            None
+        };
         let r = gvla_data::audit(&cfg, region, args.scenes, args.seed, !args.quiet)?;
+        if let Some(b) = &baseline {
+            anyhow::ensure!(
+                b.collisions == r.collisions && b.decisions == r.decisions,
+                "1-thread and parallel runs disagree"
+            );
+            println!(
+                "baseline 1 thread: {:.0} sim-s/s ({:.2} s); {} threads: {:.0} sim-s/s ({:.2} s); speed-up {:.2}x",
+                b.simulated_s_per_wall_s, b.wall_s, r.threads, r.simulated_s_per_wall_s, r.wall_s, b.wall_s / r.wall_s.max(1e-9)
+            );
+        }
         if args.json {
             println!("{}", serde_json::to_string_pretty(&r)?);
         } else {

@@ -172,7 +172,8 @@ impl Plan {
                     s_end: s_start + rng.random_range(160.0..220.0),
                 });
             }
-            EventKind::LeadEmergencyBrake | EventKind::None => {}
+            EventKind::LeadEmergencyBrake => setup_lead(rng, world, p),
+            EventKind::None => {}
         }
         plan
     }
@@ -394,4 +395,28 @@ fn setup_cut_in(rng: &mut ChaCha8Rng, world: &mut World, plan: &mut Plan, p: &Re
     veh.last_lc = f64::INFINITY;
     world.vehicles.push(veh);
     plan.target = Some(id);
+}
+
+/// A leader in the ego lane at a comfortable following distance, a little slower than the
+/// ego wants to go, so there is someone to brake when the event fires.
+fn setup_lead(rng: &mut ChaCha8Rng, world: &mut World, p: &RegionProfile) {
+    let ego = world.ego().clone();
+    let gap = (1.6 * ego.v).max(20.0) + rng.random_range(0.0..10.0);
+    let s = ego.front() + gap + 2.3;
+    let c = world.road.lane_center(ego.lane);
+    world
+        .vehicles
+        .retain(|v| v.ego || !((v.d - c).abs() < 2.0 && v.s > ego.s && v.s < s + 30.0));
+    let id = world.vehicles.iter().map(|v| v.id).max().unwrap_or(0) + 1;
+    let v0 = ego.idm.v0 * rng.random_range(0.85..0.97);
+    let spec = VehicleSpec {
+        s,
+        lane: ego.lane,
+        v0,
+        truck: false,
+    };
+    let mut veh = make_vehicle(&world.road, id, &spec, p.time_headway_s, p.politeness);
+    veh.v = ego.v.min(v0);
+    veh.last_lc = f64::INFINITY;
+    world.vehicles.push(veh);
 }

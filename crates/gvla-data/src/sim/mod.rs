@@ -13,5 +13,5 @@ mod setup;
 mod world;
 
 pub use config::{EventMix, MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SimConfig};
-pub use run::{audit, simulate_scenes, simulate_to_dir, AuditReport};
+pub use run::{audit, audit_on_threads, simulate_scenes, simulate_to_dir, AuditReport};
 pub use scene::{scene_seed, simulate_scene, SceneOutput};

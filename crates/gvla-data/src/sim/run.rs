@@ -142,3 +142,19 @@ pub fn audit(
         threads: rayon::current_num_threads(),
     })
 }
+
+/// [`audit`] on a dedicated pool of `threads` worker threads (1 = the sequential baseline).
+pub fn audit_on_threads(
+    cfg: &SimConfig,
+    region: Region,
+    scenes: usize,
+    seed: u64,
+    threads: usize,
+    progress: bool,
+) -> Result<AuditReport, DataError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.max(1))
+        .build()
+        .map_err(|e| DataError::Config(format!("thread pool: {e}")))?;
+    pool.install(|| audit(cfg, region, scenes, seed, progress))
+}

@@ -4,7 +4,7 @@
 use super::events::{draw_event, Plan};
 use super::facts::{maneuver, scene_facts, EgoRecord};
 use super::render::render;
-use super::setup::{build_road, insert_ego, spawn_traffic};
+use super::setup::{build_road, insert_ego, spawn_pedestrians, spawn_traffic};
 use super::world::World;
 use crate::decision::encode_png;
 use crate::{DataError, Decision, Region, SimConfig};
@@ -80,6 +80,7 @@ pub fn simulate_scene(
     };
     insert_ego(&mut world, ego_lane);
     let mut plan = Plan::setup(&mut rng, &mut world, kind, profile, cfg.raster.ahead_m);
+    spawn_pedestrians(&mut rng, &mut world);
     world.sort();
     let warm = (WARMUP_S * cfg.log_hz).round() as u64;
     world.t = -(warm as f64) / cfg.log_hz;

@@ -1,6 +1,6 @@
 //! Building a scene: road type, lanes, lights, traffic and the ego, from one scene seed.
 
-use super::agents::{Constraint, Vehicle};
+use super::agents::{Constraint, Pedestrian, Vehicle};
 use super::road::{Crosswalk, Light, Road};
 use super::world::{idm, World};
 use crate::{RegionProfile, RoadProfile};
@@ -218,4 +218,62 @@ fn settle_speeds(vs: &mut [Vehicle], lw: f64) {
 
 fn overlap_lane(v: &Vehicle, c: f64, lw: f64) -> bool {
     (v.d - c).abs() < lw / 2.0
+}
+
+/// Town pedestrians: strollers on both sidewalks, and people crossing at signalised
+/// crosswalks while the vehicles have red (they finish before it turns green).
+pub(crate) fn spawn_pedestrians(rng: &mut ChaCha8Rng, world: &mut World) {
+    if !world.road.urban {
+        return;
+    }
+    let w = world.road.width();
+    let n = rng.random_range(3..10);
+    for _ in 0..n {
+        let right = rng.random_bool(0.5);
+        let dir = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        world.peds.push(Pedestrian {
+            s: EGO_START_S + rng.random_range(-10.0..350.0),
+            d: if right {
+                -rng.random_range(1.8..3.2)
+            } else {
+                w + rng.random_range(1.8..3.2)
+            },
+            vd: 0.0,
+            vs: dir * rng.random_range(0.9..1.6),
+            crossing: false,
+            step_out: None,
+            walk_speed: 1.3,
+            target_d: 0.0,
+        });
+    }
+    let lights: Vec<(f64, f64)> = world
+        .road
+        .lights
+        .iter()
+        .filter(|l| l.state == LightState::Red && l.next_change.is_finite())
+        .map(|l| (l.s, l.next_change))
+        .collect();
+    for (s, green_at) in lights {
+        let walk_speed = rng.random_range(1.3..1.7);
+        let crossing_s = (w + 3.2) / walk_speed + 1.0;
+        if green_at < crossing_s || !rng.random_bool(0.7) {
+            continue;
+        }
+        let right = rng.random_bool(0.5);
+        let (d, target_d) = if right {
+            (-1.6, w + 1.6)
+        } else {
+            (w + 1.6, -1.6)
+        };
+        world.peds.push(Pedestrian {
+            s: s + 3.5 + rng.random_range(-1.2..1.2),
+            d,
+            vd: 0.0,
+            vs: 0.0,
+            crossing: true,
+            step_out: Some(rng.random_range(0.0..(green_at - crossing_s).max(0.01))),
+            walk_speed,
+            target_d,
+        });
+    }
 }
