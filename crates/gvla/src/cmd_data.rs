@@ -35,7 +35,7 @@ pub struct ShowArgs {
     /// Decision ids (repeatable); without any, the first decision.
     #[arg(long = "decision")]
     pub decisions: Vec<String>,
-    /// Or pick decisions tagged with this event (`none`, `cut_in`, ...).
+    /// Or pick decisions tagged with these events (comma-separated: `none,cut_in,...`).
     #[arg(long)]
     pub event: Option<String>,
     /// How many decisions to pick with --event (or from the start).
@@ -76,12 +76,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         DataCmd::Show(a) => {
             let (meta, decisions) = gvla_data::load_decisions(&a.dir)?;
-            let picked: Vec<&gvla_data::Decision> = if let Some(ev) = &a.event {
-                decisions
-                    .iter()
-                    .filter(|d| d.facts.event.as_str() == ev)
-                    .take(a.count)
-                    .collect()
+            let picked: Vec<&gvla_data::Decision> = if let Some(evs) = &a.event {
+                // Comma-separated kinds: `count` decisions of each, in the order given.
+                let mut out = Vec::new();
+                for ev in evs.split(',').map(str::trim) {
+                    let found: Vec<_> = decisions
+                        .iter()
+                        .filter(|d| d.facts.event.as_str() == ev)
+                        .take(a.count)
+                        .collect();
+                    anyhow::ensure!(
+                        !found.is_empty(),
+                        "no decision with event `{ev}` in {}",
+                        a.dir.display()
+                    );
+                    out.extend(found);
+                }
+                out
             } else if a.decisions.is_empty() {
                 decisions.iter().take(a.count).collect()
             } else {
