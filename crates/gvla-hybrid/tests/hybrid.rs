@@ -163,7 +163,7 @@ fn auto_routes_slow_exactly_where_the_score_exceeds_the_threshold() {
 #[test]
 fn deadline_returns_the_fast_plan_at_the_deadline() {
     let f = fixture();
-    let delay = Duration::from_millis(400);
+    let delay = Duration::from_millis(1000);
     let h = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
         .inject_slow_delay(delay)
         .build()

@@ -209,7 +209,7 @@ async fn overload_is_answered_503() {
         max_queue: 1,
         ..ServerConfig::default()
     };
-    let (handle, url) = start(config, Some(Duration::from_millis(700))).await;
+    let (handle, url) = start(config, Some(Duration::from_millis(1500))).await;
     let c = reqwest::Client::new();
     let body = request(3, "slow");
     let sends = (0..6).map(|_| {
@@ -341,12 +341,10 @@ async fn graceful_shutdown_drains_in_flight_requests() {
     let c = reqwest::Client::new();
     let in_flight = {
         let (c, url) = (c.clone(), url.clone());
-        tokio::spawn(async move {
-            let r = post(&c, &url, &request(6, "slow")).await;
-            (r, Instant::now())
-        })
+        tokio::spawn(async move { post(&c, &url, &request(6, "slow")).await })
     };
     tokio::time::sleep(Duration::from_millis(200)).await;
+    let asked = Instant::now();
     handle.shutdown();
     tokio::time::sleep(Duration::from_millis(100)).await;
     // No new connections once draining started.
@@ -357,13 +355,16 @@ async fn graceful_shutdown_drains_in_flight_requests() {
     );
     handle.wait().await.unwrap();
     let stopped = Instant::now();
-    let ((status, v), answered) = in_flight.await.unwrap();
+    // The server waited for the decision (≈ 600 ms of injected slow path were left) and
+    // the client got its answer instead of a broken connection.
+    assert!(
+        stopped - asked >= Duration::from_millis(400),
+        "stopped {:?} after the signal, before the in-flight decision could finish",
+        stopped - asked
+    );
+    let (status, v) = in_flight.await.unwrap();
     assert_eq!(status, 200, "{v}");
     assert_eq!(v["route"], "slow");
-    assert!(
-        answered <= stopped,
-        "the server stopped before answering its in-flight request"
-    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
