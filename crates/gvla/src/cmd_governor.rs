@@ -223,8 +223,20 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
         .collect();
     let mut sink = 0.0f32;
-    let plain = median_us(|| Ok(sink += g.score(&x)?), a.iters)?;
-    let candle = median_us(|| Ok(sink += g.score_batch(&[x.as_slice()])?[0]), a.iters)?;
+    let plain = median_us(
+        || {
+            sink += g.score(&x)?;
+            Ok(())
+        },
+        a.iters,
+    )?;
+    let candle = median_us(
+        || {
+            sink += g.score_batch(&[x.as_slice()])?[0];
+            Ok(())
+        },
+        a.iters,
+    )?;
     let share = plain / (a.decision_ms * 1e3) * 100.0;
     println!(
         "governor d = {d}, h = {h}, {} iterations (checksum {sink:.3})",
