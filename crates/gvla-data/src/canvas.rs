@@ -148,3 +148,42 @@ impl Canvas {
 fn cross(a: (f64, f64), b: (f64, f64), q: (f64, f64)) -> f64 {
     (b.0 - a.0) * (q.1 - a.1) - (b.1 - a.1) * (q.0 - a.0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn boxes_land_where_the_body_frame_says() {
+        // 96×96 over 60 m ahead, 8 m behind, ±12 m: a box 30 m ahead, 6 m left.
+        let mut c = Canvas::new(96, 96, 1, 60.0, 8.0, 12.0, [0, 0, 0]);
+        c.fill_box(30.0, 6.0, 0.0, 4.0, 2.0, [255, 0, 0]);
+        let img = c.finish();
+        let (col, row) = (
+            ((12.0 - 6.0) / 24.0 * 96.0) as u32,
+            ((60.0 - 30.0) / 68.0 * 96.0) as u32,
+        );
+        assert_eq!(img.get_pixel(col, row).0, [255, 0, 0]);
+        assert_eq!(
+            img.get_pixel(96 - col, row).0,
+            [0, 0, 0],
+            "mirrored side stays empty"
+        );
+        let red = img.pixels().filter(|p| p.0[0] == 255).count();
+        // 4 m × 2 m at (68/96 m, 0.25 m) per pixel ≈ 5.6 × 8 = 45 pixels.
+        assert!((35..=60).contains(&red), "{red}");
+    }
+
+    #[test]
+    fn supersampling_averages() {
+        let mut c = Canvas::new(4, 4, 2, 4.0, 0.0, 2.0, [0, 0, 0]);
+        // Fill exactly the left half of the image (lateral 0..2 m left).
+        c.fill_convex(
+            &[(4.0, 2.0), (0.0, 2.0), (0.0, 0.0), (4.0, 0.0)],
+            [200, 200, 200],
+        );
+        let img = c.finish();
+        assert_eq!(img.get_pixel(0, 0).0, [200, 200, 200]);
+        assert_eq!(img.get_pixel(3, 3).0, [0, 0, 0]);
+    }
+}

@@ -76,6 +76,7 @@ pub fn write_dataset(
             decisions.len()
         )));
     }
+    check_rows(&dir.join(DECISIONS_FILE), meta, decisions)?;
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
     let meta_path = dir.join(META_FILE);
     let table_path = dir.join(DECISIONS_FILE);
@@ -96,6 +97,34 @@ pub fn write_dataset(
         file.write_all(&meta_json)
             .map_err(|e| DataError::io(&meta_path, e))
     })
+}
+
+/// Refuses rows a reader would refuse, before anything on disk is touched.
+fn check_rows(path: &Path, meta: &DatasetMeta, decisions: &[Decision]) -> Result<(), DataError> {
+    let (past, fut) = (meta.horizons.past_steps(), meta.horizons.future_steps);
+    for (row, d) in decisions.iter().enumerate() {
+        let err = |column: &str, message: String| DataError::Row {
+            path: path.into(),
+            row,
+            column: column.into(),
+            message,
+        };
+        for (column, ws, n) in [("history", &d.history, past), ("future", &d.future, fut)] {
+            if ws.len() != n {
+                return Err(err(
+                    column,
+                    format!("{} waypoints, the horizons need {n}", ws.len()),
+                ));
+            }
+            if let Some(k) = ws.iter().position(|w| !w.is_finite()) {
+                return Err(err(column, format!("non-finite waypoint {k}")));
+            }
+        }
+        if !d.t_s.is_finite() {
+            return Err(err("t_s", format!("non-finite time {}", d.t_s)));
+        }
+    }
+    Ok(())
 }
 
 fn write_table(

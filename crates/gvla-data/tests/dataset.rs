@@ -71,3 +71,24 @@ fn wrong_schema_version_and_missing_meta_are_refused() {
     let err = load_decisions(dir.path()).unwrap_err();
     assert!(err.to_string().contains("meta.json"), "{err}");
 }
+
+#[test]
+fn a_refused_write_keeps_the_previous_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    simulate_to_dir(&SimConfig::default(), Region::Us, 2, 1, dir.path(), false).unwrap();
+    let (meta, mut decisions) = load_decisions(dir.path()).unwrap();
+    decisions[5].future.pop();
+    let err = write_dataset(dir.path(), &meta, &decisions).unwrap_err();
+    assert!(
+        err.to_string().contains("row 5") && err.to_string().contains("future"),
+        "{err}"
+    );
+    let (_, again) = load_decisions(dir.path()).unwrap();
+    assert_eq!(again.len(), meta.decisions);
+    // No temp files are left behind.
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+}

@@ -175,3 +175,40 @@ pub(crate) fn smoothstep(p: f64) -> (f64, f64) {
     let dv = 30.0 * p * p * (1.0 - p) * (1.0 - p);
     (v, dv)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn idm_free_road_equilibrium_and_emergency() {
+        let p = Idm {
+            v0: 30.0,
+            t: 1.5,
+            s0: 2.0,
+            a: 1.4,
+            b: 2.0,
+        };
+        // Free road: accelerates below v0, zero at v0.
+        assert!(p.accel(10.0, 30.0, None) > 1.3);
+        assert!(p.accel(30.0, 30.0, None).abs() < 1e-12);
+        // Equilibrium gap s* = s0 + vT behind a leader at the same speed: a ≈ −a·(v/v0)^4.
+        let v = 20.0;
+        let a = p.accel(v, 30.0, Some((2.0 + v * 1.5, v)));
+        assert!(
+            (a - (1.4 * (1.0 - (v / 30.0f64).powi(4)) - 1.4)).abs() < 1e-9,
+            "{a}"
+        );
+        // Closing fast on a stopped obstacle: brakes at the physical limit.
+        assert_eq!(p.accel(30.0, 30.0, Some((5.0, 0.0))), -MAX_DECEL);
+    }
+
+    #[test]
+    fn smoothstep_ends_and_slope() {
+        assert_eq!(smoothstep(0.0), (0.0, 0.0));
+        let (v, dv) = smoothstep(1.0);
+        assert!((v - 1.0).abs() < 1e-12 && dv.abs() < 1e-12);
+        let (v, dv) = smoothstep(0.5);
+        assert!((v - 0.5).abs() < 1e-12 && (dv - 1.875).abs() < 1e-12);
+    }
+}
