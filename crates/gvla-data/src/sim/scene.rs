@@ -134,6 +134,13 @@ pub fn simulate_scene(
     let (t0, grid) = log.resample(cfg.horizons.dt_s)?;
     let windows = sample_decisions(&grid, t0, &cfg.horizons);
     let scene_id = format!("{}-{index:06}", region.as_str());
+    if windows.len() != shots.len() {
+        return Err(DataError::Config(format!(
+            "{scene_id}: {} decision windows but {} rendered decision times (log_hz must put every decision time on a step)",
+            windows.len(),
+            shots.len()
+        )));
+    }
     let mut decisions = Vec::with_capacity(windows.len());
     for (k, (win, (n, png, mut facts))) in windows.into_iter().zip(shots).enumerate() {
         if ((win.t_s * cfg.log_hz).round() as usize) != n {
