@@ -1,6 +1,8 @@
 //! The demo end to end: the quick preset writes every artifact with the structure Table I
 //! requires, and the same seed reproduces the same numbers.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
+
 use gvla_data::read_scored;
 use serde_json::Value;
 use std::path::Path;

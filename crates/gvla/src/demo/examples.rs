@@ -14,6 +14,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
 const SCALE: u32 = 4;
+
+/// Which decisions an example kind selects: (governor score, scored row) → bool.
+type Pick = Box<dyn Fn(f64, &ScoredDecision) -> bool>;
 const PANEL: (u32, u32) = (1000, 420);
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -48,22 +51,22 @@ pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
         b.0.total_cmp(&a.0)
             .then(a.1.decision_id.cmp(&b.1.decision_id))
     });
-    let kinds: [(&str, Box<dyn Fn(f64, &ScoredDecision) -> bool>); 4] = [
+    let kinds: [(&str, Pick); 4] = [
         (
             "caught long tail",
-            Box::new(|s, r| s > alpha && r.base_ade >= eps),
+            Box::new(move |s, r| s > alpha && r.base_ade >= eps),
         ),
         (
             "mundane, kept fast",
-            Box::new(|s, r| s <= alpha && r.base_ade < eps),
+            Box::new(move |s, r| s <= alpha && r.base_ade < eps),
         ),
         (
             "false alarm",
-            Box::new(|s, r| s > alpha && r.base_ade < eps),
+            Box::new(move |s, r| s > alpha && r.base_ade < eps),
         ),
         (
             "missed long tail",
-            Box::new(|s, r| s <= alpha && r.base_ade >= eps),
+            Box::new(move |s, r| s <= alpha && r.base_ade >= eps),
         ),
     ];
     let dir = l.root.join("examples");
