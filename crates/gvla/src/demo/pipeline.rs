@@ -254,7 +254,7 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         let test = read_scored(&l.scored("de"))?;
         let rep = gvla_eval::evaluate(&train, &test, &g, &cfg.eval)?;
         rep.write(&l.root.join("eval"))?;
-        Ok(rep)
+        Ok(report::EvalSummary::of(&rep)?)
     })?;
 
     let stage_log = st.log().to_vec();
@@ -271,7 +271,8 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         let ex = examples::draw(&l, &g, cfg.examples)?;
         let doc = report::Report {
             config: cfg,
-            eval: &eval.summary,
+            eval: &eval.summary.report,
+            eval_summary: &eval.summary,
             regions: &regions,
             base: &base.summary,
             reasoner: &reasoner.summary,

@@ -10,14 +10,37 @@ use anyhow::Result;
 use gvla_eval::EvalReport;
 use gvla_governor::{Calibration, TrainReport as GovernorReport};
 use gvla_policy::{LongTailReport, TrainReport};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::Path;
+
+/// What the report needs of an evaluation. The full `EvalReport` is kept as JSON, where a
+/// NaN (e.g. a TPR without positives) is `null`, so the cached stage record always reads back.
+#[derive(Serialize, Deserialize)]
+pub struct EvalSummary {
+    pub n_test: usize,
+    pub epsilon_90: f64,
+    pub table_markdown: String,
+    pub latency_accounting: String,
+    pub report: serde_json::Value,
+}
+
+impl EvalSummary {
+    pub fn of(r: &EvalReport) -> Result<Self> {
+        Ok(Self {
+            n_test: r.n_test,
+            epsilon_90: r.epsilon_90,
+            table_markdown: r.table_markdown(),
+            latency_accounting: r.latency_accounting(),
+            report: serde_json::to_value(r)?,
+        })
+    }
+}
 
 #[derive(Serialize)]
 pub struct Report<'a> {
     pub config: &'a DemoConfig,
-    pub eval: &'a EvalReport,
+    pub eval: &'a serde_json::Value,
     pub regions: &'a [RegionSummary],
     pub base: &'a TrainReport,
     pub reasoner: &'a (TrainReport, LongTailReport),
@@ -28,6 +51,8 @@ pub struct Report<'a> {
     pub curation: &'a Curation,
     /// Stages before the report (seconds as they ran; `cached` where this run reused them).
     pub stages: &'a [StageLog],
+    #[serde(skip)]
+    pub eval_summary: &'a EvalSummary,
 }
 
 fn subset_rows(out: &mut String, name: &str, s: &SubsetStats) {
@@ -52,14 +77,14 @@ impl Report<'_> {
         let _ = writeln!(
             s,
             "\nTable I — routing strategies on the withheld region `de` (n = {})\n",
-            self.eval.n_test
+            self.eval_summary.n_test
         );
-        s.push_str(&self.eval.table_markdown());
+        s.push_str(&self.eval_summary.table_markdown);
         let (c, _) = self.calibration;
         let _ = writeln!(
             s,
             "\nε_90 = {:.3} m (us training scenes); α = {:.4} calibrated to FPR {:.1}% on {} (achieved TPR {:.1}%, FPR {:.1}%)",
-            self.eval.epsilon_90, c.threshold, self.config.target_fpr * 100.0, c.calibration_set,
+            self.eval_summary.epsilon_90, c.threshold, self.config.target_fpr * 100.0, c.calibration_set,
             c.achieved.tpr * 100.0, c.achieved.fpr * 100.0
         );
         s
@@ -76,7 +101,7 @@ impl Report<'_> {
         let _ = writeln!(
             s,
             "\n## How latency is counted\n\n{}\n",
-            self.eval.latency_accounting()
+            self.eval_summary.latency_accounting
         );
         let _ = writeln!(s, "## Pictures\n\n![ROC](eval/roc.svg)\n\n![Fig. 2](eval/fig2_scatter.svg)\n\n![ADE CDF](eval/ade_cdf.svg)\n");
         let _ = writeln!(
