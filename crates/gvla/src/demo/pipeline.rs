@@ -254,7 +254,7 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         let test = read_scored(&l.scored("de"))?;
         let rep = gvla_eval::evaluate(&train, &test, &g, &cfg.eval)?;
         rep.write(&l.root.join("eval"))?;
-        Ok(report::EvalSummary::of(&rep)?)
+        report::EvalSummary::of(&rep)
     })?;
 
     let stage_log = st.log().to_vec();
