@@ -115,9 +115,11 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         sim(Region::De, cfg.de_scenes, de_seed),
     )?;
 
-    let base = st.run(
+    let base_out = [l.model("base"), l.model("mean_trajectory.json")];
+    let base = st.run_with_outputs(
         "train-base",
         &(&us.fingerprint, &cfg.base, cfg.val_fraction),
+        &base_out,
         || {
             let (train, val) = us_split(cfg, &l)?;
             let mt = MeanTrajectory::fit(us.summary.horizons.clone(), &train)?;
@@ -133,26 +135,35 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         },
     )?;
 
-    let score_us = st.run("score-us-fast", &(&base.fingerprint, &fast_opts), || {
-        let policy = MicroVla::load(&l.model("base"))?;
-        score_into(
-            &l,
-            "us_fast",
-            &policy,
-            None,
-            &load(&l.data("us"))?,
-            &fast_opts,
-            progress,
-        )
-    })?;
+    // Score shards resume an interrupted run; from other models they are stale.
+    let us_shards = [l.shards("us_fast")];
+    let score_us = st.run_with_outputs(
+        "score-us-fast",
+        &(&base.fingerprint, &fast_opts),
+        &us_shards,
+        || {
+            let policy = MicroVla::load(&l.model("base"))?;
+            score_into(
+                &l,
+                "us_fast",
+                &policy,
+                None,
+                &load(&l.data("us"))?,
+                &fast_opts,
+                progress,
+            )
+        },
+    )?;
 
     let curate = st.run("curate-long-tail", &score_us.fingerprint, || {
         curate(&l, cfg)
     })?;
 
-    let reasoner = st.run(
+    let reasoner_out = [l.model("reasoner")];
+    let reasoner = st.run_with_outputs(
         "train-reasoner",
         &(&curate.fingerprint, &cfg.reasoner),
+        &reasoner_out,
         || {
             let (train, val) = us_split(cfg, &l)?;
             let scored = read_scored(&l.scored("us_fast"))?;
@@ -170,9 +181,15 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         },
     )?;
 
-    let score_eval = st.run(
+    let eval_shards: Vec<PathBuf> = ["us_val", "de"]
+        .iter()
+        .flat_map(|r| [r.to_string(), format!("{r}_cv"), format!("{r}_mean_traj")])
+        .map(|n| l.shards(&n))
+        .collect();
+    let score_eval = st.run_with_outputs(
         "score-us-val-and-de",
         &(&reasoner.fingerprint, &de.fingerprint, &both_opts),
+        &eval_shards,
         || {
             let fast = MicroVla::load(&l.model("base"))?;
             let slow = MicroVla::load(&l.model("reasoner"))?;

@@ -66,9 +66,33 @@ impl Stages {
         T: Serialize + DeserializeOwned,
         F: FnOnce() -> Result<T>,
     {
+        self.run_with_outputs(name, deps, &[], f)
+    }
+
+    /// As [`Stages::run`]; where the stage last ran with other settings, `outputs` (files or
+    /// directories) are removed first, so a training stage does not resume a checkpoint of
+    /// another configuration. An interrupted first run keeps them, and resumes.
+    pub fn run_with_outputs<T, F>(
+        &mut self,
+        name: &str,
+        deps: &impl Serialize,
+        outputs: &[PathBuf],
+        f: F,
+    ) -> Result<Done<T>>
+    where
+        T: Serialize + DeserializeOwned,
+        F: FnOnce() -> Result<T>,
+    {
         self.index += 1;
         let fp = fingerprint(&(name, deps))?;
         let path = self.dir.join(format!("{name}.json"));
+        let stale = read_fingerprint(&path).is_some_and(|old| old != fp);
+        if stale {
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+            for out in outputs {
+                remove_path(out)?;
+            }
+        }
         if let Some(rec) = read_record::<T>(&path).filter(|r| r.fingerprint == fp) {
             eprintln!(
                 "[{}/{}] {name}: cached ({:.1} s when it ran)",
@@ -113,6 +137,23 @@ impl Stages {
     pub fn log(&self) -> &[StageLog] {
         &self.log
     }
+}
+
+fn read_fingerprint(path: &Path) -> Option<String> {
+    let bytes = std::fs::read(path).ok()?;
+    let v: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    v.get("fingerprint")?.as_str().map(str::to_string)
+}
+
+fn remove_path(p: &Path) -> Result<()> {
+    let res = if p.is_dir() {
+        std::fs::remove_dir_all(p)
+    } else if p.exists() {
+        std::fs::remove_file(p)
+    } else {
+        Ok(())
+    };
+    res.with_context(|| format!("removing stale {}", p.display()))
 }
 
 fn read_record<T: DeserializeOwned>(path: &Path) -> Option<Record<T>> {
@@ -163,5 +204,28 @@ mod tests {
         assert!(!s.log()[1].cached);
         assert_eq!(c.summary, 9);
         assert_eq!(calls, 2);
+    }
+
+    #[test]
+    fn changed_settings_remove_stale_outputs_but_a_first_run_keeps_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("model");
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("checkpoint"), b"partial").unwrap();
+        let mut s = Stages::new(dir.path(), 2).unwrap();
+        // No record yet (an interrupted first run): the partial checkpoint stays for resume.
+        let _: Done<u8> = s
+            .run_with_outputs("t", &1, std::slice::from_ref(&out), || {
+                assert!(out.join("checkpoint").exists());
+                Ok(1)
+            })
+            .unwrap();
+        // Other settings: the old model is gone before the stage runs again.
+        let _: Done<u8> = s
+            .run_with_outputs("t", &2, std::slice::from_ref(&out), || {
+                assert!(!out.exists());
+                Ok(2)
+            })
+            .unwrap();
     }
 }
