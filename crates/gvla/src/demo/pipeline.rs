@@ -1,9 +1,10 @@
 //! The demo's stages, in the paper's order (§IV-D, §V).
 
 use super::preset::DemoConfig;
-use super::stages::{write_atomic, Stages};
+use super::stages::Stages;
 use super::{examples, report, summary};
 use anyhow::{Context as _, Result};
+use gvla_data::write_atomic;
 use gvla_data::{
     load_decisions, read_scored, simulate_to_dir, write_scored, Decision, Region, ScoredDecision,
 };
@@ -310,8 +311,12 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
 /// The governor trains on the `us` scenes the base policy trained on; the held-out `us`
 /// scenes stay unseen by every model and are used to calibrate α.
 fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecision>> {
-    let (train, _) = us_split(cfg, l)?;
-    let keep = ids(&train);
+    train_rows(l, &us_split(cfg, l)?.0)
+}
+
+/// The fast scores of `train` (the `us` training split), in table order.
+fn train_rows(l: &Layout, train: &[Decision]) -> Result<Vec<ScoredDecision>> {
+    let keep = ids(train);
     Ok(read_scored(&l.scored("us_fast"))?
         .into_iter()
         .filter(|r| keep.contains(&r.decision_id))
@@ -321,14 +326,14 @@ fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecisio
 /// ε_90 of the base policy on the `us` training scenes and the chain-of-thought labels of the
 /// top 10% (§IV-D), written to `curated/long_tail.jsonl` for people to read.
 fn curate(l: &Layout, cfg: &DemoConfig) -> Result<Curation> {
-    let rows = governor_train_rows(cfg, l)?;
+    let (train, _) = us_split(cfg, l)?;
+    let rows = train_rows(l, &train)?;
     let eps = epsilon_90(&rows)?;
     let hard: std::collections::HashMap<&str, f64> = rows
         .iter()
         .filter(|r| r.base_ade >= eps)
         .map(|r| (r.decision_id.as_str(), r.base_ade))
         .collect();
-    let (train, _) = us_split(cfg, l)?;
     let mut lines = Vec::new();
     for d in &train {
         let Some(ade) = hard.get(d.id.as_str()) else {

@@ -4,9 +4,10 @@
 use super::examples::Example;
 use super::pipeline::Curation;
 use super::preset::DemoConfig;
-use super::stages::{write_atomic, StageLog};
+use super::stages::StageLog;
 use super::summary::{RegionSummary, SubsetStats};
 use anyhow::Result;
+use gvla_data::write_atomic;
 use gvla_eval::EvalReport;
 use gvla_governor::{Calibration, TrainReport as GovernorReport};
 use gvla_policy::{LongTailReport, TrainReport};

@@ -4,6 +4,7 @@
 //! so an interrupted demo resumes where it stopped.
 
 use anyhow::{Context as _, Result};
+use gvla_data::write_atomic;
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -159,14 +160,6 @@ fn remove_path(p: &Path) -> Result<()> {
 fn read_record<T: DeserializeOwned>(path: &Path) -> Option<Record<T>> {
     let bytes = std::fs::read(path).ok()?;
     serde_json::from_slice(&bytes).ok()
-}
-
-/// Writes a file through a temporary sibling and a rename, so readers never see half of it.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    Ok(())
 }
 
 #[cfg(test)]
