@@ -304,6 +304,9 @@ async fn malformed_inputs_get_400_naming_the_field() {
         (413, Some("body_too_large"))
     );
     schema::check(&doc, "ErrorResponse", &v).unwrap();
+    // The server answers 413 before reading the whole body and closes that connection;
+    // a fresh client keeps the next request off the pooled, half-written connection.
+    let c = reqwest::Client::new();
 
     let r = c.get(format!("{url}/v2/nothing")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 404);
