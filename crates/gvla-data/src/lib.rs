@@ -18,7 +18,9 @@ pub use decision::{decode_image, encode_png, Decision};
 pub use error::DataError;
 pub use import::{import_logs, ImportConfig};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
-pub use scored::{read_scored, validate_scored, write_scored, ScoredDecision, ScoredError};
+pub use scored::{
+    read_scored, slow_parse_rate, validate_scored, write_scored, ScoredDecision, ScoredError,
+};
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
     audit, audit_on_threads, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir,

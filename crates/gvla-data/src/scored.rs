@@ -19,6 +19,7 @@
 //! | `slow_waypoints`  | list<float64>         | yes   | same layout |
 //! | `reasoning`       | utf8                  | yes   | the slow policy's chain of thought |
 //! | `event`           | utf8                  | yes   | generator event tag (reports only, never a router input) |
+//! | `slow_parsed`     | bool                  | yes   | whether the slow output parsed; false: the slow columns hold the fallback to the base plan; null where the slow policy never ran |
 //!
 //! The first eight columns are required; the optional ones may be absent from the file
 //! altogether (they then read as `None`). Extra columns are ignored. Reading fails, naming
@@ -31,7 +32,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::builder::{Float32Builder, Float64Builder, ListBuilder, StringBuilder};
+use arrow_array::builder::{
+    BooleanBuilder, Float32Builder, Float64Builder, ListBuilder, StringBuilder,
+};
 use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::{DataType, Field, Schema};
 use gvla_core::Waypoint;
@@ -65,6 +68,22 @@ pub struct ScoredDecision {
     pub reasoning: Option<String>,
     /// The generator's event tag, where known (reports only; never a router input).
     pub event: Option<String>,
+    /// Whether the slow policy's output parsed: `Some(false)` means the slow columns hold
+    /// the fallback to the base plan (after paying for the attempt); `None` where the slow
+    /// policy never ran (or the table predates the column).
+    #[serde(default)]
+    pub slow_parsed: Option<bool>,
+}
+
+/// Share of `rows` whose slow output parsed, over the rows where the slow policy ran
+/// (`slow_parsed` is set); `None` where no row carries the flag (e.g. an older table).
+pub fn slow_parse_rate(rows: &[ScoredDecision]) -> Option<f64> {
+    let (mut ran, mut parsed) = (0usize, 0usize);
+    for p in rows.iter().filter_map(|r| r.slow_parsed) {
+        ran += 1;
+        parsed += usize::from(p);
+    }
+    (ran > 0).then_some(parsed as f64 / ran.max(1) as f64)
 }
 
 /// Why a scored-decisions table could not be read or written.
@@ -243,6 +262,14 @@ fn f64_col(it: impl Iterator<Item = Option<f64>>) -> ArrayRef {
     Arc::new(b.finish())
 }
 
+fn bool_col(it: impl Iterator<Item = Option<bool>>) -> ArrayRef {
+    let mut b = BooleanBuilder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
 fn f32_list_col<'a>(it: impl Iterator<Item = Option<&'a [f32]>>) -> ArrayRef {
     let item = Arc::new(Field::new("item", DataType::Float32, false));
     let mut b = ListBuilder::new(Float32Builder::new()).with_field(item);
@@ -341,6 +368,11 @@ fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowE
         (
             "event",
             string_col(rows.iter().map(|r| r.event.as_deref())),
+            true,
+        ),
+        (
+            "slow_parsed",
+            bool_col(rows.iter().map(|r| r.slow_parsed)),
             true,
         ),
     ];

@@ -48,6 +48,7 @@ pub fn read_scored(path: &Path) -> Result<Vec<ScoredDecision>, ScoredError> {
 type StrCol<'a> = &'a arrow_array::StringArray;
 type F64Col<'a> = &'a arrow_array::Float64Array;
 type ListCol<'a> = &'a arrow_array::ListArray;
+type BoolCol<'a> = &'a arrow_array::BooleanArray;
 
 /// The typed columns of one record batch.
 struct Columns<'a> {
@@ -65,6 +66,7 @@ struct Columns<'a> {
     slow_waypoints: Option<ListCol<'a>>,
     reasoning: Option<StrCol<'a>>,
     event: Option<StrCol<'a>>,
+    slow_parsed: Option<BoolCol<'a>>,
 }
 
 fn wrong(path: &Path, column: &'static str, a: &dyn Array, expected: &'static str) -> ScoredError {
@@ -103,6 +105,15 @@ fn f64_of<'a>(
 ) -> Result<F64Col<'a>, ScoredError> {
     a.as_primitive_opt::<Float64Type>()
         .ok_or_else(|| wrong(path, column, a, "float64"))
+}
+
+fn bool_of<'a>(
+    path: &Path,
+    a: &'a ArrayRef,
+    column: &'static str,
+) -> Result<BoolCol<'a>, ScoredError> {
+    a.as_boolean_opt()
+        .ok_or_else(|| wrong(path, column, a, "bool"))
 }
 
 fn list_of<'a>(
@@ -152,6 +163,9 @@ impl<'a> Columns<'a> {
                 .transpose()?,
             reasoning: opt("reasoning").then(|| s("reasoning")).transpose()?,
             event: opt("event").then(|| s("event")).transpose()?,
+            slow_parsed: opt("slow_parsed")
+                .then(|| get(path, b, "slow_parsed").and_then(|a| bool_of(path, a, "slow_parsed")))
+                .transpose()?,
         })
     }
 
@@ -209,6 +223,9 @@ impl<'a> Columns<'a> {
                 event: self
                     .event
                     .and_then(|a| (!a.is_null(i)).then(|| a.value(i).to_string())),
+                slow_parsed: self
+                    .slow_parsed
+                    .and_then(|a| (!a.is_null(i)).then(|| a.value(i))),
                 decision_id,
             });
         }

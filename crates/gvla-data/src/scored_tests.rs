@@ -4,18 +4,23 @@ fn row(i: usize, d: usize) -> ScoredDecision {
     ScoredDecision {
         decision_id: format!("d{i}"),
         scene_id: format!("s{}", i / 3),
-        region: if i % 2 == 0 { "us".into() } else { "de".into() },
+        region: if i.is_multiple_of(2) {
+            "us".into()
+        } else {
+            "de".into()
+        },
         base_ade: 0.5 + i as f64,
-        slow_ade: (i % 3 != 0).then_some(0.25 * i as f64),
+        slow_ade: (!i.is_multiple_of(3)).then_some(0.25 * i as f64),
         base_latency_ms: 100.0 + i as f64,
-        slow_latency_ms: (i % 3 != 0).then_some(900.0),
+        slow_latency_ms: (!i.is_multiple_of(3)).then_some(900.0),
         embedding: (0..d).map(|j| (i * d + j) as f32 * 0.01).collect(),
-        scene_embedding: (i % 2 == 0).then(|| vec![i as f32, 1.0]),
-        base_prefill_ms: (i % 4 == 0).then_some(40.0),
+        scene_embedding: i.is_multiple_of(2).then(|| vec![i as f32, 1.0]),
+        base_prefill_ms: i.is_multiple_of(4).then_some(40.0),
         base_waypoints: (i == 1).then(|| vec![Waypoint::new(1.0, 2.0, 0.1); 24]),
         slow_waypoints: None,
         reasoning: (i == 2).then(|| "a pedestrian steps out; yield".into()),
         event: (i == 2).then(|| "pedestrian".into()),
+        slow_parsed: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(5)),
     }
 }
 
@@ -193,5 +198,50 @@ fn invalid_rows_write_nothing() {
         std::fs::read_dir(dir.path()).unwrap().count(),
         0,
         "no file, no temp file left"
+    );
+}
+
+#[test]
+fn slow_parsed_round_trips_and_old_tables_read_as_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.parquet");
+    let rows: Vec<_> = (0..6).map(|i| row(i, 3)).collect();
+    write_scored(&path, &rows).unwrap();
+    let back = read_scored(&path).unwrap();
+    let parsed: Vec<Option<bool>> = back.iter().map(|r| r.slow_parsed).collect();
+    // Rows 0 and 3 never ran the slow policy; row 5 is a fallback (did not parse).
+    assert_eq!(
+        parsed,
+        [None, Some(true), Some(true), None, Some(true), Some(false)]
+    );
+    // 3 of the 4 rows where the slow policy ran parsed.
+    assert_eq!(slow_parse_rate(&back), Some(0.75));
+    assert_eq!(slow_parse_rate(&back[..1]), None);
+    // A table written before the column existed: every row reads as None.
+    let old = dir.path().join("old.parquet");
+    write_raw(&old, raw_cols(vec![vec![1.0], vec![2.0]], vec![1.0, 2.0]));
+    assert!(read_scored(&old)
+        .unwrap()
+        .iter()
+        .all(|r| r.slow_parsed.is_none()));
+    // The wrong type is named.
+    let bad = dir.path().join("bad.parquet");
+    let mut cols = raw_cols(vec![vec![1.0]], vec![1.0]);
+    cols.push((
+        "slow_parsed",
+        string_col(std::iter::once(Some("yes"))),
+        true,
+    ));
+    write_raw(&bad, cols);
+    let e = read_scored(&bad).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            ScoredError::WrongType {
+                column: "slow_parsed",
+                ..
+            }
+        ),
+        "{e}"
     );
 }

@@ -1,3 +1,5 @@
+//! Evaluation settings (`EvalConfig`, saved as `config.json`) and the routed-latency rule.
+
 use serde::{Deserialize, Serialize};
 
 /// What a decision routed by a score-based router costs (see `docs/governor.md`).
@@ -36,6 +38,17 @@ pub struct EvalConfig {
     pub roc_points: usize,
     /// Points drawn in the Fig. 2 scatter (seeded subsample beyond it).
     pub scatter_points: usize,
+    /// Scene-level bootstrap resamples of the test set for the 95% intervals (0: none).
+    pub bootstrap: usize,
+    /// Governor mode (b): the activation rate α is set for on the unlabelled `de`
+    /// calibration scores.
+    pub target_rate: f64,
+    /// Governor mode (d): the mean latency may be at most (1 + this) × the π_b-only mean
+    /// latency on the calibration split (1.0: up to twice the fast-only latency).
+    pub latency_budget_rel: f64,
+    /// Below this share of parsed slow outputs on the test set the report warns that the
+    /// π_s rows mostly measure the fallback to the base plan.
+    pub min_slow_parse_rate: f64,
 }
 
 impl Default for EvalConfig {
@@ -51,6 +64,10 @@ impl Default for EvalConfig {
             router_cost_samples: 200,
             roc_points: 400,
             scatter_points: 20_000,
+            bootstrap: 1000,
+            target_rate: 0.14,
+            latency_budget_rel: 1.0,
+            min_slow_parse_rate: 0.9,
         }
     }
 }

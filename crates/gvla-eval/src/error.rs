@@ -1,3 +1,5 @@
+//! `EvalError`: why an evaluation could not run or be written.
+
 use std::path::PathBuf;
 
 /// Why an evaluation could not run or be written.
@@ -20,6 +22,12 @@ pub enum EvalError {
         decision_id: String,
         len: usize,
         expected: usize,
+    },
+    #[error("the {calibration} table shares {shared} scene(s) with the test table (e.g. `{scene_id}`); calibration and test scenes must be disjoint")]
+    Overlap {
+        calibration: &'static str,
+        shared: usize,
+        scene_id: String,
     },
     #[error("invalid setting `{field}`: {problem}")]
     Config {

@@ -2,23 +2,23 @@
 
 use std::time::Instant;
 
-use gvla_data::ScoredDecision;
-use gvla_governor::{epsilon_90, labels, rates_at, roc_curve, Governor, Roc};
+use gvla_data::{slow_parse_rate, ScoredDecision};
+use gvla_governor::{
+    epsilon_90, labels, rates_at, roc_curve, Calibration, Governor, Mahalanobis, RankedScores, Roc,
+};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::report::{EvalReport, ScatterPoint};
-use crate::routers::{self, median_cost_ms};
-use crate::strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyMetrics};
+use crate::bootstrap::{point_estimates, scene_bootstrap};
+use crate::calibration::{check_disjoint, governor_cost_ms, governor_modes, CalibrationData};
+use crate::report::{EvalReport, ScatterPoint, TableSize};
+use crate::routers;
+use crate::strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics};
 use crate::{EvalConfig, EvalError};
 
-fn check_dims(
-    train: &[ScoredDecision],
-    test: &[ScoredDecision],
-    d: usize,
-) -> Result<(), EvalError> {
-    for (table, rows) in [("training", train), ("test", test)] {
+fn check_dims(tables: &[(&'static str, &[ScoredDecision])], d: usize) -> Result<(), EvalError> {
+    for &(table, rows) in tables {
         if let Some((row, r)) = rows
             .iter()
             .enumerate()
@@ -44,12 +44,47 @@ fn check_config(cfg: &EvalConfig) -> Result<(), EvalError> {
             format!("{} is outside (0, 1)", cfg.target_fpr),
         );
     }
+    if !(cfg.target_rate > 0.0 && cfg.target_rate <= 1.0) {
+        return bad(
+            "target_rate",
+            format!("{} is outside (0, 1]", cfg.target_rate),
+        );
+    }
     if let Some(r) = cfg.random_rate {
         if !(0.0..=1.0).contains(&r) {
             return bad("random_rate", format!("{r} is outside [0, 1]"));
         }
     }
     Ok(())
+}
+
+/// Non-empty tables, one embedding length, calibration scenes disjoint from the test scenes.
+fn check_inputs(
+    train: &[ScoredDecision],
+    test: &[ScoredDecision],
+    cal: &CalibrationData,
+    d: usize,
+) -> Result<(), EvalError> {
+    if train.is_empty() {
+        return Err(EvalError::Empty { what: "training" });
+    }
+    if test.is_empty() {
+        return Err(EvalError::Empty { what: "test" });
+    }
+    let mut tables = vec![("training", train), ("test", test)];
+    for (name, t) in [
+        ("us validation", cal.us_val),
+        ("de calibration", cal.de_cal),
+    ] {
+        if let Some(t) = t {
+            if t.is_empty() {
+                return Err(EvalError::Empty { what: name });
+            }
+            check_disjoint(test, t, name)?;
+            tables.push((name, t));
+        }
+    }
+    check_dims(&tables, d)
 }
 
 /// Routes exactly round(rate·n) decisions, chosen by a seeded shuffle.
@@ -64,14 +99,14 @@ fn random_routes(n: usize, rate: f64, seed: u64) -> Vec<bool> {
     routes
 }
 
-/// Test ROC, AUROC and the operating point of `score > threshold`.
-fn router_metrics(
+/// Test ROC, AUROC, AUPRC and the operating point of `score > threshold`.
+pub(crate) fn router_metrics(
     input: String,
     scores: &[f64],
     y: &[bool],
-    calibration: gvla_governor::Calibration,
+    calibration: Calibration,
     cost_ms: f64,
-    cfg: &EvalConfig,
+    roc_points: usize,
 ) -> Result<RouterMetrics, EvalError> {
     let threshold = calibration.threshold;
     let rates = rates_at(scores, y, threshold).map_err(|source| EvalError::Router {
@@ -84,20 +119,24 @@ fn router_metrics(
         tpr: vec![],
         thresholds: vec![],
     });
-    let auc = if roc.fpr.is_empty() {
-        f64::NAN
-    } else {
-        roc.auc()
-    };
+    let ranked = RankedScores::new(scores, y).map_err(|source| EvalError::Router {
+        strategy: input.clone(),
+        source,
+    })?;
+    let (auroc, auprc) = ranked.auroc_ap(None);
     Ok(RouterMetrics {
         input,
         threshold,
         calibration,
-        test_auroc: auc,
+        test_auroc: auroc,
+        test_auprc: auprc,
+        test_auroc_ci: None,
+        test_auprc_ci: None,
         test_tpr: rates.tpr,
         test_fpr: rates.fpr,
         cost_ms,
-        roc: roc.thinned(cfg.roc_points),
+        roc: roc.thinned(roc_points),
+        test_scores: scores.to_vec(),
     })
 }
 
@@ -106,23 +145,122 @@ fn with_router(mut m: StrategyMetrics, r: RouterMetrics) -> StrategyMetrics {
     m
 }
 
-/// Evaluates base only, slow only, random, Mahalanobis, AESOP, the governor and the oracle
-/// on `test`, with ε_90 and the anomaly detectors' thresholds from `train` (§V-A).
+/// Mahalanobis and AESOP, calibrated on the training region (§V-A).
+fn detector_rows(
+    train: &[ScoredDecision],
+    test: &[ScoredDecision],
+    y_train: &[bool],
+    y_test: &[bool],
+    cfg: &EvalConfig,
+) -> Result<(Vec<StrategyMetrics>, Mahalanobis), EvalError> {
+    let rule = |cost_ms| LatencyRule::Router {
+        cost_ms,
+        routed: cfg.routed_latency,
+    };
+    let (maha, maha_cost, maha_fit) = routers::mahalanobis(train, test, y_train, cfg)?;
+    let (aesop, aesop_cost) = routers::aesop(train, test, y_train, cfg)?;
+    let mut rows = Vec::new();
+    for (key, sc, cost) in [
+        (StrategyKey::Mahalanobis, maha, maha_cost),
+        (StrategyKey::Aesop, aesop, aesop_cost),
+    ] {
+        let alpha = sc.calibration.threshold;
+        let routes: Vec<bool> = sc.test.iter().map(|&s| s > alpha).collect();
+        let m = strategy_metrics(key, test, &routes, y_test, rule(cost))?;
+        let r = router_metrics(
+            sc.input,
+            &sc.test,
+            y_test,
+            sc.calibration,
+            cost,
+            cfg.roc_points,
+        )?;
+        rows.push(with_router(m, r));
+    }
+    Ok((rows, maha_fit))
+}
+
+/// One row per governor calibration mode the data allows; also returns the test scores.
+fn governor_rows(
+    governor: &Governor,
+    test: &[ScoredDecision],
+    y_test: &[bool],
+    eps: f64,
+    data: &CalibrationData,
+    cfg: &EvalConfig,
+) -> Result<(Vec<StrategyMetrics>, Vec<f64>), EvalError> {
+    let ge = |source| EvalError::Router {
+        strategy: "governor".into(),
+        source,
+    };
+    let emb: Vec<&[f32]> = test.iter().map(|r| r.embedding.as_slice()).collect();
+    let gov: Vec<f64> = governor
+        .score_batch(&emb)
+        .map_err(ge)?
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    let cost = if cfg.measure_router_cost {
+        governor_cost_ms(governor, test, cfg.router_cost_samples)?
+    } else {
+        0.0
+    };
+    let rule = LatencyRule::Router {
+        cost_ms: cost,
+        routed: cfg.routed_latency,
+    };
+    let mut rows = Vec::new();
+    for (key, cal) in governor_modes(governor, data, eps, rule, cfg)? {
+        let alpha = cal.threshold;
+        let routes: Vec<bool> = gov.iter().map(|&s| s > alpha).collect();
+        let m = strategy_metrics(key, test, &routes, y_test, rule)?;
+        let r = router_metrics("embedding".into(), &gov, y_test, cal, cost, cfg.roc_points)?;
+        rows.push(with_router(m, r));
+    }
+    Ok((rows, gov))
+}
+
+/// π_b only, π_s only and the random router (routed at `rate`).
+fn fixed_rows(
+    test: &[ScoredDecision],
+    y_test: &[bool],
+    rate: f64,
+    seed: u64,
+) -> Result<Vec<StrategyMetrics>, EvalError> {
+    let n = test.len();
+    let direct = LatencyRule::Direct;
+    let random = random_routes(n, rate, seed);
+    Ok(vec![
+        strategy_metrics(StrategyKey::BaseOnly, test, &vec![false; n], y_test, direct)?,
+        strategy_metrics(StrategyKey::SlowOnly, test, &vec![true; n], y_test, direct)?,
+        strategy_metrics(StrategyKey::Random, test, &random, y_test, direct)?,
+    ])
+}
+
+fn warn_parse_rate(rate: Option<f64>, cfg: &EvalConfig) {
+    if let Some(r) = rate.filter(|&r| r < cfg.min_slow_parse_rate) {
+        tracing::warn!(
+            parse_rate = r,
+            min = cfg.min_slow_parse_rate,
+            "few slow outputs parsed on the test set: the π_s rows mostly measure the fallback to the base plan"
+        );
+    }
+}
+
+/// Evaluates base only, slow only, random, Mahalanobis, AESOP, one governor row per
+/// calibration mode the `calibration` tables allow (module docs of `calibration`) and the
+/// oracle on `test`, with ε_90 and the anomaly detectors' thresholds from `train` (§V-A),
+/// plus the relative changes, oracle gap captured and their scene-bootstrap intervals.
 pub fn evaluate(
     train: &[ScoredDecision],
     test: &[ScoredDecision],
     governor: &Governor,
+    calibration: &CalibrationData,
     cfg: &EvalConfig,
 ) -> Result<EvalReport, EvalError> {
     let t0 = Instant::now();
     check_config(cfg)?;
-    if train.is_empty() {
-        return Err(EvalError::Empty { what: "training" });
-    }
-    if test.is_empty() {
-        return Err(EvalError::Empty { what: "test" });
-    }
-    check_dims(train, test, governor.dim())?;
+    check_inputs(train, test, calibration, governor.dim())?;
     let eps = epsilon_90(train).map_err(|source| EvalError::Router {
         strategy: "oracle".into(),
         source,
@@ -136,101 +274,48 @@ pub fn evaluate(
     }
     let (y_train, y_test) = (labels(train, eps), labels(test, eps));
     let n = test.len();
-    let oracle_rate = y_test.iter().filter(|&&b| b).count() as f64 / n as f64;
+    let n_long_tail = y_test.iter().filter(|&&b| b).count();
+    let oracle_rate = n_long_tail as f64 / n as f64;
     let direct = LatencyRule::Direct;
-    let mut rows = vec![
-        strategy_metrics("π_b only", test, &vec![false; n], &y_test, direct)?,
-        strategy_metrics("π_s only", test, &vec![true; n], &y_test, direct)?,
-    ];
     let rate = cfg.random_rate.unwrap_or(oracle_rate);
+    let mut rows = fixed_rows(test, &y_test, rate, cfg.seed)?;
+    let (detectors, maha_fit) = detector_rows(train, test, &y_train, &y_test, cfg)?;
+    rows.extend(detectors);
+    let (gov_rows, gov) = governor_rows(governor, test, &y_test, eps, calibration, cfg)?;
+    let alpha = gov_rows
+        .first()
+        .and_then(|r| r.router.as_ref())
+        .map_or(f64::NAN, |r| r.threshold);
+    rows.extend(gov_rows);
     rows.push(strategy_metrics(
-        "Random",
+        StrategyKey::Oracle,
         test,
-        &random_routes(n, rate, cfg.seed),
+        &y_test,
         &y_test,
         direct,
     )?);
-    let router = |cost_ms| LatencyRule::Router {
-        cost_ms,
-        routed: cfg.routed_latency,
-    };
-
-    let (maha, maha_cost, maha_fit) = routers::mahalanobis(train, test, &y_train, cfg)?;
-    let routes: Vec<bool> = maha
-        .test
-        .iter()
-        .map(|&s| s > maha.calibration.threshold)
-        .collect();
-    let m = strategy_metrics("Mahalanobis", test, &routes, &y_test, router(maha_cost))?;
-    rows.push(with_router(
-        m,
-        router_metrics(
-            maha.input,
-            &maha.test,
-            &y_test,
-            maha.calibration,
-            maha_cost,
-            cfg,
-        )?,
-    ));
-
-    let (aesop, aesop_cost) = routers::aesop(train, test, &y_train, cfg)?;
-    let routes: Vec<bool> = aesop
-        .test
-        .iter()
-        .map(|&s| s > aesop.calibration.threshold)
-        .collect();
-    let m = strategy_metrics("AESOP", test, &routes, &y_test, router(aesop_cost))?;
-    rows.push(with_router(
-        m,
-        router_metrics(
-            aesop.input,
-            &aesop.test,
-            &y_test,
-            aesop.calibration,
-            aesop_cost,
-            cfg,
-        )?,
-    ));
-
-    let ge = |source| EvalError::Router {
-        strategy: "governor".into(),
-        source,
-    };
-    let emb: Vec<&[f32]> = test.iter().map(|r| r.embedding.as_slice()).collect();
-    let gov: Vec<f64> = governor
-        .score_batch(&emb)
-        .map_err(ge)?
-        .into_iter()
-        .map(f64::from)
-        .collect();
-    let gov_cost = if cfg.measure_router_cost {
-        median_cost_ms(&emb, cfg.router_cost_samples, |x| {
-            governor.score(x).map(|_| ()).map_err(ge)
-        })?
-    } else {
-        0.0
-    };
-    let alpha = f64::from(governor.threshold());
-    let routes: Vec<bool> = gov.iter().map(|&s| s > alpha).collect();
-    let mut cal = governor.calibration().clone();
-    cal.threshold = alpha; // the f32 threshold actually applied
-    let m = strategy_metrics("Governor (ours)", test, &routes, &y_test, router(gov_cost))?;
-    rows.push(with_router(
-        m,
-        router_metrics("embedding".into(), &gov, &y_test, cal, gov_cost, cfg)?,
-    ));
-    rows.push(strategy_metrics("Oracle", test, &y_test, &y_test, direct)?);
+    point_estimates(&mut rows);
+    let bootstrap = scene_bootstrap(test, &y_test, &mut rows, cfg.bootstrap, cfg.seed)?;
+    let slow_parse_rate = slow_parse_rate(test);
+    warn_parse_rate(slow_parse_rate, cfg);
 
     let scatter = scatter_points(test, &gov, &y_test, cfg);
+    let size = |t: Option<&[ScoredDecision]>| t.map(TableSize::of);
     Ok(EvalReport {
         config: cfg.clone(),
         n_train: train.len(),
         n_test: n,
         epsilon_90: eps,
         oracle_rate,
+        n_long_tail,
+        long_tail_share: oracle_rate,
         random_rate: rate,
         governor_threshold: alpha,
+        slow_parse_rate,
+        us_val: size(calibration.us_val),
+        de_cal: size(calibration.de_cal),
+        test_scenes: TableSize::of(test).scenes,
+        bootstrap,
         mahalanobis: maha_fit.stats(),
         strategies: rows,
         seconds: t0.elapsed().as_secs_f64(),

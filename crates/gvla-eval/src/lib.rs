@@ -1,5 +1,7 @@
 //! Routing evaluation: every strategy of Table I on a scored-decision table, metrics, reports and plots.
 
+mod bootstrap;
+mod calibration;
 mod config;
 mod error;
 mod evaluate;
@@ -7,9 +9,16 @@ mod plots;
 mod report;
 mod routers;
 mod strategy;
+mod table;
 
+pub use bootstrap::BootstrapInfo;
+pub use calibration::{
+    calibrate_latency_budget, check_disjoint, governor_cost_ms, CalibrationData,
+};
 pub use config::{EvalConfig, RoutedLatency};
 pub use error::EvalError;
 pub use evaluate::evaluate;
-pub use report::{EvalReport, ScatterPoint};
-pub use strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyMetrics};
+pub use report::{EvalReport, ScatterPoint, TableSize};
+pub use strategy::{
+    strategy_metrics, Interval, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics,
+};

@@ -204,6 +204,12 @@ where
     Ok(())
 }
 
+/// PNG bytes of an RGB buffer of `size` pixels.
+fn encode_png(size: (u32, u32), rgb: Vec<u8>) -> Result<Vec<u8>, Box<dyn Error>> {
+    let img = image::RgbImage::from_raw(size.0, size.1, rgb).ok_or("bitmap buffer size")?;
+    Ok(gvla_data::encode_png(&img)?)
+}
+
 macro_rules! both {
     ($draw:ident, $report:expr, $dir:expr, $name:expr) => {{
         let svg_path = $dir.join(format!("{}.svg", $name));
@@ -218,15 +224,16 @@ macro_rules! both {
         )
         .map_err(|e| plot_err(&svg_path, e))?;
         atomic_write(&svg_path, s.as_bytes())?;
-        // The bitmap backend writes the file itself: draw into a temp name, then rename.
+        // The bitmap backend draws into an RGB buffer; the workspace `image` crate encodes it.
         let png_path = $dir.join(format!("{}.png", $name));
-        let tmp = $dir.join(format!(".{}.tmp.png", $name));
-        $draw($report, &BitMapBackend::new(&tmp, SIZE).into_drawing_area())
-            .map_err(|e| plot_err(&png_path, e))?;
-        std::fs::rename(&tmp, &png_path).map_err(|source| EvalError::Io {
-            path: png_path.clone(),
-            source,
-        })?;
+        let mut rgb = vec![0u8; (SIZE.0 * SIZE.1 * 3) as usize];
+        $draw(
+            $report,
+            &BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area(),
+        )
+        .map_err(|e| plot_err(&png_path, e))?;
+        let png = encode_png(SIZE, rgb).map_err(|e| plot_err(&png_path, e))?;
+        atomic_write(&png_path, &png)?;
     }};
 }
 

@@ -3,9 +3,13 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
-use gvla_governor::MahalanobisStats;
+use std::collections::HashSet;
+
+use gvla_data::ScoredDecision;
+use gvla_governor::{CalibrationMethod, MahalanobisStats};
 use serde::{Deserialize, Serialize};
 
+use crate::bootstrap::BootstrapInfo;
 use crate::strategy::{LatencyRule, StrategyMetrics};
 use crate::{EvalConfig, EvalError, RoutedLatency};
 
@@ -15,6 +19,23 @@ pub struct ScatterPoint {
     pub base_ade: f64,
     pub probability: f64,
     pub long_tail: bool,
+}
+
+/// Size of a table: decisions and distinct scenes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TableSize {
+    pub decisions: usize,
+    pub scenes: usize,
+}
+
+impl TableSize {
+    pub fn of(rows: &[ScoredDecision]) -> Self {
+        let scenes: HashSet<&str> = rows.iter().map(|r| r.scene_id.as_str()).collect();
+        Self {
+            decisions: rows.len(),
+            scenes: scenes.len(),
+        }
+    }
 }
 
 /// Everything one `evaluate` run measured.
@@ -27,34 +48,49 @@ pub struct EvalReport {
     pub epsilon_90: f64,
     /// Fraction of test decisions with base ADE ≥ ε_90.
     pub oracle_rate: f64,
+    /// Test decisions with base ADE ≥ ε_90 (the long tail under the `us` ε_90) and their
+    /// share of the test set (= `oracle_rate`).
+    pub n_long_tail: usize,
+    pub long_tail_share: f64,
     pub random_rate: f64,
-    /// α of the governor (route where r_φ > α).
+    /// α of the first governor row (route where r_φ > α); the line in Fig. 2.
     pub governor_threshold: f64,
+    /// Share of the test rows where the slow policy ran whose output parsed (`slow_parsed`);
+    /// `None` where the table has no such flag.
+    pub slow_parse_rate: Option<f64>,
+    /// The calibration tables the governor rows used (`None`: not given).
+    pub us_val: Option<TableSize>,
+    pub de_cal: Option<TableSize>,
+    pub test_scenes: usize,
+    /// How the 95% intervals were computed.
+    pub bootstrap: BootstrapInfo,
     pub mahalanobis: MahalanobisStats,
-    /// Table I rows: π_b only, π_s only, Random, Mahalanobis, AESOP, Governor, Oracle.
+    /// Table I rows: π_b only, π_s only, Random, Mahalanobis, AESOP, the governor rows, Oracle.
     pub strategies: Vec<StrategyMetrics>,
     pub seconds: f64,
     #[serde(skip)]
     pub scatter: Vec<ScatterPoint>,
 }
 
-fn rel(x: f64, base: f64) -> String {
-    if base == 0.0 || !x.is_finite() {
-        String::new()
-    } else {
-        format!(" ({:+.1}%)", (x - base) / base * 100.0)
+fn method(m: &CalibrationMethod) -> String {
+    match *m {
+        CalibrationMethod::Fpr { target_fpr } => format!("target FPR {:.1}%", target_fpr * 100.0),
+        CalibrationMethod::Rate { target_rate } => {
+            format!("target activation {:.1}%", target_rate * 100.0)
+        }
+        CalibrationMethod::Conformal { delta } => format!("split-conformal δ = {delta}"),
+        CalibrationMethod::Budget {
+            max_latency_ms,
+            mean_latency_ms,
+            mean_ade,
+        } => format!(
+            "lowest mean ADE with mean latency ≤ {max_latency_ms:.2} ms (achieved {mean_latency_ms:.2} ms, ADE {mean_ade:.3} m)"
+        ),
+        CalibrationMethod::Manual => "set by hand".into(),
     }
-}
-
-fn opt(x: Option<f64>) -> f64 {
-    x.unwrap_or(f64::NAN)
 }
 
 impl EvalReport {
-    fn base(&self) -> Option<&StrategyMetrics> {
-        self.strategies.first()
-    }
-
     /// How each strategy's latency is counted, in words (printed with the table).
     pub fn latency_accounting(&self) -> String {
         let routed = match self.config.routed_latency {
@@ -63,139 +99,124 @@ impl EvalReport {
             }
             RoutedLatency::SlowOnly => "c + slow_latency_ms (the slow call reuses the base prefill through the shared context)",
         };
-        let costs: Vec<String> = self
-            .strategies
-            .iter()
-            .filter_map(|s| match s.latency_rule {
-                LatencyRule::Router { cost_ms, .. } => {
-                    Some(format!("{} c = {cost_ms:.4} ms", s.name))
+        let mut costs: Vec<String> = Vec::new();
+        for s in &self.strategies {
+            if let LatencyRule::Router { cost_ms, .. } = s.latency_rule {
+                let c = format!("c = {cost_ms:.4} ms");
+                let who = if s.key.is_governor() {
+                    "Governor"
+                } else {
+                    s.name.as_str()
+                };
+                let entry = format!("{who} {c}");
+                if !costs.contains(&entry) {
+                    costs.push(entry);
                 }
-                LatencyRule::Direct => None,
-            })
-            .collect();
+            }
+        }
         format!(
             "Latency per decision: π_b only = base_latency_ms; π_s only = slow_latency_ms; Random and Oracle \
              (route known before any model runs) = slow_latency_ms if routed, else base_latency_ms; Mahalanobis, \
-             AESOP, Governor (router on every decision, median single-decision cost c measured in this run{}): \
+             AESOP, Governor rows (router on every decision, median single-decision cost c measured in this run{}): \
              not routed = base_latency_ms + c, routed = {routed}. Mean ± population std over the test decisions.",
             if costs.is_empty() { String::new() } else { format!(": {}", costs.join(", ")) }
         )
     }
 
-    /// Table I in Markdown, relative change against π_b only in parentheses.
-    pub fn table_markdown(&self) -> String {
+    /// Loud warnings about the evaluation's validity (empty when there are none).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut w = Vec::new();
+        if let Some(r) = self
+            .slow_parse_rate
+            .filter(|&r| r < self.config.min_slow_parse_rate)
+        {
+            w.push(format!(
+                "WARNING: only {:.1}% of the slow policy's outputs parsed on the test set (< {:.0}%). \
+                 A decision whose slow output does not parse falls back to the base plan, so the π_s rows \
+                 (π_s only and every routed decision) then mostly measure that fallback, not the reasoner.",
+                r * 100.0,
+                self.config.min_slow_parse_rate * 100.0
+            ));
+        }
+        w
+    }
+
+    /// Context of Table I in Markdown: ε_90 and the long-tail share, the slow parse rate
+    /// (with its warning), the bootstrap, the calibration tables and every router's α.
+    pub fn notes_markdown(&self) -> String {
         let mut s = String::new();
-        let b = self.base().cloned();
-        let b = b.as_ref();
         let _ = writeln!(
             s,
-            "| Routing strategy | ADE mean (m) | ADE median (m) | ADE P90 (m) | ADE_90 mean (m) | ADE_90 median (m) | Latency (ms) | Activation (%) | AUROC | TPR / FPR at α |"
+            "- ε_90 = {:.4} m (90th percentile of the `us` training base ADE; the one long-tail definition: base ADE ≥ ε_90). \
+             Test long-tail share: {} of {} decisions = {:.2}% (the oracle's activation; ADE_90 is over this subset).",
+            self.epsilon_90, self.n_long_tail, self.n_test, self.long_tail_share * 100.0
         );
-        let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-        for m in &self.strategies {
-            let r = |x: f64, f: fn(&StrategyMetrics) -> f64| {
-                if m.name == b.map_or("", |b| b.name.as_str()) {
-                    String::new()
-                } else {
-                    rel(x, b.map_or(f64::NAN, f))
-                }
-            };
-            let (auc, op) = match &m.router {
-                Some(r) => (
-                    format!("{:.3}", r.test_auroc),
-                    format!("{:.1}% / {:.1}%", r.test_tpr * 100.0, r.test_fpr * 100.0),
-                ),
-                None => ("–".into(), "–".into()),
-            };
+        let _ = match self.slow_parse_rate {
+            Some(r) => writeln!(s, "- Slow outputs that parsed on the test set: {:.1}% (the rest fell back to the base plan).", r * 100.0),
+            None => writeln!(s, "- Slow parse rate: unknown (the test table has no `slow_parsed` column)."),
+        };
+        for w in self.warnings() {
+            let _ = writeln!(s, "\n**{w}**\n");
+        }
+        let b = &self.bootstrap;
+        if b.resamples > 0 {
             let _ = writeln!(
                 s,
-                "| {} | {:.3}{} | {:.3}{} | {:.3}{} | {:.3}{} | {:.3}{} | {:.1} ± {:.1}{} | {:.2} | {auc} | {op} |",
-                m.name,
-                m.ade_mean,
-                r(m.ade_mean, |b| b.ade_mean),
-                m.ade_median,
-                r(m.ade_median, |b| b.ade_median),
-                m.ade_p90,
-                r(m.ade_p90, |b| b.ade_p90),
-                opt(m.ade90_mean),
-                r(opt(m.ade90_mean), |b| opt(b.ade90_mean)),
-                opt(m.ade90_median),
-                r(opt(m.ade90_median), |b| opt(b.ade90_median)),
-                m.latency_mean_ms,
-                m.latency_std_ms,
-                r(m.latency_mean_ms, |b| b.latency_mean_ms),
-                m.activation * 100.0,
+                "- [lo, hi]: 95% percentile intervals (2.5th/97.5th) of a {}-level bootstrap, {} resamples of the {} test {}s (seed {}); \
+                 for ADE the interval is of the relative change against π_b only, in percentage points.",
+                b.unit, b.resamples, b.scenes, b.unit, b.seed
             );
+        }
+        let _ = writeln!(
+            s,
+            "- Oracle gap captured = (ADE_πb − ADE) / (ADE_πb − ADE_oracle) on the population mean ADE (0% = π_b only, 100% = oracle)."
+        );
+        let size = |t: &Option<TableSize>| {
+            t.map_or("not given".to_string(), |t| {
+                format!("{} decisions, {} scenes", t.decisions, t.scenes)
+            })
+        };
+        let _ = writeln!(
+            s,
+            "- Governor calibration tables: `us` validation scenes: {}; `de` calibration split: {} (scene-disjoint from the {} test scenes).",
+            size(&self.us_val), size(&self.de_cal), self.test_scenes
+        );
+        s.push_str("\nThresholds (route where score > α):\n\n");
+        for m in &self.strategies {
+            if let Some(r) = &m.router {
+                let c = &r.calibration;
+                let _ = writeln!(
+                    s,
+                    "- {} on `{}`: α = {:.6}, {} on {}: there FPR {:.2}%, TPR {:.2}%, activation {:.2}%{}.",
+                    m.name, r.input, r.threshold, method(&c.method), c.calibration_set,
+                    c.achieved.fpr * 100.0, c.achieved.tpr * 100.0, c.achieved.activation * 100.0,
+                    c.fpr_bound.map(|b| format!(" (conformal FPR bound {b:.4})")).unwrap_or_default()
+                );
+            }
         }
         s
     }
 
-    /// The full `table.md`: context, Table I, thresholds and the latency accounting.
+    /// The full `table.md`: context, Table I, notes, thresholds and the latency accounting.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# Routing evaluation (Table I)\n\n{} training decisions, {} test decisions. ε_90 = {:.4} m (90th percentile of the \
-             training base ADE); ADE_90 is over the oracle's activation subset (test base ADE ≥ ε_90, {:.2}% of the test set). \
+            "# Routing evaluation (Table I)\n\n{} training decisions, {} test decisions ({} scenes). \
              Random routes {:.2}% of the decisions (seed {}).\n\n",
             self.n_train,
             self.n_test,
-            self.epsilon_90,
-            self.oracle_rate * 100.0,
+            self.test_scenes,
             self.random_rate * 100.0,
             self.config.seed
         );
         s.push_str(&self.table_markdown());
-        s.push_str("\nThresholds (route where score > α):\n\n");
-        for m in &self.strategies {
-            if let Some(r) = &m.router {
-                let _ = writeln!(
-                    s,
-                    "- {} on `{}`: α = {:.6}, calibrated on {} ({:?}): FPR {:.2}%, TPR {:.2}% there.",
-                    m.name,
-                    r.input,
-                    r.threshold,
-                    r.calibration.calibration_set,
-                    r.calibration.method,
-                    r.calibration.achieved.fpr * 100.0,
-                    r.calibration.achieved.tpr * 100.0
-                );
-            }
-        }
+        s.push('\n');
+        s.push_str(&self.notes_markdown());
         let _ = writeln!(
             s,
             "\nMahalanobis: Ledoit–Wolf shrinkage {:.4} (d = {}).",
             self.mahalanobis.shrinkage, self.mahalanobis.d
         );
         let _ = writeln!(s, "\n{}", self.latency_accounting());
-        s
-    }
-
-    /// Table I as CSV (absolute values; relative changes are derivable).
-    pub fn table_csv(&self) -> String {
-        let mut s = String::from(
-            "strategy,ade_mean,ade_median,ade_p90,ade90_mean,ade90_median,latency_mean_ms,latency_std_ms,activation,auroc,tpr,fpr,threshold,router_cost_ms\n",
-        );
-        for m in &self.strategies {
-            let r = m.router.as_ref();
-            let f = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v}"));
-            let _ = writeln!(
-                s,
-                "\"{}\",{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                m.name,
-                m.ade_mean,
-                m.ade_median,
-                m.ade_p90,
-                f(m.ade90_mean),
-                f(m.ade90_median),
-                m.latency_mean_ms,
-                m.latency_std_ms,
-                m.activation,
-                f(r.map(|r| r.test_auroc)),
-                f(r.map(|r| r.test_tpr)),
-                f(r.map(|r| r.test_fpr)),
-                f(r.map(|r| r.threshold)),
-                f(r.map(|r| r.cost_ms)),
-            );
-        }
         s
     }
 

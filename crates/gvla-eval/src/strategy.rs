@@ -19,6 +19,66 @@ pub enum LatencyRule {
     Router { cost_ms: f64, routed: RoutedLatency },
 }
 
+/// Which routing strategy a Table I row is; its stable key in metrics.json (`key`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StrategyKey {
+    BaseOnly,
+    SlowOnly,
+    Random,
+    Mahalanobis,
+    Aesop,
+    /// The governor with the α stored in it (used where no `us` validation table is given).
+    GovernorStored,
+    /// (a) α at the target FPR on the held-out `us` validation scenes.
+    GovernorUsValFpr,
+    /// (b) α for the target activation rate on the unlabelled `de` calibration scores.
+    GovernorDeRate,
+    /// (c) α at the target FPR on the labelled `de` calibration split.
+    GovernorDeFpr,
+    /// (c) split-conformal α (δ = target FPR) on the labelled `de` calibration split.
+    GovernorDeConformal,
+    /// (d) lowest mean ADE within the latency budget on the `de` calibration split.
+    GovernorBudget,
+    Oracle,
+}
+
+impl StrategyKey {
+    /// The row's name in Table I.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::BaseOnly => "π_b only",
+            Self::SlowOnly => "π_s only",
+            Self::Random => "Random",
+            Self::Mahalanobis => "Mahalanobis",
+            Self::Aesop => "AESOP",
+            Self::GovernorStored => "Governor (ours)",
+            Self::GovernorUsValFpr => "Governor (a: FPR on us val)",
+            Self::GovernorDeRate => "Governor (b: rate on unlabelled de)",
+            Self::GovernorDeFpr => "Governor (c: FPR on labelled de)",
+            Self::GovernorDeConformal => "Governor (c: conformal on labelled de)",
+            Self::GovernorBudget => "Governor (d: latency budget)",
+            Self::Oracle => "Oracle",
+        }
+    }
+
+    /// Whether this is one of the governor's rows.
+    pub fn is_governor(self) -> bool {
+        matches!(
+            self,
+            Self::GovernorStored
+                | Self::GovernorUsValFpr
+                | Self::GovernorDeRate
+                | Self::GovernorDeFpr
+                | Self::GovernorDeConformal
+                | Self::GovernorBudget
+        )
+    }
+}
+
+/// A 95% percentile interval `[lo, hi]` (2.5th and 97.5th percentiles of the bootstrap).
+pub type Interval = [f64; 2];
+
 /// Score-based router details: calibration, test ROC, operating point.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RouterMetrics {
@@ -28,6 +88,11 @@ pub struct RouterMetrics {
     /// How the threshold was chosen and what it achieved there.
     pub calibration: Calibration,
     pub test_auroc: f64,
+    /// Average precision on the test set (`sklearn.metrics.average_precision_score`).
+    pub test_auprc: f64,
+    /// Scene-bootstrap 95% intervals of `test_auroc` / `test_auprc` (`None`: no bootstrap).
+    pub test_auroc_ci: Option<Interval>,
+    pub test_auprc_ci: Option<Interval>,
     /// TPR / FPR of `score > threshold` on the test set (labels: base ADE ≥ ε_90 of training).
     pub test_tpr: f64,
     pub test_fpr: f64,
@@ -35,11 +100,15 @@ pub struct RouterMetrics {
     pub cost_ms: f64,
     /// Test ROC curve, thinned to at most `EvalConfig::roc_points` points.
     pub roc: Roc,
+    /// Each test decision's score (bootstrap and plots only; not serialised).
+    #[serde(skip)]
+    pub test_scores: Vec<f64>,
 }
 
 /// One row of Table I.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StrategyMetrics {
+    pub key: StrategyKey,
     pub name: String,
     pub n: usize,
     pub n_routed: usize,
@@ -56,12 +125,23 @@ pub struct StrategyMetrics {
     pub latency_std_ms: f64,
     pub latency_rule: LatencyRule,
     pub router: Option<RouterMetrics>,
+    /// Relative change of `ade_mean` / `ade90_mean` against π_b only, as a fraction
+    /// (−0.042 = −4.2%), with scene-bootstrap 95% intervals.
+    pub ade_mean_rel: Option<f64>,
+    pub ade_mean_rel_ci: Option<Interval>,
+    pub ade90_mean_rel: Option<f64>,
+    pub ade90_mean_rel_ci: Option<Interval>,
+    /// Share of the oracle's gain captured: (ADE_πb − ADE) / (ADE_πb − ADE_oracle) on the
+    /// population mean ADE (0 = π_b only, 1 = oracle), with its bootstrap interval.
+    pub gap_captured: Option<f64>,
+    pub gap_captured_ci: Option<Interval>,
     /// Each test decision's ADE under this strategy (plots only; not serialised).
     #[serde(skip)]
     pub per_decision_ade: Vec<f64>,
 }
 
 fn slow(
+    table: &'static str,
     r: &ScoredDecision,
     row: usize,
     name: &str,
@@ -69,7 +149,7 @@ fn slow(
     v: Option<f64>,
 ) -> Result<f64, EvalError> {
     v.ok_or_else(|| EvalError::MissingSlow {
-        table: "test",
+        table,
         row,
         decision_id: r.decision_id.clone(),
         column,
@@ -77,8 +157,9 @@ fn slow(
     })
 }
 
-/// Per-decision (ADE, latency ms) of a route.
-fn outcome(
+/// Per-decision (ADE, latency ms) of a route; `table` names the table in errors.
+pub(crate) fn outcome(
+    table: &'static str,
     r: &ScoredDecision,
     row: usize,
     name: &str,
@@ -92,8 +173,8 @@ fn outcome(
         };
         return Ok((r.base_ade, r.base_latency_ms + extra));
     }
-    let ade = slow(r, row, name, "slow_ade", r.slow_ade)?;
-    let s = slow(r, row, name, "slow_latency_ms", r.slow_latency_ms)?;
+    let ade = slow(table, r, row, name, "slow_ade", r.slow_ade)?;
+    let s = slow(table, r, row, name, "slow_latency_ms", r.slow_latency_ms)?;
     let lat = match rule {
         LatencyRule::Direct => s,
         LatencyRule::Router {
@@ -109,9 +190,10 @@ fn outcome(
 }
 
 /// Table I metrics of routing `routes[i]` (true = slow policy) on `test`; `long_tail[i]`
-/// marks the oracle's activation subset.
+/// marks the oracle's activation subset. The relative changes, gap and intervals are filled
+/// by `evaluate` once every row exists.
 pub fn strategy_metrics(
-    name: &str,
+    key: StrategyKey,
     test: &[ScoredDecision],
     routes: &[bool],
     long_tail: &[bool],
@@ -120,11 +202,12 @@ pub fn strategy_metrics(
     if test.is_empty() {
         return Err(EvalError::Empty { what: "test" });
     }
+    let name = key.name();
     let mut ade = Vec::with_capacity(test.len());
     let mut lat = Vec::with_capacity(test.len());
     let mut tail = Vec::new();
     for (i, r) in test.iter().enumerate() {
-        let (a, l) = outcome(r, i, name, routes[i], rule)?;
+        let (a, l) = outcome("test", r, i, name, routes[i], rule)?;
         ade.push(a);
         lat.push(l);
         if long_tail[i] {
@@ -135,6 +218,7 @@ pub fn strategy_metrics(
     let lat_mean = mean(&lat).unwrap_or(f64::NAN);
     let var = lat.iter().map(|l| (l - lat_mean).powi(2)).sum::<f64>() / lat.len() as f64;
     Ok(StrategyMetrics {
+        key,
         name: name.to_string(),
         n: test.len(),
         n_routed,
@@ -148,6 +232,12 @@ pub fn strategy_metrics(
         latency_std_ms: var.sqrt(),
         latency_rule: rule,
         router: None,
+        ade_mean_rel: None,
+        ade_mean_rel_ci: None,
+        ade90_mean_rel: None,
+        ade90_mean_rel_ci: None,
+        gap_captured: None,
+        gap_captured_ci: None,
         per_decision_ade: ade,
     })
 }

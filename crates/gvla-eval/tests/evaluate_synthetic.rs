@@ -3,7 +3,8 @@
 // Test helpers outside #[test] functions panic on failure by design.
 #![allow(clippy::unwrap_used)]
 
-use gvla_eval::{evaluate, EvalConfig, EvalError};
+use gvla_data::ScoredDecision;
+use gvla_eval::{evaluate, CalibrationData, EvalConfig, EvalError, StrategyKey};
 use gvla_governor::{synthetic_scored, train_governor, GovernorConfig, SyntheticConfig};
 
 #[test]
@@ -20,7 +21,8 @@ fn every_strategy_in_one_run_and_the_report_files() {
         measure_router_cost: false,
         ..Default::default()
     };
-    let r = evaluate(&train, &test, &gov, &cfg).unwrap();
+    let none = CalibrationData::default();
+    let r = evaluate(&train, &test, &gov, &none, &cfg).unwrap();
     let names: Vec<&str> = r.strategies.iter().map(|s| s.name.as_str()).collect();
     assert_eq!(
         names,
@@ -53,6 +55,25 @@ fn every_strategy_in_one_run_and_the_report_files() {
         );
     }
     let auc = |n: &str| by(n).router.as_ref().unwrap().test_auroc;
+    // AUPRC beside AUROC, both with scene-bootstrap intervals around the point estimate.
+    for name in ["Mahalanobis", "AESOP", "Governor (ours)"] {
+        let m = by(name).router.as_ref().unwrap();
+        for (p, ci) in [
+            (m.test_auroc, m.test_auroc_ci),
+            (m.test_auprc, m.test_auprc_ci),
+        ] {
+            let [lo, hi] = ci.unwrap();
+            assert!(lo <= p && p <= hi, "{name}: {p} not in [{lo}, {hi}]");
+        }
+        assert!(m.test_auprc > 0.0 && m.test_auprc <= 1.0);
+    }
+    assert!(by("Governor (ours)").router.as_ref().unwrap().test_auprc > oracle.activation);
+    assert_eq!(r.bootstrap.resamples, 1000);
+    assert_eq!(r.n_long_tail, oracle.n_routed);
+    assert!(
+        r.slow_parse_rate.is_none(),
+        "synthetic tables carry no parse flag"
+    );
     println!("{}", r.table_markdown());
     assert!(auc("Governor (ours)") > auc("Mahalanobis") && auc("Governor (ours)") > auc("AESOP"));
     assert!(gov_m.ade90_mean.unwrap() < by("π_b only").ade90_mean.unwrap());
@@ -77,10 +98,106 @@ fn every_strategy_in_one_run_and_the_report_files() {
     assert_eq!(m["strategies"].as_array().unwrap().len(), 7);
     let md = std::fs::read_to_string(dir.path().join("table.md")).unwrap();
     assert!(md.contains("Latency per decision") && md.contains("ε_90"));
+    assert!(md.contains("Test long-tail share") && md.contains("AUPRC"));
+    let s0 = &m["strategies"][0];
+    assert_eq!(s0["key"], "base_only");
+    assert_eq!(s0["ade_mean_rel_ci"][0].as_f64().unwrap(), 0.0);
+    let g = &m["strategies"][5];
+    assert_eq!(g["key"], "governor_stored");
+    assert!(g["gap_captured_ci"].as_array().unwrap().len() == 2);
+    assert!(g["router"]["test_auprc_ci"].as_array().unwrap().len() == 2);
 
     // Slow-only needs slow_ade on every test row.
     let mut broken = test.clone();
     broken[17].slow_ade = None;
-    let e = evaluate(&train, &broken, &gov, &cfg).unwrap_err();
+    let e = evaluate(&train, &broken, &gov, &none, &cfg).unwrap_err();
     assert!(matches!(e, EvalError::MissingSlow { row: 17, .. }), "{e}");
+}
+
+/// Every 4th scene of `rows` (in table order) on one side, the rest on the other.
+fn split_scenes(rows: &[ScoredDecision]) -> (Vec<ScoredDecision>, Vec<ScoredDecision>) {
+    let mut scenes: Vec<&str> = rows.iter().map(|r| r.scene_id.as_str()).collect();
+    scenes.dedup();
+    let pick: std::collections::HashSet<&str> = scenes.iter().step_by(4).copied().collect();
+    rows.iter()
+        .cloned()
+        .partition(|r| pick.contains(r.scene_id.as_str()))
+}
+
+#[test]
+fn every_calibration_mode_is_a_row() {
+    let (us, de) = synthetic_scored(&SyntheticConfig {
+        d: 24,
+        n_train: 5000,
+        n_test: 4000,
+        seed: 11,
+        ..Default::default()
+    });
+    let (us_val, train) = split_scenes(&us);
+    let (de_cal, test) = split_scenes(&de);
+    let (gov, _) = train_governor(&train, &GovernorConfig::default(), false).unwrap();
+    let cfg = EvalConfig {
+        measure_router_cost: false,
+        bootstrap: 200,
+        latency_budget_rel: 0.2,
+        ..Default::default()
+    };
+    let data = CalibrationData {
+        us_val: Some(&us_val),
+        de_cal: Some(&de_cal),
+    };
+    let r = evaluate(&train, &test, &gov, &data, &cfg).unwrap();
+    let keys: Vec<StrategyKey> = r.strategies.iter().map(|s| s.key).collect();
+    use StrategyKey::*;
+    assert_eq!(
+        keys,
+        [
+            BaseOnly,
+            SlowOnly,
+            Random,
+            Mahalanobis,
+            Aesop,
+            GovernorUsValFpr,
+            GovernorDeRate,
+            GovernorDeFpr,
+            GovernorDeConformal,
+            GovernorBudget,
+            Oracle
+        ]
+    );
+    println!("{}\n{}", r.table_markdown(), r.notes_markdown());
+    let cal = |k: StrategyKey| {
+        let row = r.strategies.iter().find(|s| s.key == k).unwrap();
+        row.router.as_ref().unwrap().calibration.clone()
+    };
+    // (a) and (c): at most 5% of the calibration negatives above α.
+    for k in [GovernorUsValFpr, GovernorDeFpr] {
+        assert!(cal(k).achieved.fpr <= 0.05, "{k:?}");
+    }
+    assert!(cal(GovernorDeConformal).fpr_bound.unwrap() <= 0.05);
+    // (b): 14% of the de calibration decisions routed.
+    assert!((cal(GovernorDeRate).achieved.activation - 0.14).abs() < 1e-3);
+    // (d): the mean latency on the calibration split stays within 1.2× the fast-only one.
+    let base_ms = de_cal.iter().map(|r| r.base_latency_ms).sum::<f64>() / de_cal.len() as f64;
+    let gvla_governor::CalibrationMethod::Budget {
+        max_latency_ms,
+        mean_latency_ms,
+        ..
+    } = cal(GovernorBudget).method
+    else {
+        panic!("not a budget calibration")
+    };
+    assert!((max_latency_ms - 1.2 * base_ms).abs() < 1e-6 && mean_latency_ms <= max_latency_ms);
+    assert_eq!(r.de_cal.unwrap().decisions, de_cal.len());
+    assert_eq!(r.us_val.unwrap().decisions, us_val.len());
+
+    // A calibration split that shares a scene with the test set is refused.
+    let mut leaky = de_cal.clone();
+    leaky.push(test[0].clone());
+    let bad = CalibrationData {
+        us_val: None,
+        de_cal: Some(&leaky),
+    };
+    let e = evaluate(&train, &test, &gov, &bad, &cfg).unwrap_err();
+    assert!(matches!(e, EvalError::Overlap { shared: 1, .. }), "{e}");
 }

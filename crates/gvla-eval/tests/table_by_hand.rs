@@ -4,7 +4,7 @@
 #![allow(clippy::unwrap_used)]
 
 use gvla_data::ScoredDecision;
-use gvla_eval::{strategy_metrics, EvalError, LatencyRule, RoutedLatency};
+use gvla_eval::{strategy_metrics, EvalError, LatencyRule, RoutedLatency, StrategyKey};
 
 /// (base_ade, slow_ade, base_latency_ms, slow_latency_ms, base_prefill_ms)
 const ROWS: [(f64, f64, f64, f64, Option<f64>); 10] = [
@@ -50,7 +50,7 @@ fn long_tail() -> Vec<bool> {
 #[test]
 fn base_only_by_hand() {
     let m = strategy_metrics(
-        "base",
+        StrategyKey::BaseOnly,
         &table(),
         &[false; 10],
         &long_tail(),
@@ -74,7 +74,7 @@ fn base_only_by_hand() {
 fn oracle_and_slow_only_by_hand() {
     let t = table();
     let y = long_tail();
-    let o = strategy_metrics("oracle", &t, &y, &y, LatencyRule::Direct).unwrap();
+    let o = strategy_metrics(StrategyKey::Oracle, &t, &y, &y, LatencyRule::Direct).unwrap();
     // Rows 5, 7 take the slow ADE 4, 3: sum 22.5 → 2.25; sorted …3 3 4 4 → P90 4.0; tail {4, 3}.
     near(o.ade_mean, 2.25);
     near(o.ade_median, 2.25);
@@ -83,7 +83,14 @@ fn oracle_and_slow_only_by_hand() {
     // Latency: 1020 − 100 − 120 + 500 + 450 = 1750 → 175 (routed = slow call alone).
     near(o.latency_mean_ms, 175.0);
     near(o.activation, 0.2);
-    let s = strategy_metrics("slow", &t, &[true; 10], &y, LatencyRule::Direct).unwrap();
+    let s = strategy_metrics(
+        StrategyKey::SlowOnly,
+        &t,
+        &[true; 10],
+        &y,
+        LatencyRule::Direct,
+    )
+    .unwrap();
     near(s.ade_mean, 2.47);
     near(s.latency_mean_ms, 415.0);
     near(s.activation, 1.0);
@@ -99,7 +106,7 @@ fn score_router_latency_by_hand() {
         cost_ms: 1.0,
         routed: RoutedLatency::PrefillPlusSlow,
     };
-    let m = strategy_metrics("router", &t, &routes, &y, rule).unwrap();
+    let m = strategy_metrics(StrategyKey::GovernorStored, &t, &routes, &y, rule).unwrap();
     // ADE: row 5 → 4, row 6 → 2: sum 25 → 2.5; sorted 0.5 1 1 1.5 2 2 3 4 4 6 → median 2, P90 4.2.
     near(m.ade_mean, 2.5);
     near(m.ade_median, 2.0);
@@ -112,7 +119,7 @@ fn score_router_latency_by_hand() {
         cost_ms: 1.0,
         routed: RoutedLatency::SlowOnly,
     };
-    let m = strategy_metrics("router", &t, &routes, &y, slow_only).unwrap();
+    let m = strategy_metrics(StrategyKey::GovernorStored, &t, &routes, &y, slow_only).unwrap();
     // Rows 5, 6: 501, 401 → sum 828 + 902 = 1730 → 173.
     near(m.latency_mean_ms, 173.0);
 }
@@ -122,7 +129,7 @@ fn routing_to_a_missing_slow_ade_is_an_error_naming_the_row() {
     let mut t = table();
     t[3].slow_ade = None;
     let e = strategy_metrics(
-        "π_s only",
+        StrategyKey::SlowOnly,
         &t,
         &[true; 10],
         &long_tail(),
@@ -143,5 +150,12 @@ fn routing_to_a_missing_slow_ade_is_an_error_naming_the_row() {
     assert!(e.to_string().contains("d3") && e.to_string().contains("π_s only"));
     // Not routing row 3 is fine.
     let routes: Vec<bool> = (0..10).map(|i| i != 3).collect();
-    assert!(strategy_metrics("x", &t, &routes, &long_tail(), LatencyRule::Direct).is_ok());
+    assert!(strategy_metrics(
+        StrategyKey::Random,
+        &t,
+        &routes,
+        &long_tail(),
+        LatencyRule::Direct
+    )
+    .is_ok());
 }

@@ -34,6 +34,11 @@ pub struct GovernorConfig {
     pub pos_weight: Option<f64>,
     /// FPR target of the threshold calibrated on the validation split after training.
     pub target_fpr: f64,
+    /// ε_90 of eq. 10 given from outside (the deployed base policy's, on the `us` training
+    /// scenes) when the rows' `base_ade` are other errors of the same decisions, e.g.
+    /// cross-fitted out-of-fold errors; `None`: the 90th percentile of the rows' `base_ade`.
+    #[serde(default)]
+    pub epsilon_90: Option<f64>,
 }
 
 impl Default for GovernorConfig {
@@ -49,6 +54,7 @@ impl Default for GovernorConfig {
             seed: 0,
             pos_weight: None,
             target_fpr: 0.05,
+            epsilon_90: None,
         }
     }
 }

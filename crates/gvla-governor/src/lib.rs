@@ -15,7 +15,8 @@ mod train;
 
 pub use aesop::Aesop;
 pub use calibrate::{
-    calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration, CalibrationMethod,
+    calibrate_budget, calibrate_conformal, calibrate_fpr, calibrate_rate, BudgetRow, Calibration,
+    CalibrationMethod,
 };
 pub use error::GovernorError;
 pub use governor::{
@@ -23,6 +24,6 @@ pub use governor::{
 };
 pub use labels::{epsilon_90, labels};
 pub use mahalanobis::{Mahalanobis, MahalanobisStats};
-pub use roc::{auroc, rates_at, roc_curve, Rates, Roc};
+pub use roc::{auroc, average_precision, rates_at, roc_curve, RankedScores, Rates, Roc};
 pub use synthetic::{synthetic_scored, SyntheticConfig};
 pub use train::{train_governor, untrained_governor};

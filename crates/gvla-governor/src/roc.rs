@@ -1,5 +1,7 @@
-//! ROC curve and AUROC, defined exactly as scikit-learn's `roc_curve(drop_intermediate=False)`
-//! and `roc_auc_score` (checked against committed scikit-learn fixtures).
+//! ROC curve, AUROC and AUPRC (average precision), defined exactly as scikit-learn's
+//! `roc_curve(drop_intermediate=False)`, `roc_auc_score` and `average_precision_score`
+//! (checked against committed scikit-learn fixtures), plus their sample-weighted variants
+//! for bootstrap resamples ([`RankedScores`]).
 
 use serde::{Deserialize, Serialize};
 
@@ -105,6 +107,89 @@ pub fn auroc(scores: &[f64], labels: &[bool]) -> Result<f64, GovernorError> {
     Ok(roc_curve(scores, labels)?.auc())
 }
 
+/// AUPRC as average precision, `sklearn.metrics.average_precision_score`:
+/// AP = Σ_k (R_k − R_{k−1}) · P_k over the distinct scores taken as thresholds from the
+/// highest down (flagged: score ≥ threshold), with R_0 = 0. A random ranking scores about
+/// the positive share, a perfect one 1.
+pub fn average_precision(scores: &[f64], labels: &[bool]) -> Result<f64, GovernorError> {
+    check_scores(scores, labels, "average precision")?;
+    Ok(RankedScores::new(scores, labels)?.auroc_ap(None).1)
+}
+
+/// Scores sorted once (highest first, ties grouped), for AUROC and average precision under
+/// many weightings: a scene bootstrap resample is the table with each row repeated as often
+/// as its scene was drawn, i.e. integer weights (0 = left out).
+#[derive(Debug, Clone)]
+pub struct RankedScores {
+    /// Row indices, highest score first.
+    order: Vec<usize>,
+    /// `true` at the last position of each group of tied scores.
+    group_end: Vec<bool>,
+    labels: Vec<bool>,
+}
+
+impl RankedScores {
+    /// Checks lengths and finiteness (not that both classes are present: a resample may
+    /// lack one, which [`RankedScores::auroc_ap`] reports as NaN).
+    pub fn new(scores: &[f64], labels: &[bool]) -> Result<Self, GovernorError> {
+        if scores.len() != labels.len() {
+            return Err(GovernorError::Length {
+                scores: scores.len(),
+                labels: labels.len(),
+            });
+        }
+        if let Some(index) = scores.iter().position(|s| !s.is_finite()) {
+            return Err(GovernorError::NonFinite {
+                index,
+                value: scores[index],
+            });
+        }
+        let mut order: Vec<usize> = (0..scores.len()).collect();
+        order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+        let group_end = (0..order.len())
+            .map(|p| {
+                order
+                    .get(p + 1)
+                    .is_none_or(|&j| scores[j] != scores[order[p]])
+            })
+            .collect();
+        Ok(Self {
+            order,
+            group_end,
+            labels: labels.to_vec(),
+        })
+    }
+
+    /// (AUROC, average precision) with per-row `weights` (`None`: all 1), as scikit-learn's
+    /// `roc_auc_score` / `average_precision_score` with `sample_weight`. NaN where the
+    /// weighted positives or negatives sum to 0.
+    pub fn auroc_ap(&self, weights: Option<&[f64]>) -> (f64, f64) {
+        let w = |i: usize| weights.map_or(1.0, |w| w.get(i).copied().unwrap_or(0.0));
+        let (mut tp, mut fp) = (0.0_f64, 0.0_f64);
+        let (mut tp_prev, mut fp_prev) = (0.0_f64, 0.0_f64);
+        let (mut area, mut ap) = (0.0_f64, 0.0_f64);
+        for (p, &i) in self.order.iter().enumerate() {
+            if self.labels[i] {
+                tp += w(i);
+            } else {
+                fp += w(i);
+            }
+            if !self.group_end[p] {
+                continue;
+            }
+            area += (fp - fp_prev) * (tp + tp_prev) / 2.0;
+            if tp + fp > 0.0 {
+                ap += (tp - tp_prev) * tp / (tp + fp);
+            }
+            (tp_prev, fp_prev) = (tp, fp);
+        }
+        if tp <= 0.0 || fp <= 0.0 {
+            return (f64::NAN, f64::NAN);
+        }
+        (area / (tp * fp), ap / tp)
+    }
+}
+
 /// What routing by `score > threshold` (eq. 8) does on a labelled set.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Rates {
@@ -163,6 +248,29 @@ mod tests {
         assert_eq!(r.fpr, vec![0.0, 1.0]);
         assert!((r.auc() - 0.5).abs() < 1e-12);
         assert!(auroc(&[0.1, 0.2], &[true, true]).is_err());
+    }
+
+    #[test]
+    fn average_precision_by_hand() {
+        // Ranked + − + −: AP = ½·1 + ½·⅔ = ⅚; AUROC = 3 of 4 pairs ordered = 0.75.
+        let (s, y) = ([0.9, 0.8, 0.7, 0.6], [true, false, true, false]);
+        assert!((average_precision(&s, &y).unwrap() - 5.0 / 6.0).abs() < 1e-12);
+        let r = RankedScores::new(&s, &y).unwrap();
+        let (auc, ap) = r.auroc_ap(None);
+        assert!((auc - 0.75).abs() < 1e-12 && (ap - 5.0 / 6.0).abs() < 1e-12);
+        // Weight 2 on the first row = that row twice.
+        let (auc2, ap2) = r.auroc_ap(Some(&[2.0, 1.0, 1.0, 1.0]));
+        let dup = RankedScores::new(
+            &[0.9, 0.9, 0.8, 0.7, 0.6],
+            &[true, true, false, true, false],
+        )
+        .unwrap()
+        .auroc_ap(None);
+        assert!((auc2 - dup.0).abs() < 1e-12 && (ap2 - dup.1).abs() < 1e-12);
+        // All tied: AP is the positive share, AUROC ½; one class left: NaN.
+        assert!((average_precision(&[0.5; 4], &y).unwrap() - 0.5).abs() < 1e-12);
+        assert!(r.auroc_ap(Some(&[1.0, 0.0, 1.0, 0.0])).0.is_nan());
+        assert!(average_precision(&[0.1, 0.2], &[true, true]).is_err());
     }
 
     #[test]

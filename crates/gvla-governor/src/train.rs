@@ -245,7 +245,16 @@ fn train_inner(
             expected: d,
         });
     }
-    let eps = epsilon_90(train)?;
+    let eps = match cfg.epsilon_90 {
+        Some(e) if e.is_finite() => e,
+        Some(e) => {
+            return Err(GovernorError::Config {
+                field: "epsilon_90",
+                problem: format!("{e} is not finite"),
+            })
+        }
+        None => epsilon_90(train)?,
+    };
     let y_all = labels(train, eps);
     let (tr, va) = split_by_scene(train, cfg.val_fraction, cfg.seed)?;
     let count = |idx: &[usize]| idx.iter().filter(|&&i| y_all[i]).count();

@@ -91,7 +91,8 @@ pub(crate) fn train_base_until(
     // The word vocabulary is fixed now, from the labeller's text on every training
     // decision, so the reasoner can post-train the same embedding table.
     let labeller = TemplateLabeller;
-    let texts: Vec<String> = train.iter().map(|d| labeller.label(d)).collect();
+    let mut texts: Vec<String> = train.iter().map(|d| labeller.label(d)).collect();
+    texts.extend(labeller.vocabulary());
     let tok = Tokenizer::fit(book.len() as u32, texts.iter().map(String::as_str));
     let mut model = cfg.model.clone();
     model.vocab_size = tok.vocab_size();
@@ -142,6 +143,7 @@ pub(crate) fn train_base_until(
         val_future: &val_future,
         report,
         stop_after,
+        selection: None,
     };
     run_job(job, out, progress, false)
 }

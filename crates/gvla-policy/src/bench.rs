@@ -63,8 +63,14 @@ pub fn bench_train(
         .to_dtype(DType::U32)
         .map_err(f)?;
     let w = Tensor::ones(batch * tokens, DType::F32, &dev).map_err(f)?;
+    // Sequential positions: the step's cost does not depend on the position layout.
+    let p0 = cfg.prefix_len() as u32;
+    let pos: Vec<u32> = (0..batch).flat_map(|_| p0..p0 + tokens as u32).collect();
+    let pos = Tensor::from_vec(pos, (batch, tokens), &dev).map_err(f)?;
     let mut run = || -> Result<(), PolicyError> {
-        let logits = net.token_logits(&patches, &history, &toks).map_err(f)?;
+        let logits = net
+            .token_logits(&patches, &history, &toks, &pos)
+            .map_err(f)?;
         let loss = weighted_cross_entropy(&logits, &tgts, &w).map_err(f)?;
         let g = loss.backward().map_err(f)?;
         opt.step(&params, &g, 1e-4, 1.0).map_err(f)?;

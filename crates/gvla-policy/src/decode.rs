@@ -5,7 +5,8 @@
 
 use crate::api::{DecodeOptions, PolicyError};
 use crate::model::{KvCache, MicroVlaNet};
-use crate::tokenizer::{Tokenizer, ACT, PAD};
+use crate::positions::PositionTracker;
+use crate::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -79,6 +80,15 @@ pub(crate) fn decode_rows(
     let mut rngs: Vec<ChaCha8Rng> = (0..b)
         .map(|_| ChaCha8Rng::seed_from_u64(opts.seed))
         .collect();
+    // Each row's position ids, from the instruction the prefill ended with.
+    let instr = if start == Phase::Thought { SLOW } else { FAST };
+    let mut tracks: Vec<PositionTracker> = (0..b)
+        .map(|_| {
+            let mut t = PositionTracker::new(net.config(), tok);
+            t.next(instr);
+            t
+        })
+        .collect();
     let thought_allowed = [tok.word_range(), ACT..ACT + 1];
     let action_allowed = [tok.action_range()];
     let mut hidden = hidden;
@@ -120,9 +130,15 @@ pub(crate) fn decode_rows(
         if phase.iter().all(|p| *p == Phase::Done) {
             return Ok(out);
         }
+        let pos: Vec<u32> = next
+            .iter()
+            .zip(&mut tracks)
+            .map(|(&t, tr)| tr.next(t))
+            .collect();
+        let pos = Tensor::from_vec(pos, b, &Device::Cpu).map_err(model_err)?;
         let t = Tensor::from_vec(next, b, &Device::Cpu)
             .and_then(|t| t.to_dtype(DType::U32))
             .map_err(model_err)?;
-        hidden = net.step(&t, cache).map_err(model_err)?;
+        hidden = net.step(&t, &pos, cache).map_err(model_err)?;
     }
 }

@@ -5,6 +5,7 @@ use crate::api::PolicyError;
 use crate::codebook::Codebook;
 use crate::inputs::{batch_tensors, prepare, Prepared};
 use crate::model::ModelConfig;
+use crate::positions::token_positions;
 use crate::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
@@ -101,11 +102,13 @@ pub fn slow_example(
     }
 }
 
-/// Batch tensors: patches, history, tokens `[B, L]`, flat targets and weights `[B·L]`.
+/// Batch tensors: patches, history, tokens and their positions `[B, L]`, flat targets and
+/// weights `[B·L]`.
 pub struct Batch {
     pub patches: Tensor,
     pub history: Tensor,
     pub tokens: Tensor,
+    pub positions: Tensor,
     pub targets: Tensor,
     pub weights: Tensor,
 }
@@ -114,6 +117,7 @@ pub fn make_batch(
     examples: &[&Example],
     items: &[Prepared],
     cfg: &ModelConfig,
+    tok: &Tokenizer,
 ) -> candle_core::Result<Batch> {
     let dev = Device::Cpu;
     let len = examples.iter().map(|e| e.tokens.len()).max().unwrap_or(1);
@@ -121,16 +125,19 @@ pub fn make_batch(
     let mut toks = Vec::with_capacity(b * len);
     let mut tgts = Vec::with_capacity(b * len);
     let mut ws = Vec::with_capacity(b * len);
+    let mut pos = Vec::with_capacity(b * len);
     let mut its = Vec::with_capacity(b);
     for e in examples {
         its.push(&items[e.item]);
         let pad = len - e.tokens.len();
-        toks.extend(
-            e.tokens
-                .iter()
-                .copied()
-                .chain(std::iter::repeat_n(PAD, pad)),
-        );
+        let row: Vec<u32> = e
+            .tokens
+            .iter()
+            .copied()
+            .chain(std::iter::repeat_n(PAD, pad))
+            .collect();
+        pos.extend(token_positions(&row, cfg, tok));
+        toks.extend(row);
         tgts.extend(
             e.targets
                 .iter()
@@ -149,6 +156,7 @@ pub fn make_batch(
         patches,
         history,
         tokens: Tensor::from_vec(toks, (b, len), &dev)?.to_dtype(DType::U32)?,
+        positions: Tensor::from_vec(pos, (b, len), &dev)?,
         targets: Tensor::from_vec(tgts, b * len, &dev)?.to_dtype(DType::U32)?,
         weights: Tensor::from_vec(ws, b * len, &dev)?,
     })

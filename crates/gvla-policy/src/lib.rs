@@ -14,6 +14,7 @@ mod io;
 mod model;
 mod ops;
 mod params;
+mod positions;
 mod reasoner;
 mod score;
 mod select;
@@ -40,7 +41,7 @@ pub use score::{
     calibrate, merge_slow, score_decisions, write_summary, LatencyModel, ScoreMode, ScoreOptions,
     ScoreSummary,
 };
-pub use select::{is_val_scene, load_policy, split_by_scene};
+pub use select::{is_val_scene, load_policy, scene_fold, split_by_scene};
 pub use tokenizer::Tokenizer;
 pub use train::{EpochReport, TrainConfig, TrainReport};
 pub use vla::{MicroVla, PolicyMeta};

@@ -26,6 +26,14 @@ pub struct ModelConfig {
     pub vocab_size: usize,
     pub max_seq: usize,
     pub ln_eps: f32,
+    /// Waypoint position slots shared by both modes (see `positions`); 0 = the legacy
+    /// sequential layout of checkpoints saved before this field existed.
+    #[serde(default = "legacy_action_positions")]
+    pub action_positions: usize,
+}
+
+fn legacy_action_positions() -> usize {
+    0
 }
 
 impl Default for ModelConfig {
@@ -42,6 +50,7 @@ impl Default for ModelConfig {
             vocab_size: 512,
             max_seq: 192,
             ln_eps: 1e-5,
+            action_positions: 24,
         }
     }
 }
@@ -62,13 +71,13 @@ impl ModelConfig {
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.d_model == 0 || self.n_heads == 0 || self.d_model % self.n_heads != 0 {
+        if self.d_model == 0 || self.n_heads == 0 || !self.d_model.is_multiple_of(self.n_heads) {
             return Err(format!(
                 "d_model {} must be a positive multiple of n_heads {}",
                 self.d_model, self.n_heads
             ));
         }
-        if self.patch == 0 || self.image_size % self.patch != 0 || self.image_size == 0 {
+        if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) || self.image_size == 0 {
             return Err(format!(
                 "image_size {} must be a positive multiple of patch {}",
                 self.image_size, self.patch
@@ -77,11 +86,12 @@ impl ModelConfig {
         if self.n_layers == 0 || self.mlp_ratio == 0 || self.vocab_size == 0 {
             return Err("n_layers, mlp_ratio and vocab_size must be >= 1".into());
         }
-        if self.max_seq <= self.prefix_len() + 1 {
+        if self.max_seq <= self.prefix_len() + 1 + self.action_positions {
             return Err(format!(
-                "max_seq {} leaves no room after the {}-token prompt",
+                "max_seq {} leaves no room after the {}-token prompt and {} waypoint slots",
                 self.max_seq,
-                self.prefix_len() + 1
+                self.prefix_len() + 1,
+                self.action_positions
             ));
         }
         Ok(())
@@ -223,18 +233,20 @@ impl MicroVlaNet {
         Tensor::cat(&[img, hist], 1)
     }
 
-    /// Runs the transformer on `x [B, T, d]` sitting at positions `offset..offset+T`,
-    /// appending to `cache` where one is given.
-    fn run(&self, x: &Tensor, offset: usize, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
+    /// Runs the transformer on `x [B, T, d]` at position ids `pos [B, T]` (u32, see
+    /// `positions`), after the `cache.len()` tokens already cached; appends to `cache`.
+    fn run(&self, x: &Tensor, pos: &Tensor, mut cache: Option<&mut KvCache>) -> Result<Tensor> {
         let (b, t, d) = x.dims3()?;
-        if offset + t > self.cfg.max_seq {
-            candle_core::bail!(
-                "sequence of {} exceeds max_seq {}",
-                offset + t,
-                self.cfg.max_seq
-            );
+        let offset = cache.as_deref().map_or(0, KvCache::len);
+        let max_pos = pos.flatten_all()?.max(0)?.to_scalar::<u32>()? as usize;
+        if max_pos >= self.cfg.max_seq {
+            candle_core::bail!("position {} exceeds max_seq {}", max_pos, self.cfg.max_seq);
         }
-        let mut h = x.broadcast_add(&self.pos_embed.narrow(0, offset, t)?)?;
+        let pe = self
+            .pos_embed
+            .index_select(&pos.flatten_all()?, 0)?
+            .reshape((b, t, d))?;
+        let mut h = (x + pe)?;
         let mask = if t > 1 {
             Some(causal_mask(t, offset, x.device())?)
         } else {
@@ -288,24 +300,41 @@ impl MicroVlaNet {
         hidden.broadcast_matmul(&self.tok_table.t()?)
     }
 
-    /// Full forward over prefix + `tokens [B, T]` without a cache (the reference).
+    /// Position ids `[B, P + T]`: the prefix at 0..P, then `tok_pos [B, T]`.
+    fn full_positions(&self, tok_pos: &Tensor) -> Result<Tensor> {
+        let b = tok_pos.dim(0)?;
+        let p = self.cfg.prefix_len() as u32;
+        let prefix = Tensor::arange(0u32, p, tok_pos.device())?
+            .unsqueeze(0)?
+            .broadcast_as((b, p as usize))?;
+        Tensor::cat(&[&prefix, tok_pos], 1)
+    }
+
+    /// Full forward over prefix + `tokens [B, T]` at `tok_pos [B, T]`, without a cache.
     pub fn forward(
         &self,
         patches: &Tensor,
         history: &Tensor,
         tokens: &Tensor,
+        tok_pos: &Tensor,
     ) -> Result<ForwardOut> {
-        let hidden = self.hidden(patches, history, tokens)?;
+        let hidden = self.hidden(patches, history, tokens, tok_pos)?;
         let logits = self.head(&hidden)?;
         Ok(ForwardOut { hidden, logits })
     }
 
     /// Final hidden states `[B, prefix + T, d]` of a full forward.
-    pub fn hidden(&self, patches: &Tensor, history: &Tensor, tokens: &Tensor) -> Result<Tensor> {
+    pub fn hidden(
+        &self,
+        patches: &Tensor,
+        history: &Tensor,
+        tokens: &Tensor,
+        tok_pos: &Tensor,
+    ) -> Result<Tensor> {
         let prefix = self.embed_prefix(patches, history)?;
         let toks = self.tok_embed.forward(tokens)?;
         let x = Tensor::cat(&[prefix, toks], 1)?;
-        self.run(&x, 0, None)
+        self.run(&x, &self.full_positions(tok_pos)?, None)
     }
 
     /// Training logits `[B·T, V]` at the token positions only (the prefix predicts nothing).
@@ -314,35 +343,37 @@ impl MicroVlaNet {
         patches: &Tensor,
         history: &Tensor,
         tokens: &Tensor,
+        tok_pos: &Tensor,
     ) -> Result<Tensor> {
         let t = tokens.dim(1)?;
-        let h = self.hidden(patches, history, tokens)?;
+        let h = self.hidden(patches, history, tokens, tok_pos)?;
         let (b, total, d) = h.dims3()?;
         let h = h.narrow(1, total - t, t)?.reshape((b * t, d))?;
         h.matmul(&self.tok_table.t()?)
     }
 
-    /// Prefill of prefix + `tokens` into a fresh cache; returns all final hidden states
-    /// `[B, T, d]` (logits are computed by the caller for the positions it needs).
+    /// Prefill of prefix + `tokens` (at `tok_pos`) into a fresh cache; returns all final
+    /// hidden states `[B, T, d]` (logits are computed by the caller where it needs them).
     pub fn prefill(
         &self,
         patches: &Tensor,
         history: &Tensor,
         tokens: &Tensor,
+        tok_pos: &Tensor,
         cache: &mut KvCache,
     ) -> Result<Tensor> {
         *cache = KvCache::default();
         let prefix = self.embed_prefix(patches, history)?;
         let toks = self.tok_embed.forward(tokens)?;
         let x = Tensor::cat(&[prefix, toks], 1)?;
-        self.run(&x, 0, Some(cache))
+        self.run(&x, &self.full_positions(tok_pos)?, Some(cache))
     }
 
-    /// Appends one token per row `[B]` to the cache; returns the new hidden `[B, d]`.
-    pub fn step(&self, tokens: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
-        let offset = cache.len();
+    /// Appends one token per row `tokens [B]` at `pos [B]` to the cache; returns the new
+    /// hidden `[B, d]`.
+    pub fn step(&self, tokens: &Tensor, pos: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
         let x = self.tok_embed.forward(&tokens.unsqueeze(1)?)?;
-        self.run(&x, offset, Some(cache))?.squeeze(1)
+        self.run(&x, &pos.unsqueeze(1)?, Some(cache))?.squeeze(1)
     }
 
     /// Logits `[B, V]` for hidden states `[B, d]`.

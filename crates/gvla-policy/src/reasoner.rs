@@ -8,7 +8,7 @@ use crate::base::{check_nonempty, cv_ade};
 use crate::cot::CotLabeller;
 use crate::examples::{decision_context, fast_example, prepare_decisions, slow_example, Example};
 use crate::params::Params;
-use crate::train::{run_job, Job, TrainConfig, TrainReport};
+use crate::train::{run_job, Job, Selection, TrainConfig, TrainReport};
 use crate::vla::{MicroVla, WEIGHTS_FILE};
 use candle_core::Device;
 use gvla_core::{Horizons, Waypoint};
@@ -34,6 +34,8 @@ pub struct ReasonerConfig {
     pub fast_frac: f64,
     /// Loss weight of the reasoning tokens relative to the waypoint tokens.
     pub cot_weight: f32,
+    /// Keep the epoch with the best validation slow ADE (see `train::Selection`), not the last.
+    pub select_checkpoint: bool,
 }
 
 impl Default for ReasonerConfig {
@@ -47,27 +49,33 @@ impl ReasonerConfig {
         Self {
             train: TrainConfig {
                 preset: "full".into(),
-                epochs: 2,
+                epochs: 3,
                 lr: 1e-3,
                 warmup_steps: 30,
                 ..TrainConfig::full()
             },
             long_tail_quantile: 0.9,
-            long_tail_repeat: 3,
-            cot_ordinary_frac: 0.1,
-            fast_frac: 0.15,
+            long_tail_repeat: 2,
+            cot_ordinary_frac: 0.2,
+            fast_frac: 0.1,
             cot_weight: 0.5,
+            select_checkpoint: true,
         }
     }
 
     pub fn quick() -> Self {
         Self {
+            // ~700 examples per epoch: a short warm-up, or the run ends still warming up.
             train: TrainConfig {
                 preset: "quick".into(),
-                epochs: 2,
+                epochs: 5,
+                lr: 2e-3,
+                warmup_steps: 10,
                 val_max: 128,
                 ..Self::full().train
             },
+            cot_ordinary_frac: 0.3,
+            fast_frac: 0.15,
             ..Self::full()
         }
     }
@@ -199,7 +207,8 @@ pub fn train_reasoner(
         100.0 * cfg.long_tail_quantile, cfg.long_tail_repeat, examples.len(), labeller.name()
     );
     tracing::info!("reasoner mix: {mix}");
-    let val = &val[..val.len().min(tcfg.val_max.max(1))];
+    let (val, val_base) = validation_subset(&base, val, thr, tcfg.val_max.max(1))?;
+    let val = val.as_slice();
     let items = prepare_decisions(train, &tcfg.model, &horizons)?;
     let val_items = prepare_decisions(val, &tcfg.model, &horizons)?;
     let val_future: Vec<Vec<Waypoint>> = val.iter().map(|d| d.future.clone()).collect();
@@ -208,6 +217,8 @@ pub fn train_reasoner(
         &tcfg.model.param_specs(),
         &Device::Cpu,
     )?;
+    crate::positions::init_word_positions(&params, &tcfg.model)
+        .map_err(|e| PolicyError::Model(e.to_string()))?;
     let report = TrainReport {
         stage: "reasoner".into(),
         train_decisions: train.len(),
@@ -232,21 +243,52 @@ pub fn train_reasoner(
         val_future: &val_future,
         report,
         stop_after: None,
+        selection: cfg.select_checkpoint.then_some(Selection {
+            base_ade: val_base,
+            threshold: thr,
+        }),
     };
     let report = run_job(job, out, progress, true)?;
     let reasoner = MicroVla::load(out)?;
-    let lt = long_tail(&base, &reasoner, val, &val_items, &val_future)?;
+    let lt = long_tail(&base, &reasoner, val, &val_items, &val_future, thr)?;
     crate::train::write_json(&out.join("long_tail_report.json"), &lt)?;
     Ok((report, lt))
 }
 
-/// Splits validation decisions at the top-10 % base ADE and compares the modes there.
+/// The reasoner's validation decisions: up to half of `max` from the validation long tail
+/// (base ADE ≥ `thr`, the training ε_90), the rest from the other decisions, in table order;
+/// with the base ADE of each. A plain prefix of `max` holds only ~10 % long tail, too few to
+/// select a checkpoint on.
+fn validation_subset(
+    base: &MicroVla,
+    val: &[Decision],
+    thr: f64,
+    max: usize,
+) -> Result<(Vec<Decision>, Vec<f64>), PolicyError> {
+    let ades = base_ades(base, val, None)?;
+    let tail: Vec<usize> = (0..val.len())
+        .filter(|&i| ades[i] >= thr)
+        .take(max / 2)
+        .collect();
+    let rest = max.saturating_sub(tail.len());
+    let other = (0..val.len()).filter(|&i| ades[i] < thr).take(rest);
+    let mut idx: Vec<usize> = tail.iter().copied().chain(other).collect();
+    idx.sort_unstable();
+    Ok((
+        idx.iter().map(|&i| val[i].clone()).collect(),
+        idx.iter().map(|&i| ades[i]).collect(),
+    ))
+}
+
+/// Compares the modes on the validation long tail: base ADE ≥ `thr`, the ε_90 of the training
+/// decisions (the one long-tail definition of every report).
 fn long_tail(
     base: &MicroVla,
     reasoner: &MicroVla,
     val: &[Decision],
     items: &[crate::inputs::Prepared],
     future: &[Vec<Waypoint>],
+    thr: f64,
 ) -> Result<LongTailReport, PolicyError> {
     let per_row = |vla: &MicroVla, mode: Mode| -> Result<Vec<f64>, PolicyError> {
         let mut out = Vec::with_capacity(items.len());
@@ -272,7 +314,6 @@ fn long_tail(
         }
     }
     let rf = per_row(reasoner, Mode::Fast)?;
-    let thr = gvla_core::percentile(&b, 90.0).unwrap_or(f64::INFINITY);
     let idx: Vec<usize> = (0..b.len()).filter(|&i| b[i] >= thr).collect();
     let mean_at = |v: &[f64]| idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len().max(1) as f64;
     let _ = reasoner.info();

@@ -198,6 +198,7 @@ fn score_chunk(
                     });
                     row.slow_waypoints = Some(s.plan.waypoints.clone());
                     row.reasoning = s.plan.reasoning.clone();
+                    row.slow_parsed = Some(true);
                 }
                 // The hybrid's rule: a slow output that does not parse falls back to the
                 // fast plan, after paying for the attempt.
@@ -212,6 +213,7 @@ fn score_chunk(
                     );
                     row.slow_waypoints = row.base_waypoints.clone();
                     row.reasoning = Some(text.clone());
+                    row.slow_parsed = Some(false);
                 }
                 Err(e) => return Err(PolicyError::Model(format!("decision {}: {e}", d.id))),
             }
@@ -348,6 +350,7 @@ pub fn score_decisions(
         gvla_core::mean(&rows.iter().map(|r| r.base_ade).collect::<Vec<_>>()).unwrap_or(f64::NAN);
     let slow: Vec<f64> = rows.iter().filter_map(|r| r.slow_ade).collect();
     summary.slow_ade_mean = gvla_core::mean(&slow);
+    summary.slow_parse_rate = gvla_data::slow_parse_rate(&rows);
     long_tail_summary(&rows, &mut summary);
     Ok((rows, summary))
 }
@@ -384,6 +387,9 @@ pub struct ScoreSummary {
     pub slow_ade_mean: Option<f64>,
     pub fast_latency: LatencyModel,
     pub slow_latency: Option<LatencyModel>,
+    /// Share of the rows where the slow policy ran whose output parsed (the rest fall back
+    /// to the base plan); `None` in fast-only runs.
+    pub slow_parse_rate: Option<f64>,
     /// The table's own long tail: base ADE ≥ its 90th percentile (the oracle's subset).
     pub long_tail_threshold: Option<f64>,
     pub long_tail_n: usize,
@@ -408,6 +414,8 @@ pub fn merge_slow(
             ))
         })?;
         r.reasoning = s.reasoning.clone();
+        // False where the slow columns below are the fallback to the fast plan.
+        r.slow_parsed = Some(s.slow_ade.is_some() && s.slow_parsed != Some(false));
         match s.slow_ade {
             Some(a) => {
                 r.slow_ade = Some(a);

@@ -42,6 +42,11 @@ pub fn is_val_scene(scene_id: &str, val_frac: f64, seed: u64) -> bool {
     ((fnv1a(seed, scene_id) % 10_000) as f64) < val_frac * 10_000.0
 }
 
+/// The fold (0..`folds`) of a scene, by the same seeded hash as [`is_val_scene`].
+pub fn scene_fold(scene_id: &str, folds: usize, seed: u64) -> usize {
+    (fnv1a(seed, scene_id) % folds.max(1) as u64) as usize
+}
+
 /// Splits decisions by scene (no scene contributes to both sides).
 pub fn split_by_scene(
     decisions: Vec<Decision>,

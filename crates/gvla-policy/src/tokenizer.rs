@@ -15,7 +15,7 @@ pub const ACT: u32 = 3;
 #[allow(dead_code)]
 pub const EOS: u32 = 4;
 pub const UNK: u32 = 5;
-const N_SPECIAL: u32 = 6;
+pub(crate) const N_SPECIAL: u32 = 6;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Tokenizer {

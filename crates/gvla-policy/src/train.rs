@@ -139,8 +139,14 @@ pub struct EpochReport {
     pub epoch: usize,
     pub train_loss: f64,
     pub val_ade: f64,
-    /// Slow-mode validation ADE (reasoner only).
+    /// Slow-mode validation ADE (reasoner only), unparseable rows at the base plan's ADE.
     pub val_slow_ade: Option<f64>,
+    /// Share of validation rows whose slow output parsed (reasoner only).
+    #[serde(default)]
+    pub val_slow_parse_rate: Option<f64>,
+    /// Checkpoint-selection score (lower is better; see [`Selection`]).
+    #[serde(default)]
+    pub selection_score: Option<f64>,
     pub seconds: f64,
     pub samples_per_s: f64,
 }
@@ -164,6 +170,45 @@ pub struct TrainReport {
     /// The reasoner's data mix, in words.
     pub mix: Option<String>,
     pub resumed_from_epoch: Option<usize>,
+    /// The epoch whose weights were kept (checkpoint selection), 1-based.
+    #[serde(default)]
+    pub selected_epoch: Option<usize>,
+}
+
+/// Checkpoint selection of the reasoner on validation slow ADE: the kept epoch minimises
+/// ½·(slow/base mean ADE on the validation long tail) + ½·(slow/base mean ADE on all
+/// validation rows), an unparseable slow row counting at the base plan's ADE (the hybrid's
+/// fallback). The first term is the gain where π_s is called for, the second the cost of
+/// a false call, in equal parts.
+pub(crate) struct Selection {
+    /// The base policy's ADE on each validation item.
+    pub base_ade: Vec<f64>,
+    /// Long tail = base ADE ≥ this (ε_90 of the training decisions).
+    pub threshold: f64,
+}
+
+impl Selection {
+    /// (score, slow ADE per row with the fallback applied, parse rate).
+    fn score(&self, slow: &[Option<f64>]) -> (f64, Vec<f64>, f64) {
+        let s: Vec<f64> = slow
+            .iter()
+            .zip(&self.base_ade)
+            .map(|(s, b)| s.unwrap_or(*b))
+            .collect();
+        let parsed = slow.iter().filter(|s| s.is_some()).count() as f64 / slow.len().max(1) as f64;
+        let ratio = |keep: &dyn Fn(usize) -> bool| {
+            let idx: Vec<usize> = (0..s.len()).filter(|&i| keep(i)).collect();
+            let sum = |v: &[f64]| idx.iter().map(|&i| v[i]).sum::<f64>();
+            if idx.is_empty() {
+                1.0
+            } else {
+                sum(&s) / sum(&self.base_ade).max(1e-9)
+            }
+        };
+        let tail = ratio(&|i| self.base_ade[i] >= self.threshold);
+        let all = ratio(&|_| true);
+        (0.5 * tail + 0.5 * all, s, parsed)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -188,33 +233,47 @@ pub(crate) struct Job<'a> {
     pub report: TrainReport,
     /// Stop after this many epochs as if interrupted (resume tests).
     pub stop_after: Option<usize>,
+    /// Keep the best epoch by validation slow ADE (reasoner); `None`: keep the last.
+    pub selection: Option<Selection>,
 }
 
-/// Mean fast (and optionally slow) ADE of `vla` on prepared validation items.
+/// ADE of `vla` on each prepared validation item under `mode`; `None` where the output did
+/// not parse.
+pub(crate) fn val_rows(
+    vla: &MicroVla,
+    items: &[Prepared],
+    future: &[Vec<Waypoint>],
+    mode: Mode,
+) -> Result<Vec<Option<f64>>, PolicyError> {
+    let opts = DecodeOptions::default();
+    let mut out = Vec::with_capacity(items.len());
+    for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
+        let refs: Vec<&Prepared> = chunk.iter().collect();
+        let g = vla.generate(&refs, mode, &opts)?;
+        for ((row, item), f) in g.rows.iter().zip(chunk).zip(fut) {
+            let w = vla
+                .book
+                .decode(&item.raw_history, &row.codes)
+                .filter(|w| row.error.is_none() && w.len() == f.len());
+            out.push(w.and_then(|w| gvla_core::ade(&w, f)));
+        }
+    }
+    Ok(out)
+}
+
+/// Mean ADE of `vla` over the rows that parsed, and the number that did not.
 pub(crate) fn val_ade(
     vla: &MicroVla,
     items: &[Prepared],
     future: &[Vec<Waypoint>],
     mode: Mode,
 ) -> Result<(f64, usize), PolicyError> {
-    let opts = DecodeOptions::default();
-    let mut sum = 0.0;
-    let mut n = 0usize;
-    let mut failed = 0usize;
-    for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
-        let refs: Vec<&Prepared> = chunk.iter().collect();
-        let g = vla.generate(&refs, mode, &opts)?;
-        for ((row, item), f) in g.rows.iter().zip(chunk).zip(fut) {
-            match vla.book.decode(&item.raw_history, &row.codes) {
-                Some(w) if row.error.is_none() && w.len() == f.len() => {
-                    sum += gvla_core::ade(&w, f).unwrap_or(0.0);
-                    n += 1;
-                }
-                _ => failed += 1,
-            }
-        }
-    }
-    Ok((if n > 0 { sum / n as f64 } else { f64::NAN }, failed))
+    let rows = val_rows(vla, items, future, mode)?;
+    let ok: Vec<f64> = rows.iter().flatten().copied().collect();
+    Ok((
+        gvla_core::mean(&ok).unwrap_or(f64::NAN),
+        rows.len() - ok.len(),
+    ))
 }
 
 fn ckpt_err(path: &Path, e: serde_json::Error) -> PolicyError {
@@ -252,6 +311,9 @@ fn bar(progress: bool, len: u64, epoch: usize, epochs: usize) -> ProgressBar {
     pb.set_prefix(format!("epoch {}/{epochs}", epoch + 1));
     pb
 }
+
+/// Weights of the best epoch so far under checkpoint selection (in `checkpoint/`).
+const BEST_WEIGHTS: &str = "best.safetensors";
 
 /// Runs the loop, writing `out/checkpoint/` each epoch and the final model into `out/`.
 pub(crate) fn run_job(
@@ -303,9 +365,9 @@ pub(crate) fn run_job(
         let (mut loss_sum, mut seen) = (0.0, 0usize);
         for idx in order.chunks(bs) {
             let exs: Vec<&Example> = idx.iter().map(|&i| &job.examples[i]).collect();
-            let b = make_batch(&exs, job.items, &cfg.model).map_err(model_err)?;
+            let b = make_batch(&exs, job.items, &cfg.model, &job.tok).map_err(model_err)?;
             let logits = net
-                .token_logits(&b.patches, &b.history, &b.tokens)
+                .token_logits(&b.patches, &b.history, &b.tokens, &b.positions)
                 .map_err(model_err)?;
             let loss =
                 weighted_cross_entropy(&logits, &b.targets, &b.weights).map_err(model_err)?;
@@ -332,27 +394,51 @@ pub(crate) fn run_job(
             job.meta.clone(),
         )?;
         let (va, _) = val_ade(&vla, job.val_items, job.val_future, Mode::Fast)?;
-        let vs = if slow_val {
-            Some(val_ade(&vla, job.val_items, job.val_future, Mode::Slow)?.0)
-        } else {
-            None
-        };
+        let (mut vs, mut parse, mut sel) = (None, None, None);
+        if slow_val {
+            let rows = val_rows(&vla, job.val_items, job.val_future, Mode::Slow)?;
+            if let Some(s) = &job.selection {
+                let (score, fell_back, p) = s.score(&rows);
+                vs = gvla_core::mean(&fell_back);
+                (parse, sel) = (Some(p), Some(score));
+            } else {
+                vs = gvla_core::mean(&rows.iter().flatten().copied().collect::<Vec<_>>());
+            }
+        }
+        if let Some(score) = sel {
+            let best = job
+                .report
+                .epochs
+                .iter()
+                .filter_map(|e| e.selection_score)
+                .fold(f64::INFINITY, f64::min);
+            if score < best {
+                job.params.save(&ck_dir.join(BEST_WEIGHTS))?;
+                job.report.selected_epoch = Some(epoch + 1);
+            }
+        }
         let rep = EpochReport {
             epoch: epoch + 1,
             train_loss: loss_sum / seen.max(1) as f64,
             val_ade: va,
             val_slow_ade: vs,
+            val_slow_parse_rate: parse,
+            selection_score: sel,
             seconds: t0.elapsed().as_secs_f64(),
             samples_per_s: seen as f64 / train_s,
         };
         tracing::info!(
-            "{} epoch {}/{}: loss {:.4}, val ADE fast {:.3} m{}, {:.1} samples/s, {:.0} s",
+            "{} epoch {}/{}: loss {:.4}, val ADE fast {:.3} m{}{}, {:.1} samples/s, {:.0} s",
             job.report.stage,
             rep.epoch,
             cfg.epochs,
             rep.train_loss,
             va,
             vs.map(|v| format!(", slow {v:.3} m")).unwrap_or_default(),
+            parse
+                .zip(sel)
+                .map(|(p, s)| format!(" (parsed {:.0}%, selection {s:.4})", 100.0 * p))
+                .unwrap_or_default(),
             rep.samples_per_s,
             rep.seconds
         );
@@ -371,9 +457,21 @@ pub(crate) fn run_job(
             },
         )?;
     }
-    if let Some(last) = job.report.epochs.last() {
-        job.report.final_val_ade = last.val_ade;
-        job.report.final_val_slow_ade = last.val_slow_ade;
+    let kept = match job.report.selected_epoch {
+        Some(e) => {
+            job.params = Params::load(
+                &ck_dir.join(BEST_WEIGHTS),
+                &cfg.model.param_specs(),
+                &candle_core::Device::Cpu,
+            )?;
+            tracing::info!(epoch = e, "kept the best epoch by validation slow ADE");
+            job.report.epochs.get(e - 1)
+        }
+        None => job.report.epochs.last(),
+    };
+    if let Some(k) = kept {
+        job.report.final_val_ade = k.val_ade;
+        job.report.final_val_slow_ade = k.val_slow_ade;
     }
     job.report.params = job.params.num_params();
     save_model(out, &job)?;

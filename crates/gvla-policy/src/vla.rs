@@ -156,6 +156,12 @@ impl MicroVla {
             .map_err(model_err)
     }
 
+    /// Position ids `[B, 1]` of the instruction token (`positions`: P in every layout).
+    fn instr_position(&self, b: usize) -> Result<Tensor, PolicyError> {
+        let p = self.cfg.prefix_len() as u32;
+        Tensor::from_vec(vec![p; b], (b, 1), &Device::Cpu).map_err(model_err)
+    }
+
     /// Prefills `items` under `mode`; returns the cache, the hidden after the instruction,
     /// the terminal embeddings and scene embeddings (mean final state of the image tokens).
     pub(crate) fn prefill_batch(
@@ -166,10 +172,11 @@ impl MicroVla {
         let (patches, history) =
             batch_tensors(items, &self.cfg, &Device::Cpu).map_err(model_err)?;
         let instr = Self::instr_tensor(items.len(), mode)?;
+        let pos = self.instr_position(items.len())?;
         let mut cache = KvCache::default();
         let hidden = self
             .net
-            .prefill(&patches, &history, &instr, &mut cache)
+            .prefill(&patches, &history, &instr, &pos, &mut cache)
             .map_err(model_err)?;
         let t = hidden.dim(1).map_err(model_err)?;
         let last = hidden
@@ -358,7 +365,11 @@ impl Prefilled for MicroPrefilled<'_> {
         let last = self
             .vla
             .net
-            .step(&slow, &mut self.cache)
+            .step(
+                &slow,
+                &self.vla.instr_position(1)?.squeeze(1).map_err(model_err)?,
+                &mut self.cache,
+            )
             .map_err(model_err)?;
         let instr_ms = t.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();

@@ -63,9 +63,11 @@ fn every_parameter_gets_a_gradient() {
         ),
     ];
     let refs: Vec<_> = exs.iter().collect();
-    let b = make_batch(&refs, &items, &cfg).unwrap();
+    let b = make_batch(&refs, &items, &cfg, vla.tokenizer()).unwrap();
     let net = MicroVlaNet::new(&cfg, &params).unwrap();
-    let logits = net.token_logits(&b.patches, &b.history, &b.tokens).unwrap();
+    let logits = net
+        .token_logits(&b.patches, &b.history, &b.tokens, &b.positions)
+        .unwrap();
     let loss = weighted_cross_entropy(&logits, &b.targets, &b.weights).unwrap();
     let grads = loss.backward().unwrap();
     for (name, var) in params.vars() {
@@ -98,7 +100,8 @@ fn scoring_embedding_equals_full_forward_last_input_state() {
             .unwrap()
             .to_dtype(DType::U32)
             .unwrap();
-        let hid = vla.net().hidden(&p, &h, &instr).unwrap();
+        let pos = positions_of(&[FAST], &vla);
+        let hid = vla.net().hidden(&p, &h, &instr, &pos).unwrap();
         let t = hid.dim(1).unwrap();
         let want: Vec<f32> = hid
             .narrow(1, t - 1, 1)
@@ -137,7 +140,8 @@ fn cached_decoding_matches_a_full_forward_over_the_generated_sequence() {
             .unwrap()
             .to_dtype(DType::U32)
             .unwrap();
-        let logits = vla.net().forward(&p, &h, &t).unwrap().logits;
+        let pos = positions_of(&seq, &vla);
+        let logits = vla.net().forward(&p, &h, &t, &pos).unwrap().logits;
         let n = logits.dim(1).unwrap();
         let row: Vec<f32> = logits
             .narrow(1, n - 1, 1)
@@ -257,4 +261,10 @@ fn training_learns_is_seeded_saves_and_resumes() {
             y.as_ref().unwrap().plan.waypoints
         );
     }
+}
+
+/// Position ids `[1, T]` of a token sequence fed after the prefix.
+fn positions_of(tokens: &[u32], vla: &MicroVla) -> Tensor {
+    let pos = crate::positions::token_positions(tokens, vla.config(), vla.tokenizer());
+    Tensor::from_vec(pos, (1, tokens.len()), &Device::Cpu).unwrap()
 }

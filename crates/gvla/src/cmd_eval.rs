@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use gvla_data::{read_scored, ScoredDecision};
-use gvla_eval::{evaluate, EvalConfig, RoutedLatency};
+use gvla_eval::{evaluate, CalibrationData, EvalConfig, RoutedLatency};
 use gvla_governor::{synthetic_scored, train_governor, Governor, GovernorConfig, SyntheticConfig};
 
 #[derive(clap::Args, Debug, Clone)]
@@ -22,6 +22,15 @@ pub struct Args {
     /// saved to OUT/governor.
     #[arg(long)]
     pub governor: Option<PathBuf>,
+    /// Held-out scored decisions of the training region: adds the governor row
+    /// "a: FPR on us val" (α at --target-fpr there) in place of the stored α.
+    #[arg(long)]
+    pub us_val: Option<PathBuf>,
+    /// A calibration split of the test region, scene-disjoint from --test: adds the governor
+    /// rows b (activation rate on its unlabelled scores), c (FPR and split-conformal on its
+    /// labels) and d (latency budget).
+    #[arg(long)]
+    pub de_cal: Option<PathBuf>,
     #[arg(long)]
     pub out: PathBuf,
     /// An EvalConfig JSON; flags below override it.
@@ -31,6 +40,16 @@ pub struct Args {
     pub target_fpr: Option<f64>,
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Scene-level bootstrap resamples for the 95% intervals (0: none; default 1000).
+    #[arg(long)]
+    pub bootstrap: Option<usize>,
+    /// Governor row b: activation rate on the unlabelled --de-cal scores (default 0.14).
+    #[arg(long)]
+    pub target_rate: Option<f64>,
+    /// Governor row d: mean latency ≤ (1 + REL) × the π_b-only mean latency on --de-cal
+    /// (default 1.0).
+    #[arg(long, value_name = "REL")]
+    pub latency_budget_rel: Option<f64>,
     /// Activation rate of the random router (default: the oracle's rate).
     #[arg(long)]
     pub random_rate: Option<f64>,
@@ -49,8 +68,19 @@ pub struct Args {
 
 #[derive(clap::ValueEnum, Debug, Clone, Copy)]
 pub enum RoutedLatencyArg {
+    /// Base prefill (for the embedding) + router + slow call.
     PrefillPlusSlow,
+    /// Router + slow call (the slow call reuses the base prefill).
     SlowOnly,
+}
+
+impl From<RoutedLatencyArg> for RoutedLatency {
+    fn from(r: RoutedLatencyArg) -> Self {
+        match r {
+            RoutedLatencyArg::PrefillPlusSlow => RoutedLatency::PrefillPlusSlow,
+            RoutedLatencyArg::SlowOnly => RoutedLatency::SlowOnly,
+        }
+    }
 }
 
 fn config(a: &Args) -> anyhow::Result<EvalConfig> {
@@ -63,12 +93,12 @@ fn config(a: &Args) -> anyhow::Result<EvalConfig> {
     };
     cfg.target_fpr = a.target_fpr.unwrap_or(cfg.target_fpr);
     cfg.seed = a.seed.unwrap_or(cfg.seed);
+    cfg.bootstrap = a.bootstrap.unwrap_or(cfg.bootstrap);
+    cfg.target_rate = a.target_rate.unwrap_or(cfg.target_rate);
+    cfg.latency_budget_rel = a.latency_budget_rel.unwrap_or(cfg.latency_budget_rel);
     cfg.random_rate = a.random_rate.or(cfg.random_rate);
     if let Some(r) = a.routed_latency {
-        cfg.routed_latency = match r {
-            RoutedLatencyArg::PrefillPlusSlow => RoutedLatency::PrefillPlusSlow,
-            RoutedLatencyArg::SlowOnly => RoutedLatency::SlowOnly,
-        };
+        cfg.routed_latency = r.into();
     }
     Ok(cfg)
 }
@@ -127,13 +157,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     };
     let t_gov = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
-    let report = evaluate(&train, &test, &governor, &cfg)?;
+    let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<Vec<ScoredDecision>>> {
+        p.as_ref()
+            .map(|p| read_scored(p).with_context(|| format!("reading {}", p.display())))
+            .transpose()
+    };
+    let (us_val, de_cal) = (read(&a.us_val)?, read(&a.de_cal)?);
+    let data = CalibrationData {
+        us_val: us_val.as_deref(),
+        de_cal: de_cal.as_deref(),
+    };
+    let report = evaluate(&train, &test, &governor, &data, &cfg)?;
     let t_eval = t2.elapsed().as_secs_f64();
     let t3 = Instant::now();
     report.write(&a.out)?;
     let t_write = t3.elapsed().as_secs_f64();
     println!("{}", report.table_markdown());
+    println!("{}", report.notes_markdown());
     println!("{}", report.latency_accounting());
+    for w in report.warnings() {
+        eprintln!("{w}");
+    }
     println!(
         "\n{} train + {} test decisions, d = {}: load/generate {t_load:.1} s, governor {t_gov:.1} s, evaluate {t_eval:.1} s, write {t_write:.1} s; total {:.1} s; peak RSS {} MiB. Report in {}",
         train.len(),

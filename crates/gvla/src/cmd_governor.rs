@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use crate::cmd_eval::RoutedLatencyArg;
 use anyhow::Context;
 use clap::Subcommand;
 use gvla_data::{read_scored, write_scored};
@@ -57,6 +58,24 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
+/// How `gvla governor calibrate` chooses α (route where r_φ > α).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CalibrateMode {
+    /// The smallest α with FPR ≤ --target-fpr on the table's negatives (labels: base ADE ≥ ε_90).
+    /// On held-out `us` scenes this is Table I's row a, on a labelled `de` split row c.
+    Fpr,
+    /// The smallest α routing at most --target-rate of the table's decisions; labels are not
+    /// used for α, only to report TPR/FPR (row b: unlabelled `de` scores).
+    Rate,
+    /// Split-conformal: FPR ≤ δ (--conformal-delta, else --target-fpr) for new decisions
+    /// exchangeable with the table's negatives (row c).
+    Conformal,
+    /// The α with the lowest mean ADE on the table whose mean latency (Table I's governor
+    /// latency rule) is ≤ (1 + --latency-budget-rel) × the π_b-only mean latency (row d);
+    /// needs the slow columns on every row.
+    Budget,
+}
+
 #[derive(clap::Args, Debug, Clone)]
 pub struct CalibrateArgs {
     #[arg(long)]
@@ -64,13 +83,30 @@ pub struct CalibrateArgs {
     /// Calibration table.
     #[arg(long)]
     pub scored: PathBuf,
+    /// Calibration mode; without it, inferred from the flag given (--target-rate: rate,
+    /// --conformal-delta: conformal, --latency-budget-rel: budget, else fpr).
+    #[arg(long, value_enum)]
+    pub mode: Option<CalibrateMode>,
+    /// Target false-positive rate (fpr mode; δ of conformal mode without --conformal-delta).
     #[arg(long, conflicts_with_all = ["target_rate", "conformal_delta"])]
     pub target_fpr: Option<f64>,
+    /// Target activation rate (rate mode).
     #[arg(long, conflicts_with = "conformal_delta")]
     pub target_rate: Option<f64>,
     /// Split-conformal: FPR ≤ δ for new decisions exchangeable with the calibration negatives.
     #[arg(long)]
     pub conformal_delta: Option<f64>,
+    /// Budget mode: allowed mean-latency increase over π_b only, as a fraction (1.0 = up to
+    /// twice the fast-only latency; default 1.0).
+    #[arg(long, value_name = "REL")]
+    pub latency_budget_rel: Option<f64>,
+    /// Budget mode: cost of a routed decision (as `gvla eval --routed-latency`).
+    #[arg(long, value_enum, default_value = "prefill-plus-slow")]
+    pub routed_latency: RoutedLatencyArg,
+    /// Budget mode: the governor's per-decision cost c in ms (default: measured here, the
+    /// median of 200 single-decision calls).
+    #[arg(long)]
+    pub router_cost_ms: Option<f64>,
     /// Print the calibration without saving it into the governor.
     #[arg(long, default_value_t = false)]
     pub dry_run: bool,
@@ -171,15 +207,55 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn mode_of(a: &CalibrateArgs) -> CalibrateMode {
+    a.mode.unwrap_or(
+        match (a.target_rate, a.conformal_delta, a.latency_budget_rel) {
+            (Some(_), _, _) => CalibrateMode::Rate,
+            (_, Some(_), _) => CalibrateMode::Conformal,
+            (_, _, Some(_)) => CalibrateMode::Budget,
+            _ => CalibrateMode::Fpr,
+        },
+    )
+}
+
+/// Mode d: lowest mean ADE within the latency budget, under Table I's governor latency rule.
+fn calibrate_budget(
+    g: &Governor,
+    rows: &[gvla_data::ScoredDecision],
+    a: &CalibrateArgs,
+    set: &str,
+) -> anyhow::Result<gvla_governor::Calibration> {
+    let cost_ms = match a.router_cost_ms {
+        Some(c) => c,
+        None => gvla_eval::governor_cost_ms(g, rows, 200)?,
+    };
+    let rule = gvla_eval::LatencyRule::Router {
+        cost_ms,
+        routed: a.routed_latency.into(),
+    };
+    let (s, y) = g.scores_and_labels(rows)?;
+    let rel = a.latency_budget_rel.unwrap_or(1.0);
+    Ok(gvla_eval::calibrate_latency_budget(
+        &s, rows, &y, rule, rel, set,
+    )?)
+}
+
 fn calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
     let mut g = Governor::load(&a.governor)?;
     let rows = read_scored(&a.scored)?;
-    let target = match (a.target_fpr, a.target_rate, a.conformal_delta) {
-        (_, Some(r), _) => CalibrationTarget::Rate(r),
-        (_, _, Some(d)) => CalibrationTarget::Conformal(d),
-        (f, _, _) => CalibrationTarget::Fpr(f.unwrap_or(0.05)),
+    let set = a.scored.display().to_string();
+    let target = match mode_of(&a) {
+        CalibrateMode::Rate => Some(CalibrationTarget::Rate(a.target_rate.unwrap_or(0.14))),
+        CalibrateMode::Conformal => Some(CalibrationTarget::Conformal(
+            a.conformal_delta.or(a.target_fpr).unwrap_or(0.05),
+        )),
+        CalibrateMode::Fpr => Some(CalibrationTarget::Fpr(a.target_fpr.unwrap_or(0.05))),
+        CalibrateMode::Budget => None,
     };
-    let c = g.calibrate(&rows, target, &a.scored.display().to_string())?;
+    let c = match target {
+        Some(t) => g.calibrate(&rows, t, &set)?,
+        None => calibrate_budget(&g, &rows, &a, &set)?,
+    };
     println!(
         "α = {:.6} ({:?}) on {} decisions: FPR {:.2}%, TPR {:.2}%, activation {:.2}%{}",
         c.threshold,

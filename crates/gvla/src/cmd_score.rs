@@ -120,5 +120,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     write_summary(&args.out.with_extension("summary.json"), &summary)?;
     std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
+    report_parse_rate(summary.slow_parse_rate);
     Ok(())
+}
+
+/// Below this share of parsed slow outputs the slow columns mostly hold the fallback.
+const MIN_PARSE_RATE: f64 = 0.9;
+
+/// Prints the slow policy's parse rate; warns loudly (log and stderr) below 90%.
+fn report_parse_rate(rate: Option<f64>) {
+    let Some(rate) = rate else { return };
+    println!("slow outputs parsed: {:.1}%", rate * 100.0);
+    if rate < MIN_PARSE_RATE {
+        let msg = format!(
+            "only {:.1}% of the slow policy's outputs parsed (< {:.0}%): the other rows fall back \
+             to the base plan, so their slow columns measure the fallback, not the reasoner",
+            rate * 100.0,
+            MIN_PARSE_RATE * 100.0
+        );
+        tracing::warn!("{msg}");
+        eprintln!("WARNING: {msg}");
+    }
 }

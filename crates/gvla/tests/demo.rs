@@ -24,13 +24,17 @@ fn json(path: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
-const STRATEGIES: [&str; 7] = [
+const STRATEGIES: [&str; 11] = [
     "π_b only",
     "π_s only",
     "Random",
     "Mahalanobis",
     "AESOP",
-    "Governor (ours)",
+    "Governor (a: FPR on us val)",
+    "Governor (b: rate on unlabelled de)",
+    "Governor (c: FPR on labelled de)",
+    "Governor (c: conformal on labelled de)",
+    "Governor (d: latency budget)",
     "Oracle",
 ];
 
@@ -51,6 +55,8 @@ fn quick_preset_writes_a_complete_report() {
         "eval/roc.svg",
         "eval/fig2_scatter.svg",
         "eval/ade_cdf.svg",
+        "scored/de_cal.parquet",
+        "scored/de_test.parquet",
         "curated/long_tail.jsonl",
         "governor/governor.json",
         "governor/governor.safetensors",
@@ -69,23 +75,39 @@ fn quick_preset_writes_a_complete_report() {
         .collect();
     assert_eq!(names, STRATEGIES);
 
-    // The oracle activates exactly where base ADE ≥ ε_90 of the training region.
+    // The oracle activates exactly where base ADE ≥ ε_90 of the training region, on the
+    // `de` test split (scene-disjoint from the `de` calibration split).
     let eps = m["eval"]["epsilon_90"].as_f64().unwrap();
-    let test = read_scored(&out.join("scored/de.parquet")).unwrap();
+    let test = read_scored(&out.join("scored/de_test.parquet")).unwrap();
+    let cal = read_scored(&out.join("scored/de_cal.parquet")).unwrap();
+    assert!(cal
+        .iter()
+        .all(|c| test.iter().all(|t| t.scene_id != c.scene_id)));
     let want = test.iter().filter(|r| r.base_ade >= eps).count();
-    let oracle = &strategies[6];
+    assert_eq!(m["eval"]["n_long_tail"].as_u64().unwrap() as usize, want);
+    let oracle = &strategies[10];
     assert_eq!(oracle["n_routed"].as_u64().unwrap() as usize, want);
     assert_eq!(oracle["n"].as_u64().unwrap() as usize, test.len());
+    // CI exercises reasoning: the quick reasoner's chains of thought parse into plans.
+    let parsed = m["eval"]["slow_parse_rate"].as_f64().unwrap();
+    assert!(parsed >= 0.9, "only {parsed} of the slow outputs parsed");
+    let parsed_test = test.iter().filter(|r| r.slow_parsed == Some(true)).count();
+    assert!(parsed_test as f64 >= 0.9 * test.len() as f64);
+    assert!(m["reasoner"][0]["epochs"].as_array().is_some_and(|e| !e.is_empty()));
     assert_eq!(strategies[0]["activation"].as_f64().unwrap(), 0.0);
     assert_eq!(strategies[1]["activation"].as_f64().unwrap(), 1.0);
 
     for s in strategies.iter().filter(|s| !s["router"].is_null()) {
         let auroc = s["router"]["test_auroc"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&auroc), "{}: AUROC {auroc}", s["name"]);
+        let auprc = s["router"]["test_auprc"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&auprc), "{}: AUPRC {auprc}", s["name"]);
+        assert_eq!(s["router"]["test_auroc_ci"].as_array().unwrap().len(), 2);
+        assert_eq!(s["ade_mean_rel_ci"].as_array().unwrap().len(), 2);
     }
     // Both regions summarised, with the long tail a strict subset of the population.
     let regions = m["regions"].as_array().unwrap();
-    assert_eq!(regions.len(), 2);
+    assert_eq!(regions.len(), 3);
     for r in regions {
         let all = r["population"]["base"]["n"].as_u64().unwrap();
         let tail = r["long_tail"]["base"]["n"].as_u64().unwrap();
@@ -102,7 +124,8 @@ fn quick_preset_writes_a_complete_report() {
     assert_eq!(before, std::fs::read(out.join("eval/table.csv")).unwrap());
 }
 
-/// Table I without its latency columns (measured wall time varies run to run).
+/// Table I without its latency columns (measured wall time varies run to run) and without
+/// the latency-budget row, whose α is chosen from the measured latencies.
 fn table_without_latency(path: &Path) -> Vec<Vec<String>> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
@@ -111,6 +134,7 @@ fn table_without_latency(path: &Path) -> Vec<Vec<String>> {
         .filter(|&i| !header[i].contains("latency") && !header[i].contains("cost"))
         .collect();
     lines
+        .filter(|l| !l.contains(",governor_budget,"))
         .map(|l| {
             let cells: Vec<&str> = l.split(',').collect();
             keep.iter().map(|&i| cells[i].to_string()).collect()
@@ -147,5 +171,5 @@ fn same_seed_same_table() {
         tables.push(table_without_latency(&out.join("eval/table.csv")));
     }
     assert_eq!(tables[0], tables[1]);
-    assert_eq!(tables[0].len(), 7);
+    assert_eq!(tables[0].len(), 10);
 }

@@ -128,7 +128,7 @@ pub(crate) fn lane_changes(world: &mut World, acc: &[(f64, Constraint)]) {
         } else {
             30
         };
-        if (world.step + u64::from(me.id) * 7) % period != 0 {
+        if !(world.step + u64::from(me.id) * 7).is_multiple_of(period) {
             continue;
         }
         if world.t - me.last_lc < params(me, blocked).cooldown {

@@ -128,6 +128,7 @@ fn scored_rows(policy: &MicroVla, decisions: &[Decision], ctxs: &[Context]) -> V
                 slow_waypoints: None,
                 reasoning: None,
                 event: None,
+                slow_parsed: None,
             }
         })
         .collect()

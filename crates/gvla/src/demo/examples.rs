@@ -142,7 +142,9 @@ fn panel(
     let _ =
         plotters::style::register_font("sans-serif", FontStyle::Normal, dejavu::sans::regular());
     let img = decode_image(&d.image_png)?;
-    let root = BitMapBackend::new(path, PANEL).into_drawing_area();
+    // The bitmap backend draws into an RGB buffer; the workspace `image` crate encodes it.
+    let mut rgb = vec![0u8; (PANEL.0 * PANEL.1 * 3) as usize];
+    let root = BitMapBackend::with_buffer(&mut rgb, PANEL).into_drawing_area();
     let e = |e: DrawingAreaErrorKind<_>| anyhow!("drawing {}: {e:?}", path.display());
     root.fill(&WHITE).map_err(e)?;
     for (x, y, p) in img.enumerate_pixels() {
@@ -225,5 +227,9 @@ fn panel(
         text(&l, 13, &RGBColor(60, 60, 60))?;
     }
     root.present().map_err(e)?;
+    drop(root); // releases the buffer
+    let img = image::RgbImage::from_raw(PANEL.0, PANEL.1, rgb)
+        .ok_or_else(|| anyhow!("panel buffer size for {}", path.display()))?;
+    gvla_data::write_atomic(path, &gvla_data::encode_png(&img)?)?;
     Ok(())
 }

@@ -2,21 +2,21 @@
 
 use super::preset::DemoConfig;
 use super::stages::Stages;
-use super::{examples, report, summary};
+use super::{crossfit, examples, report, summary};
 use anyhow::{Context as _, Result};
 use gvla_data::write_atomic;
 use gvla_data::{
     load_decisions, read_scored, simulate_to_dir, write_scored, Decision, Region, ScoredDecision,
 };
-use gvla_governor::{epsilon_90, train_governor, CalibrationTarget, Governor};
+use gvla_governor::{epsilon_90, train_governor, CalibrationTarget, Governor, GovernorConfig};
 use gvla_policy::{
-    label_cot, score_decisions, split_by_scene, train_base, train_reasoner, ConstantVelocity,
-    MeanTrajectory, MicroVla, Policy, ScoreMode, ScoreOptions, TemplateLabeller,
+    is_val_scene, label_cot, score_decisions, split_by_scene, train_base, train_reasoner,
+    ConstantVelocity, MeanTrajectory, MicroVla, Policy, ScoreMode, ScoreOptions, TemplateLabeller,
 };
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-const STAGES: usize = 12;
+const STAGES: usize = 13;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -232,12 +232,46 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         },
     )?;
 
+    let folds = cfg.governor_label_folds;
+    let crossfit_out: Vec<PathBuf> = (0..folds)
+        .flat_map(|k| {
+            [
+                l.model(&format!("fold{k}")),
+                l.shards(&format!("us_oof_fold{k}")),
+            ]
+        })
+        .collect();
+    let crossfit = st.run_with_outputs(
+        "cross-fit-base",
+        &(&score_us.fingerprint, &cfg.base, folds, &fast_opts),
+        &crossfit_out,
+        || {
+            if folds < 2 {
+                return Ok(None);
+            }
+            let (train, val) = us_split(cfg, &l)?;
+            let in_sample = train_rows(&l, &train)?;
+            let seed = cfg.seed.wrapping_add(77);
+            Ok(Some(crossfit::run(
+                &l, &cfg.base, folds, seed, &train, &val, &in_sample, &fast_opts, progress,
+            )?))
+        },
+    )?;
+
     let gov = st.run(
         "train-governor",
-        &(&score_us.fingerprint, &cfg.governor),
+        &(&crossfit.fingerprint, &curate.fingerprint, &cfg.governor),
         || {
-            let rows = governor_train_rows(cfg, &l)?;
-            let (g, rep) = train_governor(&rows, &cfg.governor, progress)?;
+            let mut rows = governor_train_rows(cfg, &l)?;
+            if crossfit.summary.is_some() {
+                rows = crossfit::with_oof_errors(rows, &read_scored(&l.scored("us_oof"))?)?;
+            }
+            // Labels against the deployed base's in-sample ε_90 (one long-tail definition).
+            let gcfg = GovernorConfig {
+                epsilon_90: Some(curate.summary.epsilon_90),
+                ..cfg.governor.clone()
+            };
+            let (g, rep) = train_governor(&rows, &gcfg, progress)?;
             g.save(&l.root.join("governor"))?;
             Ok(rep)
         },
@@ -266,24 +300,45 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         },
     )?;
 
-    let eval = st.run("evaluate-de", &(&cal.fingerprint, &cfg.eval), || {
+    let eval_deps = (
+        &cal.fingerprint,
+        &cfg.eval,
+        cfg.de_calibration_fraction,
+        cfg.seed,
+    );
+    let eval = st.run("evaluate-de", &eval_deps, || {
         let g = Governor::load(&l.root.join("governor"))?;
         let train = governor_train_rows(cfg, &l)?;
-        let test = read_scored(&l.scored("de"))?;
-        let rep = gvla_eval::evaluate(&train, &test, &g, &cfg.eval)?;
+        let (de_cal, test) = split_de(cfg, read_scored(&l.scored("de"))?);
+        write_scored(&l.scored("de_cal"), &de_cal)?;
+        write_scored(&l.scored("de_test"), &test)?;
+        let us_val = read_scored(&l.scored("us_val"))?;
+        let data = gvla_eval::CalibrationData {
+            us_val: Some(&us_val),
+            de_cal: (!de_cal.is_empty()).then_some(de_cal.as_slice()),
+        };
+        let rep = gvla_eval::evaluate(&train, &test, &g, &data, &cfg.eval)?;
         rep.write(&l.root.join("eval"))?;
+        for w in rep.warnings() {
+            eprintln!("{w}");
+        }
         report::EvalSummary::of(&rep)
     })?;
 
     let stage_log = st.log().to_vec();
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
         let g = Governor::load(&l.root.join("governor"))?;
-        let eps = g.epsilon_90();
+        // The one long-tail definition: base ADE ≥ ε_90 of the `us` training scenes, as in Table I.
+        let eps = eval.summary.epsilon_90;
         let mut regions = Vec::new();
-        for name in ["us_val", "de"] {
-            let rows = read_scored(&l.scored(name))?;
-            let cv = read_scored(&l.scored(&format!("{name}_cv")))?;
-            let mt = read_scored(&l.scored(&format!("{name}_mean_traj")))?;
+        for (name, scored, baselines) in [
+            ("us_val", "us_val", "us_val"),
+            ("de", "de", "de"),
+            ("de_test", "de_test", "de"),
+        ] {
+            let rows = read_scored(&l.scored(scored))?;
+            let cv = read_scored(&l.scored(&format!("{baselines}_cv")))?;
+            let mt = read_scored(&l.scored(&format!("{baselines}_mean_traj")))?;
             regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
         }
         let ex = examples::draw(&l, &g, cfg.examples)?;
@@ -306,6 +361,17 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     println!("{}", rep.summary);
     println!("report: {}", l.root.join("report.md").display());
     Ok(())
+}
+
+/// (de calibration split, de test split): `de_calibration_fraction` of the `de` scenes, by a
+/// seeded scene hash, calibrate the governor's rows b–d; Table I is evaluated on the rest.
+fn split_de(
+    cfg: &DemoConfig,
+    rows: Vec<ScoredDecision>,
+) -> (Vec<ScoredDecision>, Vec<ScoredDecision>) {
+    let seed = cfg.seed.wrapping_add(0xde_ca1);
+    rows.into_iter()
+        .partition(|r| is_val_scene(&r.scene_id, cfg.de_calibration_fraction, seed))
 }
 
 /// The governor trains on the `us` scenes the base policy trained on; the held-out `us`

@@ -19,6 +19,9 @@ pub struct DemoConfig {
     pub val_fraction: f64,
     /// Target FPR of the governor's threshold α, calibrated on the held-out `us` scenes.
     pub target_fpr: f64,
+    /// Share of `de` scenes split off (seeded, by scene) as the governor's `de` calibration
+    /// split; Table I is evaluated on the other scenes.
+    pub de_calibration_fraction: f64,
     pub sim: SimConfig,
     pub base: TrainConfig,
     pub reasoner: ReasonerConfig,
@@ -27,6 +30,9 @@ pub struct DemoConfig {
     pub score: ScoreOptions,
     /// Example decisions drawn in the report.
     pub examples: usize,
+    /// Folds of the cross-fitted (out-of-fold) base errors the governor's labels come from
+    /// (`crossfit.rs`); 0 or 1: the deployed base's in-sample errors (the paper's recipe).
+    pub governor_label_folds: usize,
 }
 
 impl Default for DemoConfig {
@@ -44,6 +50,7 @@ impl DemoConfig {
             de_scenes: 400,
             val_fraction: 0.15,
             target_fpr: 0.05,
+            de_calibration_fraction: 0.25,
             sim: SimConfig::default(),
             base: TrainConfig::full(),
             reasoner: ReasonerConfig::full(),
@@ -51,6 +58,7 @@ impl DemoConfig {
             eval: EvalConfig::default(),
             score: ScoreOptions::default(),
             examples: 4,
+            governor_label_folds: 2,
         }
     }
 

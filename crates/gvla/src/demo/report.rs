@@ -23,6 +23,12 @@ pub struct EvalSummary {
     pub epsilon_90: f64,
     pub table_markdown: String,
     pub latency_accounting: String,
+    /// ε_90 and the test long-tail share, slow parse rate, bootstrap, calibration tables, α.
+    #[serde(default)]
+    pub notes_markdown: String,
+    /// Loud warnings (e.g. a low slow parse rate); also inside `notes_markdown`.
+    #[serde(default)]
+    pub warnings: Vec<String>,
     pub report: serde_json::Value,
 }
 
@@ -33,6 +39,8 @@ impl EvalSummary {
             epsilon_90: r.epsilon_90,
             table_markdown: r.table_markdown(),
             latency_accounting: r.latency_accounting(),
+            notes_markdown: r.notes_markdown(),
+            warnings: r.warnings(),
             report: serde_json::to_value(r)?,
         })
     }
@@ -77,15 +85,18 @@ impl Report<'_> {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "\nTable I — routing strategies on the withheld region `de` (n = {})\n",
-            self.eval_summary.n_test
+            "\nTable I — routing strategies on the `de` test split (n = {}; the other {:.0}% of the `de` scenes are the governor's `de` calibration split)\n",
+            self.eval_summary.n_test,
+            self.config.de_calibration_fraction * 100.0
         );
         s.push_str(&self.eval_summary.table_markdown);
+        s.push('\n');
+        s.push_str(&self.eval_summary.notes_markdown);
         let (c, _) = self.calibration;
         let _ = writeln!(
             s,
-            "\nε_90 = {:.3} m (us training scenes); α = {:.4} calibrated to FPR {:.1}% on {} (achieved TPR {:.1}%, FPR {:.1}%)",
-            self.eval_summary.epsilon_90, c.threshold, self.config.target_fpr * 100.0, c.calibration_set,
+            "\nα stored in the governor: {:.4}, calibrated to FPR {:.1}% on {} (achieved TPR {:.1}%, FPR {:.1}%)",
+            c.threshold, self.config.target_fpr * 100.0, c.calibration_set,
             c.achieved.tpr * 100.0, c.achieved.fpr * 100.0
         );
         s
@@ -107,14 +118,24 @@ impl Report<'_> {
         let _ = writeln!(s, "## Pictures\n\n![ROC](eval/roc.svg)\n\n![Fig. 2](eval/fig2_scatter.svg)\n\n![ADE CDF](eval/ade_cdf.svg)\n");
         let _ = writeln!(
             s,
-            "## Policies per region\n\nLong tail = base ADE ≥ ε_90 of `us` ({:.3} m).\n",
-            self.curation.epsilon_90
+            "## Policies per region\n\nLong tail = base ADE ≥ ε_90 of the `us` training scenes ({:.3} m, as in Table I). \
+             `de_test` is the split Table I is evaluated on.\n",
+            self.eval_summary.epsilon_90
         );
         let _ = writeln!(s, "| region / subset | policy | n | mean ADE (m) | median ADE (m) |\n|---|---|---|---|---|");
         for r in self.regions {
             subset_rows(&mut s, &format!("{} all", r.region), &r.population);
             subset_rows(&mut s, &format!("{} long tail", r.region), &r.long_tail);
         }
+        let parsed: Vec<String> = self
+            .regions
+            .iter()
+            .map(|r| match r.slow_parse_rate {
+                Some(p) => format!("{} {:.1}%", r.region, p * 100.0),
+                None => format!("{} unknown", r.region),
+            })
+            .collect();
+        let _ = writeln!(s, "\nSlow outputs that parsed: {}.", parsed.join(", "));
         let _ = writeln!(
             s,
             "\n## Training\n\n- π_b: {} parameters, {} training decisions, {:.0} s, final `us` validation ADE {:.3} m (constant velocity {:.3} m; codebook alone {:.3} m).\n- π_s: post-trained from π_b, {:.0} s; data mix: {}.\n- Curation: {} of {} `us` training decisions at or above ε_90 labelled with a chain of thought (`curated/long_tail.jsonl`).\n- Governor: {} epochs (best validation AUROC {:.3} at epoch {}), {:.1} s.\n",

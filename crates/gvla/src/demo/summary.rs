@@ -1,6 +1,7 @@
 //! The per-region policy summary of `metrics.json`: mean and median ADE of the base policy,
 //! the slow policy and the two sanity baselines, over the whole population and over the long
-//! tail (base ADE ≥ ε_90 of the training region), with the number of decisions in each.
+//! tail (base ADE ≥ ε_90 of the training region), with the number of decisions in each, and
+//! the share of slow outputs that parsed.
 
 use anyhow::{bail, Result};
 use gvla_core::{mean, median};
@@ -29,6 +30,9 @@ pub struct RegionSummary {
     pub epsilon_90: f64,
     pub population: SubsetStats,
     pub long_tail: SubsetStats,
+    /// Share of the rows whose slow output parsed (`None`: the table has no such flag).
+    #[serde(default)]
+    pub slow_parse_rate: Option<f64>,
 }
 
 fn stats(xs: &[f64]) -> AdeStats {
@@ -81,6 +85,7 @@ pub fn summarise(
         epsilon_90,
         population: subset(&pop),
         long_tail: subset(&tail),
+        slow_parse_rate: gvla_data::slow_parse_rate(scored),
     })
 }
 
@@ -107,6 +112,7 @@ mod tests {
         assert!((s.long_tail.slow.mean - 3.5).abs() < 1e-12);
         assert!((s.long_tail.constant_velocity.median - 8.0).abs() < 1e-12);
         assert!((s.population.base.mean - 5.0).abs() < 1e-12);
+        assert_eq!(s.slow_parse_rate, None);
         let missing = summarise("de", 5.0, &scored, &cv[..2], &cv);
         assert!(missing.is_err());
     }
