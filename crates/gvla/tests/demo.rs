@@ -93,7 +93,9 @@ fn quick_preset_writes_a_complete_report() {
     assert!(parsed >= 0.9, "only {parsed} of the slow outputs parsed");
     let parsed_test = test.iter().filter(|r| r.slow_parsed == Some(true)).count();
     assert!(parsed_test as f64 >= 0.9 * test.len() as f64);
-    assert!(m["reasoner"][0]["epochs"].as_array().is_some_and(|e| !e.is_empty()));
+    assert!(m["reasoner"][0]["epochs"]
+        .as_array()
+        .is_some_and(|e| !e.is_empty()));
     assert_eq!(strategies[0]["activation"].as_f64().unwrap(), 0.0);
     assert_eq!(strategies[1]["activation"].as_f64().unwrap(), 1.0);
 
