@@ -80,12 +80,15 @@ impl ReasonerConfig {
         }
     }
 
+    /// Test-sized: the tiny network needs many short epochs before its chains of thought
+    /// end in `ACT` (2 epochs of ~100 examples left every slow output unparseable).
     pub fn tiny() -> Self {
         Self {
             train: TrainConfig {
-                epochs: 2,
+                epochs: 8,
                 ..TrainConfig::tiny()
             },
+            cot_ordinary_frac: 0.5,
             ..Self::full()
         }
     }
