@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::roc::{rates_at, Rates};
+use crate::roc::{check_finite, check_pairs, rates_at, Rates};
 use crate::GovernorError;
 
 /// How a threshold was chosen.
@@ -68,18 +68,7 @@ fn check_target(field: &'static str, v: f64, open_top: bool) -> Result<(), Gover
 /// Lengths, finiteness, and at least one negative: a threshold on the negatives needs no
 /// positives (the TPR is then reported as NaN).
 fn check_negatives(scores: &[f64], labels: &[bool], what: &str) -> Result<(), GovernorError> {
-    if scores.len() != labels.len() {
-        return Err(GovernorError::Length {
-            scores: scores.len(),
-            labels: labels.len(),
-        });
-    }
-    if let Some(index) = scores.iter().position(|s| !s.is_finite()) {
-        return Err(GovernorError::NonFinite {
-            index,
-            value: scores[index],
-        });
-    }
+    check_pairs(scores, labels)?;
     let positives = labels.iter().filter(|&&y| y).count();
     if positives == labels.len() {
         return Err(GovernorError::OneClass {
@@ -139,12 +128,7 @@ pub fn calibrate_rate(
             what: "calibration scores".into(),
         });
     }
-    if let Some(index) = scores.iter().position(|s| !s.is_finite()) {
-        return Err(GovernorError::NonFinite {
-            index,
-            value: scores[index],
-        });
-    }
+    check_finite(scores)?;
     let all = sorted_desc(scores.iter().copied());
     let k = (target_rate * all.len() as f64).round() as usize;
     let threshold = all.get(k).copied().unwrap_or_else(|| below_all(&all));

@@ -43,24 +43,35 @@ impl Roc {
     }
 }
 
-/// Checks lengths, finiteness and that both classes are present.
-pub(crate) fn check_scores(
-    scores: &[f64],
-    labels: &[bool],
-    what: &str,
-) -> Result<(), GovernorError> {
+/// Every score finite.
+pub(crate) fn check_finite(scores: &[f64]) -> Result<(), GovernorError> {
+    match scores.iter().position(|s| !s.is_finite()) {
+        Some(index) => Err(GovernorError::NonFinite {
+            index,
+            value: scores[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+/// One label per score, every score finite.
+pub(crate) fn check_pairs(scores: &[f64], labels: &[bool]) -> Result<(), GovernorError> {
     if scores.len() != labels.len() {
         return Err(GovernorError::Length {
             scores: scores.len(),
             labels: labels.len(),
         });
     }
-    if let Some(index) = scores.iter().position(|s| !s.is_finite()) {
-        return Err(GovernorError::NonFinite {
-            index,
-            value: scores[index],
-        });
-    }
+    check_finite(scores)
+}
+
+/// Checks lengths, finiteness and that both classes are present.
+pub(crate) fn check_scores(
+    scores: &[f64],
+    labels: &[bool],
+    what: &str,
+) -> Result<(), GovernorError> {
+    check_pairs(scores, labels)?;
     let positives = labels.iter().filter(|&&y| y).count();
     let negatives = labels.len() - positives;
     if positives == 0 || negatives == 0 {
@@ -132,18 +143,7 @@ impl RankedScores {
     /// Checks lengths and finiteness (not that both classes are present: a resample may
     /// lack one, which [`RankedScores::auroc_ap`] reports as NaN).
     pub fn new(scores: &[f64], labels: &[bool]) -> Result<Self, GovernorError> {
-        if scores.len() != labels.len() {
-            return Err(GovernorError::Length {
-                scores: scores.len(),
-                labels: labels.len(),
-            });
-        }
-        if let Some(index) = scores.iter().position(|s| !s.is_finite()) {
-            return Err(GovernorError::NonFinite {
-                index,
-                value: scores[index],
-            });
-        }
+        check_pairs(scores, labels)?;
         let mut order: Vec<usize> = (0..scores.len()).collect();
         order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
         let group_end = (0..order.len())

@@ -300,6 +300,18 @@ impl MicroVlaNet {
         hidden.broadcast_matmul(&self.tok_table.t()?)
     }
 
+    /// Embeds prefix + `tokens [B, T]` into `[B, P + T, d]` (positions are added in `run`).
+    fn embed_sequence(
+        &self,
+        patches: &Tensor,
+        history: &Tensor,
+        tokens: &Tensor,
+    ) -> Result<Tensor> {
+        let prefix = self.embed_prefix(patches, history)?;
+        let toks = self.tok_embed.forward(tokens)?;
+        Tensor::cat(&[prefix, toks], 1)
+    }
+
     /// Position ids `[B, P + T]`: the prefix at 0..P, then `tok_pos [B, T]`.
     fn full_positions(&self, tok_pos: &Tensor) -> Result<Tensor> {
         let b = tok_pos.dim(0)?;
@@ -331,9 +343,7 @@ impl MicroVlaNet {
         tokens: &Tensor,
         tok_pos: &Tensor,
     ) -> Result<Tensor> {
-        let prefix = self.embed_prefix(patches, history)?;
-        let toks = self.tok_embed.forward(tokens)?;
-        let x = Tensor::cat(&[prefix, toks], 1)?;
+        let x = self.embed_sequence(patches, history, tokens)?;
         self.run(&x, &self.full_positions(tok_pos)?, None)
     }
 
@@ -363,9 +373,7 @@ impl MicroVlaNet {
         cache: &mut KvCache,
     ) -> Result<Tensor> {
         *cache = KvCache::default();
-        let prefix = self.embed_prefix(patches, history)?;
-        let toks = self.tok_embed.forward(tokens)?;
-        let x = Tensor::cat(&[prefix, toks], 1)?;
+        let x = self.embed_sequence(patches, history, tokens)?;
         self.run(&x, &self.full_positions(tok_pos)?, Some(cache))
     }
 

@@ -29,7 +29,7 @@ use candle_core::Tensor;
 pub struct PositionTracker {
     prefix: u32,
     action_slots: u32,
-    n_codes: u32,
+    actions_range: std::ops::Range<u32>,
     fed: u32,
     words: u32,
     actions: u32,
@@ -41,7 +41,7 @@ impl PositionTracker {
         Self {
             prefix: cfg.prefix_len() as u32,
             action_slots: cfg.action_positions as u32,
-            n_codes: tok.n_codes,
+            actions_range: tok.action_range(),
             fed: 0,
             words: 0,
             actions: 0,
@@ -56,9 +56,7 @@ impl PositionTracker {
         } else if token < crate::tokenizer::N_SPECIAL && token != crate::tokenizer::UNK {
             // Instructions, ACT and PAD (a finished row's filler, never read).
             p
-        } else if token < crate::tokenizer::N_SPECIAL + self.n_codes
-            && token >= crate::tokenizer::N_SPECIAL
-        {
+        } else if self.actions_range.contains(&token) {
             self.actions += 1;
             p + self.actions
         } else {

@@ -3,7 +3,7 @@
 //! chains of thought on a share of ordinary decisions (so l_s works everywhere); and l_b
 //! sequences on a share of all decisions (so the same weights still drive fast).
 
-use crate::api::{DecodeOptions, Mode, Policy, PolicyError};
+use crate::api::{DecodeOptions, Mode, PolicyError};
 use crate::base::{check_nonempty, cv_ade};
 use crate::cot::CotLabeller;
 use crate::examples::{decision_context, fast_example, prepare_decisions, slow_example, Example};
@@ -247,13 +247,13 @@ pub fn train_reasoner(
         report,
         stop_after: None,
         selection: cfg.select_checkpoint.then_some(Selection {
-            base_ade: val_base,
+            base_ade: val_base.clone(),
             threshold: thr,
         }),
     };
     let report = run_job(job, out, progress, true)?;
     let reasoner = MicroVla::load(out)?;
-    let lt = long_tail(&base, &reasoner, val, &val_items, &val_future, thr)?;
+    let lt = long_tail(&val_base, &reasoner, val, &val_items, &val_future, thr)?;
     crate::train::write_json(&out.join("long_tail_report.json"), &lt)?;
     Ok((report, lt))
 }
@@ -285,48 +285,37 @@ fn validation_subset(
 
 /// Compares the modes on the validation long tail: base ADE ≥ `thr`, the ε_90 of the training
 /// decisions (the one long-tail definition of every report).
+/// `b` is the base ADE of each validation decision (from [`validation_subset`]).
 fn long_tail(
-    base: &MicroVla,
+    b: &[f64],
     reasoner: &MicroVla,
     val: &[Decision],
     items: &[crate::inputs::Prepared],
     future: &[Vec<Waypoint>],
     thr: f64,
 ) -> Result<LongTailReport, PolicyError> {
-    let per_row = |vla: &MicroVla, mode: Mode| -> Result<Vec<f64>, PolicyError> {
-        let mut out = Vec::with_capacity(items.len());
-        for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
-            let refs: Vec<_> = chunk.iter().collect();
-            let g = vla.generate(&refs, mode, &DecodeOptions::default())?;
-            for ((row, it), f) in g.rows.iter().zip(chunk).zip(fut) {
-                // An unparseable slow output falls back to the base plan (the hybrid's rule).
-                let w = vla
-                    .book
-                    .decode(&it.raw_history, &row.codes)
-                    .filter(|w| row.error.is_none() && w.len() == f.len());
-                out.push(w.and_then(|w| gvla_core::ade(&w, f)).unwrap_or(f64::NAN));
-            }
-        }
-        Ok(out)
+    let rows = |vla: &MicroVla, mode: Mode| -> Result<Vec<Option<f64>>, PolicyError> {
+        crate::train::val_rows(vla, items, future, mode)
     };
-    let b = per_row(base, Mode::Fast)?;
-    let mut s = per_row(reasoner, Mode::Slow)?;
-    for (si, bi) in s.iter_mut().zip(&b) {
-        if si.is_nan() {
-            *si = *bi;
-        }
-    }
-    let rf = per_row(reasoner, Mode::Fast)?;
+    // An unparseable slow output falls back to the base plan (the hybrid's rule).
+    let s: Vec<f64> = rows(reasoner, Mode::Slow)?
+        .into_iter()
+        .zip(b)
+        .map(|(s, b)| s.unwrap_or(*b))
+        .collect();
+    let rf: Vec<f64> = rows(reasoner, Mode::Fast)?
+        .into_iter()
+        .map(|a| a.unwrap_or(f64::NAN))
+        .collect();
     let idx: Vec<usize> = (0..b.len()).filter(|&i| b[i] >= thr).collect();
     let mean_at = |v: &[f64]| idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len().max(1) as f64;
-    let _ = reasoner.info();
     Ok(LongTailReport {
         n: idx.len(),
         threshold_ade: thr,
-        base_ade: mean_at(&b),
+        base_ade: mean_at(b),
         slow_ade: mean_at(&s),
         reasoner_fast_ade: mean_at(&rf),
-        all_base_ade: gvla_core::mean(&b).unwrap_or(f64::NAN),
+        all_base_ade: gvla_core::mean(b).unwrap_or(f64::NAN),
         all_slow_ade: gvla_core::mean(&s).unwrap_or(f64::NAN),
         cv_ade: cv_ade(val),
     })
