@@ -11,6 +11,7 @@ mod error;
 mod facts;
 mod horizons;
 mod metrics;
+mod progress;
 mod resample;
 mod se2;
 
@@ -22,5 +23,6 @@ pub use facts::{
 };
 pub use horizons::Horizons;
 pub use metrics::{ade, fde, mean, median, percentile};
+pub use progress::{NoProgress, Progress, ProgressTask};
 pub use resample::{sample_decisions, se2_interpolate, unwrap_angles, DecisionWindow, PoseLog};
 pub use se2::{wrap_angle, Pose, Waypoint};
