@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Training-step throughput of the micro VLA architecture in PyTorch on this CPU.
 
-The same network as crates/gvla-policy/src/model.rs: linear patch embedding, linear
+The same network as crates/gvla-policy/src/model/net.rs: linear patch embedding, linear
 history embedding, tied token embedding, learned positions, pre-LN blocks without biases
 (LayerNorm gain only), causal attention (F.scaled_dot_product_attention), GELU (tanh) MLP,
 final LayerNorm, AdamW(0.9, 0.95, wd 0.05), cross-entropy on the token positions only.

@@ -1,3 +1,5 @@
+//! The policy input I_t: an image and a checked ego history.
+
 use crate::{CoreError, Horizons, Waypoint};
 use image::RgbImage;
 

@@ -1,3 +1,5 @@
+//! The crate's error type: a value that breaks a core invariant.
+
 use thiserror::Error;
 
 /// Errors raised when a value does not satisfy the core invariants.

@@ -1,3 +1,5 @@
+//! Planning and history horizons (t_s, H, T_hist, stride) and the H_past they imply.
+
 use crate::CoreError;
 use serde::{Deserialize, Serialize};
 
@@ -5,7 +7,7 @@ use serde::{Deserialize, Serialize};
 /// t_s = 0.25 s, H = 24 (6 s), T_hist = 2 s so H_past = ⌊T_hist/t_s⌋ + 1 = 9,
 /// and a decision every `stride_s` = 1 s.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Horizons {
     /// Sampling period t_s of waypoints, seconds.
     pub dt_s: f64,
@@ -78,5 +80,14 @@ mod tests {
         assert_eq!(h.future_steps, 24);
         assert!((h.future_s() - 6.0).abs() < 1e-12);
         h.validate().unwrap();
+    }
+
+    #[test]
+    fn missing_fields_default_and_unknown_fields_are_refused() {
+        let h: Horizons = serde_json::from_str(r#"{"future_steps": 12}"#).unwrap();
+        assert_eq!(h.future_steps, 12);
+        assert_eq!(h.past_steps(), 9);
+        let e = serde_json::from_str::<Horizons>(r#"{"future_step": 12}"#).unwrap_err();
+        assert!(e.to_string().contains("future_step"), "{e}");
     }
 }

@@ -9,7 +9,9 @@
 mod context;
 mod error;
 mod facts;
+mod hash;
 mod horizons;
+mod long_tail;
 mod metrics;
 mod progress;
 mod resample;
@@ -21,7 +23,9 @@ pub use facts::{
     AgentFact, EventKind, LeadFact, LightFact, LightState, Maneuver, ObstacleFact, PedestrianFact,
     SceneFacts,
 };
+pub use hash::fnv1a64;
 pub use horizons::Horizons;
+pub use long_tail::LongTail;
 pub use metrics::{ade, fde, mean, median, percentile};
 pub use progress::{NoProgress, Progress, ProgressTask};
 pub use resample::{sample_decisions, se2_interpolate, unwrap_angles, DecisionWindow, PoseLog};

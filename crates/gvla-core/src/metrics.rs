@@ -1,3 +1,6 @@
+//! Trajectory metrics (ADE, FDE) and the summary statistics every report uses (mean,
+//! median, numpy-linear percentile).
+
 use crate::Waypoint;
 
 /// Average displacement error over the xy part of the waypoints (eq. 9). Heading is excluded.

@@ -1,3 +1,6 @@
+//! SE(2) poses and relative waypoints (Δx, Δy, Δθ in the body frame of x_t), and angle
+//! wrapping.
+
 use serde::{Deserialize, Serialize};
 
 /// Wraps an angle to (-π, π].

@@ -13,23 +13,39 @@
 //! | `facts_json` | utf8 | [`gvla_core::SceneFacts`] as JSON |
 
 use crate::atomic::write_atomic_with;
+use crate::table::{append_waypoints, unflatten_waypoints, MissingVersion, TableFormat};
 use crate::{DataError, DatasetMeta, Decision, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 use arrow_array::builder::{BinaryBuilder, Float64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
     Array, ArrayRef, BinaryArray, Float64Array, ListArray, RecordBatch, StringArray,
 };
 use arrow_schema::{DataType, Field, Schema};
-use gvla_core::{SceneFacts, Waypoint};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
-use parquet::basic::Compression;
-use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
+use gvla_core::{Horizons, SceneFacts, Waypoint};
 use std::path::Path;
 use std::sync::Arc;
 
-const ROWS_PER_GROUP: usize = 1024;
-const VERSION_KEY: &str = "gvla.schema_version";
+/// `decisions.parquet`: the key was always written, so a file without it is foreign.
+const FORMAT: TableFormat = TableFormat {
+    version: SCHEMA_VERSION,
+    rows_per_group: 1024,
+    missing_version: MissingVersion::Refuse,
+};
+
+/// A decision dataset as read from disk: its `meta.json` and its rows. Every decision has
+/// the history and future lengths of `meta.horizons` (checked on read), so consumers take
+/// the horizons from here rather than guessing them from the rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dataset {
+    pub meta: DatasetMeta,
+    pub decisions: Vec<Decision>,
+}
+
+impl Dataset {
+    /// The horizons every decision of the dataset was cut with.
+    pub fn horizons(&self) -> &Horizons {
+        &self.meta.horizons
+    }
+}
 
 fn schema() -> Schema {
     let list = |name: &str| {
@@ -89,9 +105,7 @@ pub fn write_dataset(
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
         Err(e) => return Err(DataError::io(&meta_path, e)),
     }
-    write_atomic_with(&table_path, |file| {
-        write_table(&table_path, file, decisions)
-    })?;
+    write_table(&table_path, decisions)?;
     write_atomic_with(&meta_path, |file| {
         use std::io::Write;
         file.write_all(&meta_json)
@@ -127,40 +141,12 @@ fn check_rows(path: &Path, meta: &DatasetMeta, decisions: &[Decision]) -> Result
     Ok(())
 }
 
-fn write_table(
-    path: &Path,
-    file: &mut std::fs::File,
-    decisions: &[Decision],
-) -> Result<(), DataError> {
+fn write_table(path: &Path, decisions: &[Decision]) -> Result<(), DataError> {
     let schema = Arc::new(schema());
-    let props = WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .set_max_row_group_row_count(Some(ROWS_PER_GROUP))
-        .set_key_value_metadata(Some(vec![KeyValue::new(
-            VERSION_KEY.to_string(),
-            SCHEMA_VERSION.to_string(),
-        )]))
-        .build();
-    let pq = |e| DataError::Parquet {
-        path: path.into(),
-        source: e,
-    };
-    let mut writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(pq)?;
-    for chunk in decisions.chunks(ROWS_PER_GROUP) {
-        let batch = to_batch(path, &schema, chunk)?;
-        writer.write(&batch).map_err(pq)?;
-    }
-    writer.close().map_err(pq)?;
-    Ok(())
-}
-
-fn push_waypoints(b: &mut ListBuilder<Float64Builder>, ws: &[Waypoint]) {
-    for w in ws {
-        b.values().append_value(w.dx);
-        b.values().append_value(w.dy);
-        b.values().append_value(w.dtheta);
-    }
-    b.append(true);
+    let batches = decisions
+        .chunks(FORMAT.rows_per_group)
+        .map(|chunk| to_batch(path, &schema, chunk));
+    FORMAT.write(path, schema.clone(), batches)
 }
 
 fn to_batch(
@@ -184,8 +170,8 @@ fn to_batch(
         scene.append_value(&d.scene_id);
         region.append_value(&d.region);
         t.append_value(d.t_s);
-        push_waypoints(&mut hist, &d.history);
-        push_waypoints(&mut fut, &d.future);
+        append_waypoints(&mut hist, Some(&d.history));
+        append_waypoints(&mut fut, Some(&d.future));
         img.append_value(&d.image_png);
         event.append_value(d.facts.event.as_str());
         man.append_value(d.facts.maneuver.as_str());
@@ -217,7 +203,7 @@ fn to_batch(
 
 /// Reads a dataset directory: checks `meta.json` (schema version, horizons), the Parquet
 /// schema and every row (waypoint counts, finite values, facts JSON).
-pub fn load_decisions(dir: &Path) -> Result<(DatasetMeta, Vec<Decision>), DataError> {
+pub fn load_decisions(dir: &Path) -> Result<Dataset, DataError> {
     let meta_path = dir.join(META_FILE);
     if !meta_path.exists() {
         return Err(DataError::schema(
@@ -227,28 +213,11 @@ pub fn load_decisions(dir: &Path) -> Result<(DatasetMeta, Vec<Decision>), DataEr
     }
     let meta = DatasetMeta::read(&meta_path)?;
     let path = dir.join(DECISIONS_FILE);
-    let file = std::fs::File::open(&path).map_err(|e| DataError::io(&path, e))?;
-    let pq = |e| DataError::Parquet {
-        path: path.clone(),
-        source: e,
-    };
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
-    check_table_version(
-        &path,
-        builder.metadata().file_metadata().key_value_metadata(),
-    )?;
-    let reader = builder
-        .with_batch_size(ROWS_PER_GROUP)
-        .build()
-        .map_err(pq)?;
+    let (_, batches) = FORMAT.open(&path)?;
     let mut out = Vec::with_capacity(meta.decisions);
-    for batch in reader {
-        let batch = batch.map_err(|e| DataError::Arrow {
-            path: path.clone(),
-            source: e,
-        })?;
+    for batch in batches {
         let first_row = out.len();
-        read_batch(&path, &meta, &batch, first_row, &mut out)?;
+        read_batch(&path, &meta, &batch?, first_row, &mut out)?;
     }
     if out.len() != meta.decisions {
         return Err(DataError::schema(
@@ -256,26 +225,10 @@ pub fn load_decisions(dir: &Path) -> Result<(DatasetMeta, Vec<Decision>), DataEr
             format!("{} rows, but meta.json says {}", out.len(), meta.decisions),
         ));
     }
-    Ok((meta, out))
-}
-
-fn check_table_version(path: &Path, kv: Option<&Vec<KeyValue>>) -> Result<(), DataError> {
-    let found = kv
-        .into_iter()
-        .flatten()
-        .find(|k| k.key == VERSION_KEY)
-        .and_then(|k| k.value.clone());
-    match found {
-        Some(v) if v == SCHEMA_VERSION.to_string() => Ok(()),
-        Some(v) => Err(DataError::schema(
-            path,
-            format!("schema version {v} is not supported (this build reads {SCHEMA_VERSION})"),
-        )),
-        None => Err(DataError::schema(
-            path,
-            format!("no `{VERSION_KEY}` key: not a gvla table"),
-        )),
-    }
+    Ok(Dataset {
+        meta,
+        decisions: out,
+    })
 }
 
 fn column<'a, T: Array + 'static>(
@@ -361,24 +314,9 @@ fn read_batch(
 }
 
 fn waypoints(list: &ListArray, i: usize, expected: usize) -> Result<Vec<Waypoint>, String> {
-    let values = list.value(i);
-    let values = values
-        .as_any()
-        .downcast_ref::<Float64Array>()
-        .ok_or_else(|| format!("items have type {}", values.data_type()))?;
-    if values.len() != 3 * expected || values.null_count() > 0 {
-        return Err(format!(
-            "expected {} non-null values ({expected} waypoints × 3), got {} ({} null)",
-            3 * expected,
-            values.len(),
-            values.null_count()
-        ));
+    let ws = unflatten_waypoints(&list.value(i), Some(expected))?;
+    match ws.iter().position(|w| !w.is_finite()) {
+        Some(k) => Err(format!("non-finite waypoint {k}")),
+        None => Ok(ws),
     }
-    let v = values.values();
-    if let Some(k) = v.iter().position(|x| !x.is_finite()) {
-        return Err(format!("non-finite value at index {k}"));
-    }
-    Ok(v.chunks_exact(3)
-        .map(|w| Waypoint::new(w[0], w[1], w[2]))
-        .collect())
 }

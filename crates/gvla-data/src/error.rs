@@ -1,3 +1,6 @@
+//! The crate's one error type: every failure names the file and, where there is one, the
+//! row and column (or the decision and field).
+
 use std::path::PathBuf;
 use thiserror::Error;
 
@@ -44,6 +47,16 @@ pub enum DataError {
     Image { path: PathBuf, message: String },
     #[error("image bytes: {0}")]
     ImageBytes(String),
+    /// A decision that does not make a policy input (its image or history is unusable).
+    #[error("decision {id}: {field}: {message}")]
+    Decision {
+        id: String,
+        field: &'static str,
+        message: String,
+    },
+    /// A scored-decisions table that breaks its contract (the `scored` module docs).
+    #[error(transparent)]
+    Scored(#[from] crate::ScoredError),
     #[error("invalid configuration: {0}")]
     Config(String),
     #[error(transparent)]

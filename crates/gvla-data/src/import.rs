@@ -10,7 +10,7 @@
 //! Everything is parsed and checked before anything is written; the first bad row aborts the
 //! import with an error naming the file and line, and leaves no output behind.
 
-use crate::decision::encode_png;
+use crate::decision::{decode_image, encode_png};
 use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo, SCHEMA_VERSION};
 use gvla_core::{sample_decisions, Horizons, Maneuver, Pose, PoseLog, SceneFacts};
 use serde::{Deserialize, Serialize};
@@ -22,9 +22,9 @@ const MAX_POSE_GAP_S: f64 = 0.3;
 /// Largest distance between a decision time and the frame used for it, s.
 const MAX_FRAME_OFFSET_S: f64 = 0.5;
 
-/// Import settings (saved in `meta.json` under `import`).
+/// Import settings (saved in `meta.json` under `import`). Unknown fields are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ImportConfig {
     pub horizons: Horizons,
     pub image_width: u32,
@@ -191,15 +191,13 @@ fn load_frame(frames_csv: &Path, f: &Frame, cfg: &ImportConfig) -> Result<Vec<u8
             format!("frame {}: {e}", f.path.display()),
         )
     })?;
-    let img = image::load_from_memory(&bytes)
-        .map_err(|e| {
-            csv_err(
-                frames_csv,
-                f.line,
-                format!("frame {}: {e}", f.path.display()),
-            )
-        })?
-        .to_rgb8();
+    let img = decode_image(&bytes).map_err(|e| {
+        csv_err(
+            frames_csv,
+            f.line,
+            format!("frame {}: {e}", f.path.display()),
+        )
+    })?;
     let img = image::imageops::resize(
         &img,
         cfg.image_width,

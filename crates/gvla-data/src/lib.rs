@@ -10,16 +10,20 @@ mod meta;
 mod scored;
 mod show;
 mod sim;
+mod split;
 mod stats;
+mod synthetic;
+mod table;
 
 pub use atomic::{write_atomic, write_atomic_with};
-pub use dataset::{load_decisions, write_dataset};
-pub use decision::{decode_image, encode_png, Decision};
+pub use dataset::{load_decisions, write_dataset, Dataset};
+pub use decision::{decode_image, decode_image_within, encode_png, Decision};
 pub use error::DataError;
 pub use import::{import_logs, ImportConfig};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
     read_scored, slow_parse_rate, validate_scored, write_scored, ScoredDecision, ScoredError,
+    SCORED_SCHEMA_VERSION,
 };
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
@@ -27,4 +31,6 @@ pub use sim::{
     AuditReport, EventMix, MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SceneOutput,
     SimConfig,
 };
+pub use split::{is_val_scene, scene_fold, split_by_scene};
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};
+pub use synthetic::synthetic_decisions;

@@ -1,9 +1,10 @@
 //! Dataset round trip, determinism and bad-input errors.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
+use gvla_core::NoProgress;
 use gvla_data::{
-    load_decisions, simulate_to_dir, write_dataset, DataError, Region, SimConfig, DECISIONS_FILE,
-    META_FILE,
+    load_decisions, simulate_to_dir, write_dataset, DataError, Dataset, Region, SimConfig,
+    DECISIONS_FILE, META_FILE,
 };
 
 #[test]
@@ -11,8 +12,8 @@ fn round_trip_and_byte_identical_for_a_seed() {
     let cfg = SimConfig::default();
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
-    let meta = simulate_to_dir(&cfg, Region::De, 6, 7, a.path(), false).unwrap();
-    simulate_to_dir(&cfg, Region::De, 6, 7, b.path(), false).unwrap();
+    let meta = simulate_to_dir(&cfg, Region::De, 6, 7, a.path(), &NoProgress).unwrap();
+    simulate_to_dir(&cfg, Region::De, 6, 7, b.path(), &NoProgress).unwrap();
     for f in [META_FILE, DECISIONS_FILE] {
         let (x, y) = (
             std::fs::read(a.path().join(f)).unwrap(),
@@ -20,7 +21,10 @@ fn round_trip_and_byte_identical_for_a_seed() {
         );
         assert!(x == y, "{f} differs between two runs with the same seed");
     }
-    let (read_meta, decisions) = load_decisions(a.path()).unwrap();
+    let Dataset {
+        meta: read_meta,
+        decisions,
+    } = load_decisions(a.path()).unwrap();
     assert_eq!(read_meta, meta);
     assert_eq!(decisions.len(), meta.decisions);
     assert_eq!(decisions.len(), 6 * 13);
@@ -33,11 +37,11 @@ fn round_trip_and_byte_identical_for_a_seed() {
     // Rewriting what was read gives the same table.
     let c = tempfile::tempdir().unwrap();
     write_dataset(c.path(), &read_meta, &decisions).unwrap();
-    let (_, again) = load_decisions(c.path()).unwrap();
+    let again = load_decisions(c.path()).unwrap().decisions;
     assert_eq!(again, decisions);
     // A different seed gives different data.
     let e = tempfile::tempdir().unwrap();
-    simulate_to_dir(&cfg, Region::De, 6, 8, e.path(), false).unwrap();
+    simulate_to_dir(&cfg, Region::De, 6, 8, e.path(), &NoProgress).unwrap();
     assert_ne!(
         std::fs::read(a.path().join(DECISIONS_FILE)).unwrap(),
         std::fs::read(e.path().join(DECISIONS_FILE)).unwrap()
@@ -47,7 +51,15 @@ fn round_trip_and_byte_identical_for_a_seed() {
 #[test]
 fn truncated_parquet_is_an_error_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
-    simulate_to_dir(&SimConfig::default(), Region::Us, 2, 1, dir.path(), false).unwrap();
+    simulate_to_dir(
+        &SimConfig::default(),
+        Region::Us,
+        2,
+        1,
+        dir.path(),
+        &NoProgress,
+    )
+    .unwrap();
     let p = dir.path().join(DECISIONS_FILE);
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
@@ -59,7 +71,15 @@ fn truncated_parquet_is_an_error_naming_the_file() {
 #[test]
 fn wrong_schema_version_and_missing_meta_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    simulate_to_dir(&SimConfig::default(), Region::Us, 1, 1, dir.path(), false).unwrap();
+    simulate_to_dir(
+        &SimConfig::default(),
+        Region::Us,
+        1,
+        1,
+        dir.path(),
+        &NoProgress,
+    )
+    .unwrap();
     let m = dir.path().join(META_FILE);
     let text = std::fs::read_to_string(&m)
         .unwrap()
@@ -75,15 +95,26 @@ fn wrong_schema_version_and_missing_meta_are_refused() {
 #[test]
 fn a_refused_write_keeps_the_previous_dataset() {
     let dir = tempfile::tempdir().unwrap();
-    simulate_to_dir(&SimConfig::default(), Region::Us, 2, 1, dir.path(), false).unwrap();
-    let (meta, mut decisions) = load_decisions(dir.path()).unwrap();
+    simulate_to_dir(
+        &SimConfig::default(),
+        Region::Us,
+        2,
+        1,
+        dir.path(),
+        &NoProgress,
+    )
+    .unwrap();
+    let Dataset {
+        meta,
+        mut decisions,
+    } = load_decisions(dir.path()).unwrap();
     decisions[5].future.pop();
     let err = write_dataset(dir.path(), &meta, &decisions).unwrap_err();
     assert!(
         err.to_string().contains("row 5") && err.to_string().contains("future"),
         "{err}"
     );
-    let (_, again) = load_decisions(dir.path()).unwrap();
+    let again = load_decisions(dir.path()).unwrap().decisions;
     assert_eq!(again.len(), meta.decisions);
     // No temp files are left behind.
     let names: Vec<_> = std::fs::read_dir(dir.path())

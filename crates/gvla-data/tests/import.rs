@@ -50,7 +50,7 @@ fn circle_logged_at_30hz_imports_to_analytic_waypoints() {
     let out = tempfile::tempdir().unwrap();
     let meta = import_logs(from.path(), out.path(), &ImportConfig::default()).unwrap();
     assert_eq!(meta.region, "mixed");
-    let (_, decisions) = load_decisions(out.path()).unwrap();
+    let decisions = load_decisions(out.path()).unwrap().decisions;
     let a: Vec<_> = decisions
         .iter()
         .filter(|d| d.scene_id == "scene-a")

@@ -2,7 +2,7 @@
 //! order-independent, regions differ, facts agree with the event tags and the images.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
-use gvla_core::{EventKind, LightState};
+use gvla_core::{EventKind, LightState, NoProgress};
 use gvla_data::{
     audit, dataset_stats, simulate_scene, simulate_scenes, DatasetMeta, Region, SimConfig,
     SCHEMA_VERSION,
@@ -12,7 +12,7 @@ use gvla_data::{
 fn expert_never_collides_over_120_scenes_per_region() {
     let cfg = SimConfig::default();
     for region in Region::ALL {
-        let r = audit(&cfg, region, 120, 11, false).unwrap();
+        let r = audit(&cfg, region, 120, 11, &NoProgress).unwrap();
         assert_eq!(r.collisions, 0, "{region}: {:?}", r.collision_scenes);
         assert_eq!(r.decisions, 120 * 13);
     }
@@ -21,7 +21,7 @@ fn expert_never_collides_over_120_scenes_per_region() {
 #[test]
 fn parallel_generation_equals_scene_by_scene() {
     let cfg = SimConfig::default();
-    let all = simulate_scenes(&cfg, Region::De, 8, 3, false).unwrap();
+    let all = simulate_scenes(&cfg, Region::De, 8, 3, &NoProgress).unwrap();
     for (i, s) in all.iter().enumerate() {
         let again = simulate_scene(&cfg, Region::De, i, 3).unwrap();
         assert_eq!(s.decisions, again.decisions, "scene {i}");
@@ -32,7 +32,7 @@ fn parallel_generation_equals_scene_by_scene() {
 
 fn stats(region: Region, scenes: usize) -> (gvla_data::DatasetStats, Vec<gvla_data::Decision>) {
     let cfg = SimConfig::default();
-    let decisions: Vec<_> = simulate_scenes(&cfg, region, scenes, 5, false)
+    let decisions: Vec<_> = simulate_scenes(&cfg, region, scenes, 5, &NoProgress)
         .unwrap()
         .into_iter()
         .flat_map(|s| s.decisions)

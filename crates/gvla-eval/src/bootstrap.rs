@@ -41,9 +41,12 @@ fn rel(x: Option<f64>, base: Option<f64>) -> Option<f64> {
     }
 }
 
+/// (ADE_πb − x) / (ADE_πb − ADE_oracle); undefined (`None`) unless the oracle beats π_b: a
+/// share of a gap that does not exist (or is negative, where π_s is worse on the long tail
+/// than π_b) would flip sign and blow up, and mean nothing.
 fn gap(x: f64, base: f64, oracle: f64) -> Option<f64> {
     let d = base - oracle;
-    (d != 0.0 && d.is_finite() && x.is_finite()).then_some((base - x) / d)
+    (d > 0.0 && d.is_finite() && x.is_finite()).then_some((base - x) / d)
 }
 
 fn index_of(rows: &[StrategyMetrics], key: StrategyKey) -> Option<usize> {
@@ -221,7 +224,8 @@ pub(crate) fn scene_bootstrap(
     for (r, d) in rows.iter_mut().zip(&draws) {
         r.ade_mean_rel_ci = percentile_interval(&d.0[0]);
         r.ade90_mean_rel_ci = percentile_interval(&d.0[1]);
-        r.gap_captured_ci = percentile_interval(&d.0[2]);
+        // No interval for a gap the full test set does not have (see `gap`).
+        r.gap_captured_ci = r.gap_captured.and(percentile_interval(&d.0[2]));
         if let Some(m) = r.router.as_mut() {
             m.test_auroc_ci = percentile_interval(&d.0[3]);
             m.test_auprc_ci = percentile_interval(&d.0[4]);
@@ -331,6 +335,10 @@ mod tests {
         assert!((gap(3.75, 4.0, 3.0).unwrap() - 0.25).abs() < 1e-12);
         assert!((gap(4.5, 4.0, 3.0).unwrap() + 0.5).abs() < 1e-12);
         assert!(gap(3.5, 4.0, 4.0).is_none());
+        assert!(
+            gap(3.5, 4.0, 4.2).is_none(),
+            "no gap where the oracle is worse"
+        );
         let (test, tail) = table();
         let mut rows = rows_of(&test, &tail);
         point_estimates(&mut rows);

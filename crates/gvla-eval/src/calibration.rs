@@ -18,10 +18,9 @@ use std::collections::HashSet;
 use gvla_data::ScoredDecision;
 use gvla_governor::{
     calibrate_budget, calibrate_conformal, calibrate_fpr, calibrate_rate, labels, BudgetRow,
-    Calibration, Governor, GovernorError,
+    Calibration, GovernorError, Router,
 };
 
-use crate::routers::median_cost_ms;
 use crate::strategy::{outcome, LatencyRule, StrategyKey};
 use crate::{EvalConfig, EvalError};
 
@@ -64,17 +63,6 @@ fn gov_err(strategy: StrategyKey) -> impl Fn(GovernorError) -> EvalError {
     }
 }
 
-/// Median single-decision cost of `governor.score`, ms, over up to `samples` rows.
-pub fn governor_cost_ms(
-    governor: &Governor,
-    rows: &[ScoredDecision],
-    samples: usize,
-) -> Result<f64, EvalError> {
-    let emb: Vec<&[f32]> = rows.iter().map(|r| r.embedding.as_slice()).collect();
-    let e = gov_err(StrategyKey::GovernorStored);
-    median_cost_ms(&emb, samples, |x| governor.score(x).map(|_| ()).map_err(&e))
-}
-
 /// Mode (d): the α with the lowest mean ADE on `rows` (scores `scores`) whose mean latency
 /// under `rule` is ≤ (1 + `latency_budget_rel`) × the mean `base_latency_ms` of `rows`
 /// (π_b only). Needs `slow_ade` and `slow_latency_ms` on every row.
@@ -113,62 +101,83 @@ pub fn calibrate_latency_budget(
         .map_err(gov_err(key))
 }
 
-/// The α of every governor row the data allows, in Table I order.
-pub(crate) fn governor_modes(
-    governor: &Governor,
-    data: &CalibrationData,
-    epsilon_90: f64,
+/// The governor's scores and eq.-10 labels on each calibration table given, computed once
+/// for all the modes that use them.
+pub(crate) struct ModeScores<'a> {
+    us_val: Option<(Vec<f64>, Vec<bool>)>,
+    de_cal: Option<(&'a [ScoredDecision], Vec<f64>, Vec<bool>)>,
+}
+
+impl<'a> ModeScores<'a> {
+    pub fn new(
+        governor: &dyn Router,
+        data: &CalibrationData<'a>,
+        epsilon_90: f64,
+    ) -> Result<Self, EvalError> {
+        let scored = |rows: &[ScoredDecision], key| {
+            let s = governor.score_rows(rows).map_err(gov_err(key))?;
+            Ok::<_, EvalError>((s, labels(rows, epsilon_90)))
+        };
+        let us_val = match data.us_val {
+            Some(val) => Some(scored(val, StrategyKey::GovernorUsValFpr)?),
+            None => None,
+        };
+        let de_cal = match data.de_cal {
+            Some(cal) => {
+                let (s, y) = scored(cal, StrategyKey::GovernorDeRate)?;
+                Some((cal, s, y))
+            }
+            None => None,
+        };
+        Ok(Self { us_val, de_cal })
+    }
+}
+
+/// The α of the governor row `key`; `None` where the data does not allow that mode (its
+/// table is not given, or, for the stored α, the `us` validation table replaces it).
+pub(crate) fn governor_calibration(
+    key: StrategyKey,
+    governor: &dyn Router,
+    modes: &ModeScores,
     rule: LatencyRule,
     cfg: &EvalConfig,
-) -> Result<Vec<(StrategyKey, Calibration)>, EvalError> {
-    let mut out = Vec::new();
-    let scores = |rows: &[ScoredDecision], key| {
-        governor
-            .scores_and_labels(rows)
-            .map(|(s, _)| s)
-            .map_err(gov_err(key))
-    };
-    match data.us_val {
-        Some(val) => {
-            let key = StrategyKey::GovernorUsValFpr;
-            let s = scores(val, key)?;
-            let y = labels(val, epsilon_90);
-            let c = calibrate_fpr(&s, &y, cfg.target_fpr, "us validation scenes");
-            out.push((key, c.map_err(gov_err(key))?));
-        }
-        None => {
+) -> Result<Option<Calibration>, EvalError> {
+    let err = gov_err(key);
+    if key == StrategyKey::GovernorStored {
+        return Ok(modes.us_val.is_none().then(|| {
             let mut c = governor.calibration().clone();
-            c.threshold = f64::from(governor.threshold()); // the f32 threshold actually applied
-            out.push((StrategyKey::GovernorStored, c));
-        }
+            c.threshold = governor.threshold(); // the α actually applied (f32 for the MLP)
+            c
+        }));
     }
-    let Some(cal) = data.de_cal else {
-        return Ok(out);
+    if key == StrategyKey::GovernorUsValFpr {
+        return match &modes.us_val {
+            Some((s, y)) => Ok(Some(
+                calibrate_fpr(s, y, cfg.target_fpr, "us validation scenes").map_err(err)?,
+            )),
+            None => Ok(None),
+        };
+    }
+    let Some((cal, s, y)) = &modes.de_cal else {
+        return Ok(None);
     };
-    let s = scores(cal, StrategyKey::GovernorDeRate)?;
-    let y = labels(cal, epsilon_90);
     let set = "de calibration split";
-    let rate = calibrate_rate(
-        &s,
-        Some(&y),
-        cfg.target_rate,
-        "de calibration split (unlabelled)",
-    );
-    out.push((
-        StrategyKey::GovernorDeRate,
-        rate.map_err(gov_err(StrategyKey::GovernorDeRate))?,
-    ));
-    let fpr = calibrate_fpr(&s, &y, cfg.target_fpr, set);
-    out.push((
-        StrategyKey::GovernorDeFpr,
-        fpr.map_err(gov_err(StrategyKey::GovernorDeFpr))?,
-    ));
-    let conf = calibrate_conformal(&s, &y, cfg.target_fpr, set);
-    let key = StrategyKey::GovernorDeConformal;
-    out.push((key, conf.map_err(gov_err(key))?));
-    let budget = calibrate_latency_budget(&s, cal, &y, rule, cfg.latency_budget_rel, set)?;
-    out.push((StrategyKey::GovernorBudget, budget));
-    Ok(out)
+    let c = match key {
+        StrategyKey::GovernorDeRate => calibrate_rate(
+            s,
+            Some(y),
+            cfg.target_rate,
+            "de calibration split (unlabelled)",
+        ),
+        StrategyKey::GovernorDeFpr => calibrate_fpr(s, y, cfg.target_fpr, set),
+        StrategyKey::GovernorDeConformal => calibrate_conformal(s, y, cfg.target_fpr, set),
+        StrategyKey::GovernorBudget => {
+            let c = calibrate_latency_budget(s, cal, y, rule, cfg.latency_budget_rel, set)?;
+            return Ok(Some(c));
+        }
+        _ => return Ok(None),
+    };
+    Ok(Some(c.map_err(err)?))
 }
 
 #[cfg(test)]

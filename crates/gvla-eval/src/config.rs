@@ -16,7 +16,7 @@ pub enum RoutedLatency {
 
 /// Evaluation settings; saved as `config.json` beside the report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct EvalConfig {
     /// FPR on the training region the anomaly detectors are calibrated to (§V-A: 5%).
     pub target_fpr: f64,
@@ -69,5 +69,29 @@ impl Default for EvalConfig {
             latency_budget_rel: 1.0,
             min_slow_parse_rate: 0.9,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `config.json` as the demo wrote it (runs/full-s1/eval/config.json).
+    const SAVED: &str = r#"{
+  "target_fpr": 0.05, "random_rate": null, "seed": 1, "aesop_k": 5,
+  "aesop_bank_size": 10000, "routed_latency": "prefill_plus_slow",
+  "measure_router_cost": true, "router_cost_samples": 200, "roc_points": 400,
+  "scatter_points": 20000, "bootstrap": 1000, "target_rate": 0.14,
+  "latency_budget_rel": 1.0, "min_slow_parse_rate": 0.9
+}"#;
+
+    #[test]
+    fn saved_configs_load_and_unknown_fields_are_refused() {
+        let c: EvalConfig = serde_json::from_str(SAVED).unwrap();
+        assert_eq!(c.seed, 1);
+        let partial: EvalConfig = serde_json::from_str(r#"{"seed": 3}"#).unwrap();
+        assert_eq!(partial.aesop_k, EvalConfig::default().aesop_k);
+        let e = serde_json::from_str::<EvalConfig>(r#"{"sede": 3}"#).unwrap_err();
+        assert!(e.to_string().contains("unknown field"), "{e}");
     }
 }

@@ -1,19 +1,24 @@
-//! `evaluate`: every routing strategy of Table I on a withheld test region, in one run.
+//! `evaluate`: every routing strategy of Table I on a withheld test region, in one run: one
+//! row per [`StrategyKey`] the data allows, in Table I order, the score-based rows through
+//! the [`Router`] interface.
 
 use std::time::Instant;
 
+use gvla_core::NoProgress;
 use gvla_data::{slow_parse_rate, ScoredDecision};
 use gvla_governor::{
-    epsilon_90, labels, rates_at, roc_curve, Calibration, Governor, Mahalanobis, RankedScores, Roc,
+    epsilon_90, labels, rates_at, roc_curve, Aesop, AesopConfig, Calibration, FitRouter, Governor,
+    GovernorError, Mahalanobis, MahalanobisConfig, MahalanobisStats, RankedScores, Roc, Router,
+    RouterInput,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::bootstrap::{point_estimates, scene_bootstrap};
-use crate::calibration::{check_disjoint, governor_cost_ms, governor_modes, CalibrationData};
+use crate::calibration::{check_disjoint, governor_calibration, CalibrationData, ModeScores};
+use crate::cost::router_cost_ms;
 use crate::report::{EvalReport, ScatterPoint, TableSize};
-use crate::routers;
 use crate::strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics};
 use crate::{EvalConfig, EvalError};
 
@@ -145,96 +150,188 @@ fn with_router(mut m: StrategyMetrics, r: RouterMetrics) -> StrategyMetrics {
     m
 }
 
-/// Mahalanobis and AESOP, calibrated on the training region (§V-A).
-fn detector_rows(
-    train: &[ScoredDecision],
-    test: &[ScoredDecision],
-    y_train: &[bool],
-    y_test: &[bool],
-    cfg: &EvalConfig,
-) -> Result<(Vec<StrategyMetrics>, Mahalanobis), EvalError> {
-    let rule = |cost_ms| LatencyRule::Router {
-        cost_ms,
-        routed: cfg.routed_latency,
-    };
-    let (maha, maha_cost, maha_fit) = routers::mahalanobis(train, test, y_train, cfg)?;
-    let (aesop, aesop_cost) = routers::aesop(train, test, y_train, cfg)?;
-    let mut rows = Vec::new();
-    for (key, sc, cost) in [
-        (StrategyKey::Mahalanobis, maha, maha_cost),
-        (StrategyKey::Aesop, aesop, aesop_cost),
-    ] {
-        let alpha = sc.calibration.threshold;
-        let routes: Vec<bool> = sc.test.iter().map(|&s| s > alpha).collect();
-        let m = strategy_metrics(key, test, &routes, y_test, rule(cost))?;
-        let r = router_metrics(
-            sc.input,
-            &sc.test,
-            y_test,
-            sc.calibration,
-            cost,
-            cfg.roc_points,
-        )?;
-        rows.push(with_router(m, r));
-    }
-    Ok((rows, maha_fit))
-}
-
-/// One row per governor calibration mode the data allows; also returns the test scores.
-fn governor_rows(
-    governor: &Governor,
-    test: &[ScoredDecision],
-    y_test: &[bool],
-    eps: f64,
-    data: &CalibrationData,
-    cfg: &EvalConfig,
-) -> Result<(Vec<StrategyMetrics>, Vec<f64>), EvalError> {
-    let ge = |source| EvalError::Router {
-        strategy: "governor".into(),
+fn router_err(key: StrategyKey) -> impl Fn(GovernorError) -> EvalError {
+    move |source| EvalError::Router {
+        strategy: key.name().into(),
         source,
-    };
-    let emb: Vec<&[f32]> = test.iter().map(|r| r.embedding.as_slice()).collect();
-    let gov: Vec<f64> = governor
-        .score_batch(&emb)
-        .map_err(ge)?
-        .into_iter()
-        .map(f64::from)
-        .collect();
-    let cost = if cfg.measure_router_cost {
-        governor_cost_ms(governor, test, cfg.router_cost_samples)?
-    } else {
-        0.0
-    };
-    let rule = LatencyRule::Router {
-        cost_ms: cost,
-        routed: cfg.routed_latency,
-    };
-    let mut rows = Vec::new();
-    for (key, cal) in governor_modes(governor, data, eps, rule, cfg)? {
-        let alpha = cal.threshold;
-        let routes: Vec<bool> = gov.iter().map(|&s| s > alpha).collect();
-        let m = strategy_metrics(key, test, &routes, y_test, rule)?;
-        let r = router_metrics("embedding".into(), &gov, y_test, cal, cost, cfg.roc_points)?;
-        rows.push(with_router(m, r));
     }
-    Ok((rows, gov))
 }
 
-/// π_b only, π_s only and the random router (routed at `rate`).
-fn fixed_rows(
-    test: &[ScoredDecision],
-    y_test: &[bool],
-    rate: f64,
-    seed: u64,
-) -> Result<Vec<StrategyMetrics>, EvalError> {
-    let n = test.len();
+/// What every row reads: the tables, their eq.-10 labels and the settings.
+struct Inputs<'a> {
+    train: &'a [ScoredDecision],
+    test: &'a [ScoredDecision],
+    y_train: Vec<bool>,
+    y_test: Vec<bool>,
+    random_rate: f64,
+    cfg: &'a EvalConfig,
+}
+
+impl Inputs<'_> {
+    /// A score-based router runs on every decision: its cost is added to each (Table I).
+    fn router_rule(&self, cost_ms: f64) -> LatencyRule {
+        LatencyRule::Router {
+            cost_ms,
+            routed: self.cfg.routed_latency,
+        }
+    }
+
+    /// Median single-decision cost of `router` on the test set (0 when not measured).
+    fn cost_ms(&self, router: &dyn Router) -> Result<f64, EvalError> {
+        if !self.cfg.measure_router_cost {
+            return Ok(0.0);
+        }
+        router_cost_ms(router, self.test, self.cfg.router_cost_samples)
+    }
+}
+
+/// The governor's test scores and cost, and its scores on the calibration tables.
+struct GovernorRows<'a> {
+    router: &'a dyn Router,
+    test_scores: Vec<f64>,
+    cost_ms: f64,
+    modes: ModeScores<'a>,
+}
+
+impl<'a> GovernorRows<'a> {
+    fn new(
+        router: &'a dyn Router,
+        inp: &Inputs,
+        data: &CalibrationData<'a>,
+        epsilon_90: f64,
+    ) -> Result<Self, EvalError> {
+        let test_scores = router
+            .score_rows(inp.test)
+            .map_err(router_err(StrategyKey::GovernorStored))?;
+        Ok(Self {
+            router,
+            test_scores,
+            cost_ms: inp.cost_ms(router)?,
+            modes: ModeScores::new(router, data, epsilon_90)?,
+        })
+    }
+}
+
+/// The row of a score-based router: routes where `score > α`, plus its ROC on the test set.
+fn scored_row(
+    key: StrategyKey,
+    scores: &[f64],
+    calibration: Calibration,
+    input: RouterInput,
+    cost_ms: f64,
+    inp: &Inputs,
+) -> Result<StrategyMetrics, EvalError> {
+    let alpha = calibration.threshold;
+    let routes: Vec<bool> = scores.iter().map(|&s| s > alpha).collect();
+    let rule = inp.router_rule(cost_ms);
+    let m = strategy_metrics(key, inp.test, &routes, &inp.y_test, rule)?;
+    let r = router_metrics(
+        input.as_str().into(),
+        scores,
+        &inp.y_test,
+        calibration,
+        cost_ms,
+        inp.cfg.roc_points,
+    )?;
+    Ok(with_router(m, r))
+}
+
+/// An anomaly detector's row, with the α it was calibrated to on the training region.
+fn detector_row(
+    key: StrategyKey,
+    router: &dyn Router,
+    inp: &Inputs,
+) -> Result<StrategyMetrics, EvalError> {
+    let scores = router.score_rows(inp.test).map_err(router_err(key))?;
+    let cost = inp.cost_ms(router)?;
+    scored_row(
+        key,
+        &scores,
+        router.calibration().clone(),
+        router.input(),
+        cost,
+        inp,
+    )
+}
+
+/// AESOP reads `scene_embedding` where every train and test row has one (as in §V-A),
+/// otherwise `embedding`.
+fn aesop_input(train: &[ScoredDecision], test: &[ScoredDecision]) -> RouterInput {
+    let len = train
+        .first()
+        .and_then(|r| r.scene_embedding.as_ref().map(Vec::len));
+    let all = train
+        .iter()
+        .chain(test)
+        .all(|r| r.scene_embedding.as_ref().map(Vec::len) == len);
+    if len.is_some() && all {
+        RouterInput::SceneEmbedding
+    } else {
+        RouterInput::Embedding
+    }
+}
+
+/// Mahalanobis and AESOP, fitted and calibrated on the training region (§V-A).
+fn detector(
+    key: StrategyKey,
+    inp: &Inputs,
+    maha_stats: &mut Option<MahalanobisStats>,
+) -> Result<StrategyMetrics, EvalError> {
+    let cfg = inp.cfg;
+    let e = router_err(key);
+    if key == StrategyKey::Mahalanobis {
+        let mcfg = MahalanobisConfig {
+            target_fpr: cfg.target_fpr,
+        };
+        let m = Mahalanobis::fit(inp.train, &inp.y_train, &mcfg, &NoProgress).map_err(e)?;
+        *maha_stats = Some(m.stats());
+        return detector_row(key, &m, inp);
+    }
+    let acfg = AesopConfig {
+        k: cfg.aesop_k,
+        bank_size: cfg.aesop_bank_size,
+        seed: cfg.seed.wrapping_add(17),
+        target_fpr: cfg.target_fpr,
+        input: aesop_input(inp.train, inp.test),
+    };
+    let a = Aesop::fit(inp.train, &inp.y_train, &acfg, &NoProgress).map_err(e)?;
+    detector_row(key, &a, inp)
+}
+
+/// The Table I row of `key`; `None` where the data does not allow it.
+fn strategy_row(
+    key: StrategyKey,
+    inp: &Inputs,
+    gov: &GovernorRows,
+    maha_stats: &mut Option<MahalanobisStats>,
+) -> Result<Option<StrategyMetrics>, EvalError> {
+    let (test, y, n) = (inp.test, &inp.y_test, inp.test.len());
     let direct = LatencyRule::Direct;
-    let random = random_routes(n, rate, seed);
-    Ok(vec![
-        strategy_metrics(StrategyKey::BaseOnly, test, &vec![false; n], y_test, direct)?,
-        strategy_metrics(StrategyKey::SlowOnly, test, &vec![true; n], y_test, direct)?,
-        strategy_metrics(StrategyKey::Random, test, &random, y_test, direct)?,
-    ])
+    let row = match key {
+        StrategyKey::BaseOnly => strategy_metrics(key, test, &vec![false; n], y, direct)?,
+        StrategyKey::SlowOnly => strategy_metrics(key, test, &vec![true; n], y, direct)?,
+        StrategyKey::Random => {
+            let routes = random_routes(n, inp.random_rate, inp.cfg.seed);
+            strategy_metrics(key, test, &routes, y, direct)?
+        }
+        StrategyKey::Mahalanobis | StrategyKey::Aesop => detector(key, inp, maha_stats)?,
+        StrategyKey::GovernorStored
+        | StrategyKey::GovernorUsValFpr
+        | StrategyKey::GovernorDeRate
+        | StrategyKey::GovernorDeFpr
+        | StrategyKey::GovernorDeConformal
+        | StrategyKey::GovernorBudget => {
+            let rule = inp.router_rule(gov.cost_ms);
+            let calibrated = governor_calibration(key, gov.router, &gov.modes, rule, inp.cfg)?;
+            let Some(cal) = calibrated else {
+                return Ok(None);
+            };
+            let input = gov.router.input();
+            scored_row(key, &gov.test_scores, cal, input, gov.cost_ms, inp)?
+        }
+        StrategyKey::Oracle => strategy_metrics(key, test, y, y, direct)?,
+    };
+    Ok(Some(row))
 }
 
 fn warn_parse_rate(rate: Option<f64>, cfg: &EvalConfig) {
@@ -272,54 +369,51 @@ pub fn evaluate(
             "ε_90 of the training table differs from the governor's"
         );
     }
-    let (y_train, y_test) = (labels(train, eps), labels(test, eps));
-    let n = test.len();
+    let y_test = labels(test, eps);
     let n_long_tail = y_test.iter().filter(|&&b| b).count();
-    let oracle_rate = n_long_tail as f64 / n as f64;
-    let direct = LatencyRule::Direct;
-    let rate = cfg.random_rate.unwrap_or(oracle_rate);
-    let mut rows = fixed_rows(test, &y_test, rate, cfg.seed)?;
-    let (detectors, maha_fit) = detector_rows(train, test, &y_train, &y_test, cfg)?;
-    rows.extend(detectors);
-    let (gov_rows, gov) = governor_rows(governor, test, &y_test, eps, calibration, cfg)?;
-    let alpha = gov_rows
-        .first()
+    let oracle_rate = n_long_tail as f64 / test.len() as f64;
+    let inp = Inputs {
+        train,
+        test,
+        y_train: labels(train, eps),
+        y_test,
+        random_rate: cfg.random_rate.unwrap_or(oracle_rate),
+        cfg,
+    };
+    let gov = GovernorRows::new(governor, &inp, calibration, eps)?;
+    let (mut rows, mut maha_stats) = (Vec::new(), None);
+    for key in StrategyKey::ALL {
+        rows.extend(strategy_row(key, &inp, &gov, &mut maha_stats)?);
+    }
+    let alpha = rows
+        .iter()
+        .find(|r| r.key.is_governor())
         .and_then(|r| r.router.as_ref())
         .map_or(f64::NAN, |r| r.threshold);
-    rows.extend(gov_rows);
-    rows.push(strategy_metrics(
-        StrategyKey::Oracle,
-        test,
-        &y_test,
-        &y_test,
-        direct,
-    )?);
     point_estimates(&mut rows);
-    let bootstrap = scene_bootstrap(test, &y_test, &mut rows, cfg.bootstrap, cfg.seed)?;
+    let bootstrap = scene_bootstrap(test, &inp.y_test, &mut rows, cfg.bootstrap, cfg.seed)?;
     let slow_parse_rate = slow_parse_rate(test);
     warn_parse_rate(slow_parse_rate, cfg);
-
-    let scatter = scatter_points(test, &gov, &y_test, cfg);
     let size = |t: Option<&[ScoredDecision]>| t.map(TableSize::of);
     Ok(EvalReport {
         config: cfg.clone(),
         n_train: train.len(),
-        n_test: n,
+        n_test: test.len(),
         epsilon_90: eps,
         oracle_rate,
         n_long_tail,
         long_tail_share: oracle_rate,
-        random_rate: rate,
+        random_rate: inp.random_rate,
         governor_threshold: alpha,
         slow_parse_rate,
         us_val: size(calibration.us_val),
         de_cal: size(calibration.de_cal),
         test_scenes: TableSize::of(test).scenes,
         bootstrap,
-        mahalanobis: maha_fit.stats(),
+        mahalanobis: maha_stats,
+        scatter: scatter_points(test, &gov.test_scores, &inp.y_test, cfg),
         strategies: rows,
         seconds: t0.elapsed().as_secs_f64(),
-        scatter,
     })
 }
 

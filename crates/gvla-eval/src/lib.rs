@@ -3,19 +3,18 @@
 mod bootstrap;
 mod calibration;
 mod config;
+mod cost;
 mod error;
 mod evaluate;
 mod plots;
 mod report;
-mod routers;
 mod strategy;
 mod table;
 
 pub use bootstrap::BootstrapInfo;
-pub use calibration::{
-    calibrate_latency_budget, check_disjoint, governor_cost_ms, CalibrationData,
-};
+pub use calibration::{calibrate_latency_budget, check_disjoint, CalibrationData};
 pub use config::{EvalConfig, RoutedLatency};
+pub use cost::router_cost_ms;
 pub use error::EvalError;
 pub use evaluate::evaluate;
 pub use report::{EvalReport, ScatterPoint, TableSize};

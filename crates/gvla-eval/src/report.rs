@@ -64,7 +64,8 @@ pub struct EvalReport {
     pub test_scenes: usize,
     /// How the 95% intervals were computed.
     pub bootstrap: BootstrapInfo,
-    pub mahalanobis: MahalanobisStats,
+    /// What the Mahalanobis fit found (`None` where that row was not evaluated).
+    pub mahalanobis: Option<MahalanobisStats>,
     /// Table I rows: π_b only, π_s only, Random, Mahalanobis, AESOP, the governor rows, Oracle.
     pub strategies: Vec<StrategyMetrics>,
     pub seconds: f64,
@@ -211,11 +212,13 @@ impl EvalReport {
         s.push_str(&self.table_markdown());
         s.push('\n');
         s.push_str(&self.notes_markdown());
-        let _ = writeln!(
-            s,
-            "\nMahalanobis: Ledoit–Wolf shrinkage {:.4} (d = {}).",
-            self.mahalanobis.shrinkage, self.mahalanobis.d
-        );
+        if let Some(m) = &self.mahalanobis {
+            let _ = writeln!(
+                s,
+                "\nMahalanobis: Ledoit–Wolf shrinkage {:.4} (d = {}).",
+                m.shrinkage, m.d
+            );
+        }
         let _ = writeln!(s, "\n{}", self.latency_accounting());
         s
     }

@@ -44,6 +44,22 @@ pub enum StrategyKey {
 }
 
 impl StrategyKey {
+    /// Every strategy, in Table I order (`evaluate` computes the rows in this order).
+    pub const ALL: [StrategyKey; 12] = [
+        Self::BaseOnly,
+        Self::SlowOnly,
+        Self::Random,
+        Self::Mahalanobis,
+        Self::Aesop,
+        Self::GovernorStored,
+        Self::GovernorUsValFpr,
+        Self::GovernorDeRate,
+        Self::GovernorDeFpr,
+        Self::GovernorDeConformal,
+        Self::GovernorBudget,
+        Self::Oracle,
+    ];
+
     /// The row's name in Table I.
     pub fn name(self) -> &'static str {
         match self {
@@ -240,4 +256,21 @@ pub fn strategy_metrics(
         gap_captured_ci: None,
         per_decision_ade: ade,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_key_once_in_table_order() {
+        let keys: std::collections::HashSet<StrategyKey> = StrategyKey::ALL.into_iter().collect();
+        let names: std::collections::HashSet<&str> =
+            StrategyKey::ALL.iter().map(|k| k.name()).collect();
+        assert_eq!((keys.len(), names.len()), (12, 12));
+        assert_eq!(StrategyKey::ALL[0], StrategyKey::BaseOnly);
+        assert_eq!(StrategyKey::ALL[11], StrategyKey::Oracle);
+        let governor: Vec<bool> = StrategyKey::ALL.iter().map(|k| k.is_governor()).collect();
+        assert_eq!(governor.iter().filter(|&&g| g).count(), 6);
+    }
 }

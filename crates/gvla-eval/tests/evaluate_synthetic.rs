@@ -3,6 +3,7 @@
 // Test helpers outside #[test] functions panic on failure by design.
 #![allow(clippy::unwrap_used)]
 
+use gvla_core::NoProgress;
 use gvla_data::ScoredDecision;
 use gvla_eval::{evaluate, CalibrationData, EvalConfig, EvalError, StrategyKey};
 use gvla_governor::{synthetic_scored, train_governor, GovernorConfig, SyntheticConfig};
@@ -16,7 +17,7 @@ fn every_strategy_in_one_run_and_the_report_files() {
         seed: 3,
         ..Default::default()
     });
-    let (gov, _) = train_governor(&train, &GovernorConfig::default(), false).unwrap();
+    let (gov, _) = train_governor(&train, &GovernorConfig::default(), &NoProgress).unwrap();
     let cfg = EvalConfig {
         measure_router_cost: false,
         ..Default::default()
@@ -135,7 +136,7 @@ fn every_calibration_mode_is_a_row() {
     });
     let (us_val, train) = split_scenes(&us);
     let (de_cal, test) = split_scenes(&de);
-    let (gov, _) = train_governor(&train, &GovernorConfig::default(), false).unwrap();
+    let (gov, _) = train_governor(&train, &GovernorConfig::default(), &NoProgress).unwrap();
     let cfg = EvalConfig {
         measure_router_cost: false,
         bootstrap: 200,

@@ -53,6 +53,26 @@ pub struct Calibration {
     pub calibration_set: String,
 }
 
+impl Calibration {
+    /// A threshold set by hand: what it achieves is unknown (rates NaN, no counts).
+    pub fn manual(threshold: f64, calibration_set: impl Into<String>) -> Self {
+        let nan = f64::NAN;
+        Self {
+            method: CalibrationMethod::Manual,
+            threshold,
+            achieved: Rates {
+                tpr: nan,
+                fpr: nan,
+                activation: nan,
+                positives: 0,
+                negatives: 0,
+            },
+            fpr_bound: None,
+            calibration_set: calibration_set.into(),
+        }
+    }
+}
+
 fn check_target(field: &'static str, v: f64, open_top: bool) -> Result<(), GovernorError> {
     let ok = v.is_finite() && v > 0.0 && if open_top { v < 1.0 } else { v <= 1.0 };
     if ok {

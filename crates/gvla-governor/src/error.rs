@@ -1,3 +1,5 @@
+//! `GovernorError`: why fitting, calibrating, scoring, saving or loading a router failed.
+
 use std::path::PathBuf;
 
 /// Why training, calibrating, scoring, saving or loading a router failed.
@@ -14,7 +16,13 @@ pub enum GovernorError {
         len: usize,
         expected: usize,
     },
-    #[error("embedding has length {len}, the governor expects {expected}")]
+    #[error("row {row} (decision `{decision_id}`): no `{input}`, which the router reads")]
+    MissingInput {
+        row: usize,
+        decision_id: String,
+        input: &'static str,
+    },
+    #[error("embedding has dimension {len}, the router expects {expected}")]
     InputDim { len: usize, expected: usize },
     #[error("{what}: needs both classes, found {positives} positives and {negatives} negatives")]
     OneClass {
@@ -38,6 +46,15 @@ pub enum GovernorError {
     },
     #[error("{path}: {problem}")]
     Artifact { path: PathBuf, problem: String },
+    /// Boxed: a `DataError` is several times larger than every other variant.
+    #[error(transparent)]
+    Data(Box<gvla_data::DataError>),
     #[error("tensor: {0}")]
     Candle(#[from] candle_core::Error),
+}
+
+impl From<gvla_data::DataError> for GovernorError {
+    fn from(e: gvla_data::DataError) -> Self {
+        Self::Data(Box::new(e))
+    }
 }

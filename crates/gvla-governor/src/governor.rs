@@ -2,20 +2,22 @@
 //! (`governor.safetensors` + `governor.json` in one directory).
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use gvla_data::ScoredDecision;
 use serde::{Deserialize, Serialize};
 
+use crate::artifact::{bad, read_json, write_json, write_tensors, Tensors};
 use crate::calibrate::{calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration};
 use crate::labels::labels;
 use crate::mlp::{sigmoid, FlatMlp, MlpTensors};
+use crate::router::{Router, RouterInput, RouterKind, GOVERNOR_META};
 use crate::GovernorError;
 
 /// Training settings; saved inside `governor.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct GovernorConfig {
     /// Width h of both hidden layers (d → h → h → 1). 256: at d = 2560 that is 0.72 M
     /// parameters, ~0.7 M multiply-adds per decision (tens of µs on one core), wide enough
@@ -106,7 +108,6 @@ pub struct GovernorMeta {
 }
 
 const WEIGHTS: &str = "governor.safetensors";
-const META: &str = "governor.json";
 const FORMAT: &str = "gvla-governor/1";
 
 /// A trained, calibrated governor.
@@ -119,18 +120,6 @@ pub struct Governor {
     std: Vec<f32>,
     flat: FlatMlp,
     folded: MlpTensors,
-}
-
-fn dim_check(row: usize, r: &ScoredDecision, d: usize) -> Result<(), GovernorError> {
-    if r.embedding.len() != d {
-        return Err(GovernorError::Dimension {
-            row,
-            decision_id: r.decision_id.clone(),
-            len: r.embedding.len(),
-            expected: d,
-        });
-    }
-    Ok(())
 }
 
 impl Governor {
@@ -215,11 +204,7 @@ impl Governor {
         &self,
         rows: &[ScoredDecision],
     ) -> Result<(Vec<f64>, Vec<bool>), GovernorError> {
-        for (i, r) in rows.iter().enumerate() {
-            dim_check(i, r, self.meta.d)?;
-        }
-        let emb: Vec<&[f32]> = rows.iter().map(|r| r.embedding.as_slice()).collect();
-        let s = self.score_batch(&emb)?.into_iter().map(f64::from).collect();
+        let s = Router::score_rows(self, rows)?;
         Ok((s, labels(rows, self.meta.epsilon_90)))
     }
 
@@ -241,8 +226,6 @@ impl Governor {
 
     /// Writes `governor.safetensors` and `governor.json` into `dir`, each atomically.
     pub fn save(&self, dir: &Path) -> Result<(), GovernorError> {
-        let io = |path: PathBuf| move |source| GovernorError::Io { path, source };
-        std::fs::create_dir_all(dir).map_err(io(dir.to_path_buf()))?;
         let t = &self.raw;
         let dev = Device::Cpu;
         let mut map: HashMap<String, Tensor> = HashMap::new();
@@ -250,10 +233,6 @@ impl Governor {
             ("fc1.weight", &t.w1),
             ("fc1.bias", &t.b1),
             ("fc2.weight", &t.w2),
-        ] {
-            map.insert(name.into(), x.clone());
-        }
-        for (name, x) in [
             ("fc2.bias", &t.b2),
             ("fc3.weight", &t.w3),
             ("fc3.bias", &t.b3),
@@ -268,63 +247,23 @@ impl Governor {
             "norm.std".into(),
             Tensor::from_slice(&self.std, self.std.len(), &dev)?,
         );
-        let wpath = dir.join(WEIGHTS);
-        let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(wpath.clone()))?;
-        candle_core::safetensors::save(&map, tmp.path())?;
-        readable(tmp.path()).map_err(io(wpath.clone()))?;
-        tmp.persist(&wpath)
-            .map_err(|e| io(wpath.clone())(e.error))?;
-        let mpath = dir.join(META);
-        let json = serde_json::to_vec_pretty(&self.meta).map_err(|e| GovernorError::Artifact {
-            path: mpath.clone(),
-            problem: e.to_string(),
-        })?;
-        let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(mpath.clone()))?;
-        std::io::Write::write_all(&mut tmp, &json).map_err(io(mpath.clone()))?;
-        readable(tmp.path()).map_err(io(mpath.clone()))?;
-        tmp.persist(&mpath)
-            .map_err(|e| io(mpath.clone())(e.error))?;
-        Ok(())
+        write_tensors(&dir.join(WEIGHTS), &map)?;
+        write_json(&dir.join(GOVERNOR_META), &self.meta)
     }
 
     /// Loads a governor saved by [`Governor::save`], checking every tensor's shape.
     pub fn load(dir: &Path) -> Result<Self, GovernorError> {
-        let mpath = dir.join(META);
-        let bad = |path: &Path, problem: String| GovernorError::Artifact {
-            path: path.to_path_buf(),
-            problem,
-        };
-        let text = std::fs::read(&mpath).map_err(|source| GovernorError::Io {
-            path: mpath.clone(),
-            source,
-        })?;
-        let meta: GovernorMeta =
-            serde_json::from_slice(&text).map_err(|e| bad(&mpath, e.to_string()))?;
+        let mpath = dir.join(GOVERNOR_META);
+        let meta: GovernorMeta = read_json(&mpath)?;
         if meta.format != FORMAT {
             return Err(bad(
                 &mpath,
                 format!("format `{}`, expected `{FORMAT}`", meta.format),
             ));
         }
-        let wpath = dir.join(WEIGHTS);
-        let map = candle_core::safetensors::load(&wpath, &Device::Cpu)
-            .map_err(|e| bad(&wpath, e.to_string()))?;
+        let w = Tensors::read(&dir.join(WEIGHTS))?;
         let (d, h) = (meta.d, meta.hidden);
-        let get = |name: &str, shape: &[usize]| -> Result<Tensor, GovernorError> {
-            let t = map
-                .get(name)
-                .ok_or_else(|| bad(&wpath, format!("missing tensor `{name}`")))?;
-            if t.dims() != shape {
-                return Err(bad(
-                    &wpath,
-                    format!(
-                        "tensor `{name}` has shape {:?}, expected {shape:?}",
-                        t.dims()
-                    ),
-                ));
-            }
-            Ok(t.to_dtype(candle_core::DType::F32)?)
-        };
+        let get = |name: &str, shape: &[usize]| w.get(name, shape, DType::F32);
         let raw = MlpTensors {
             w1: get("fc1.weight", &[h, d])?,
             b1: get("fc1.bias", &[h])?,
@@ -333,25 +272,52 @@ impl Governor {
             w3: get("fc3.weight", &[1, h])?,
             b3: get("fc3.bias", &[1])?,
         };
-        let mean = get("norm.mean", &[d])?.to_vec1::<f32>()?;
-        let std = get("norm.std", &[d])?.to_vec1::<f32>()?;
+        let mean = w.f32s("norm.mean", &[d])?;
+        let std = w.f32s("norm.std", &[d])?;
         if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(bad(&wpath, "norm.std has a non-positive entry".into()));
+            return Err(bad(w.path(), "norm.std has a non-positive entry"));
         }
         Self::from_parts(meta, raw, mean, std)
     }
 }
 
-/// Temp files are created 0600; artifacts are ordinary readable files.
-fn readable(path: &Path) -> std::io::Result<()> {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))?;
+impl Router for Governor {
+    fn kind(&self) -> RouterKind {
+        RouterKind::Governor
     }
-    #[cfg(not(unix))]
-    let _ = path;
-    Ok(())
+    fn name(&self) -> String {
+        format!(
+            "governor(d={}, alpha={:.4})",
+            self.dim(),
+            Governor::threshold(self)
+        )
+    }
+    fn input(&self) -> RouterInput {
+        RouterInput::Embedding
+    }
+    fn dim(&self) -> usize {
+        self.meta.d
+    }
+    fn score(&self, x: &[f32]) -> Result<f64, GovernorError> {
+        Governor::score(self, x).map(f64::from)
+    }
+    fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
+        let s = Governor::score_batch(self, xs)?;
+        Ok(s.into_iter().map(f64::from).collect())
+    }
+    fn calibration(&self) -> &Calibration {
+        &self.meta.calibration
+    }
+    fn set_calibration(&mut self, calibration: Calibration) {
+        self.meta.calibration = calibration;
+    }
+    /// The f32 α that [`Governor::route`] compares the f32 score with, widened exactly.
+    fn threshold(&self) -> f64 {
+        f64::from(Governor::threshold(self))
+    }
+    fn save(&self, dir: &Path) -> Result<(), GovernorError> {
+        Governor::save(self, dir)
+    }
 }
 
 pub(crate) fn meta_format() -> String {
@@ -367,4 +333,23 @@ pub enum CalibrationTarget {
     Rate(f64),
     /// Split-conformal FPR bound δ.
     Conformal(f64),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saved_configs_load_and_unknown_fields_are_refused() {
+        // The `config` of runs/full-s1/governor/governor.json.
+        let saved = r#"{"hidden": 256, "epochs": 40, "batch_size": 256, "lr": 0.001,
+            "weight_decay": 0.0001, "patience": 6, "val_fraction": 0.2, "seed": 1,
+            "pos_weight": null, "target_fpr": 0.05, "epsilon_90": 5.132007879224601}"#;
+        let c: GovernorConfig = serde_json::from_str(saved).unwrap();
+        assert_eq!(c.epsilon_90, Some(5.132007879224601));
+        let old: GovernorConfig = serde_json::from_str(r#"{"hidden": 8}"#).unwrap();
+        assert_eq!((old.hidden, old.epsilon_90), (8, None));
+        let e = serde_json::from_str::<GovernorConfig>(r#"{"hiden": 8}"#).unwrap_err();
+        assert!(e.to_string().contains("unknown field"), "{e}");
+    }
 }

@@ -1,21 +1,25 @@
 //! Labels of eq. 10: ε_90 is the 90th percentile of the base ADE over the training region;
 //! a decision is long-tail (y = 1) where its base ADE is ≥ ε_90.
 
+use gvla_core::LongTail;
 use gvla_data::ScoredDecision;
 
 use crate::GovernorError;
 
-/// ε_90 = percentile_90 of `base_ade` over `train` (numpy's linear interpolation).
+/// ε_90 of `train` ([`gvla_core::LongTail::fit`], the one long-tail definition).
 pub fn epsilon_90(train: &[ScoredDecision]) -> Result<f64, GovernorError> {
     let ades: Vec<f64> = train.iter().map(|r| r.base_ade).collect();
-    gvla_core::percentile(&ades, 90.0).ok_or_else(|| GovernorError::Empty {
-        what: "training region (no finite base_ade to take ε_90 of)".into(),
-    })
+    LongTail::fit(&ades)
+        .map(|t| t.epsilon_90)
+        .ok_or_else(|| GovernorError::Empty {
+            what: "training region (no finite base_ade to take ε_90 of)".into(),
+        })
 }
 
-/// y = 1 where `base_ade ≥ ε_90` (eq. 10).
+/// y = 1 where the decision is long-tail ([`gvla_core::LongTail::contains`], eq. 10).
 pub fn labels(rows: &[ScoredDecision], epsilon_90: f64) -> Vec<bool> {
-    rows.iter().map(|r| r.base_ade >= epsilon_90).collect()
+    let tail = LongTail::new(epsilon_90);
+    rows.iter().map(|r| tail.contains(r.base_ade)).collect()
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! The governor r_phi (3-layer MLP on the base policy terminal embedding), its labels, calibration and the anomaly-detector baselines.
 
 mod aesop;
+mod artifact;
 mod calibrate;
 mod error;
 mod governor;
@@ -8,12 +9,14 @@ mod labels;
 mod linalg;
 mod mahalanobis;
 mod mlp;
-mod progress;
 mod roc;
+mod router;
 mod synthetic;
 mod train;
+mod train_data;
+mod vars;
 
-pub use aesop::Aesop;
+pub use aesop::{Aesop, AesopConfig};
 pub use calibrate::{
     calibrate_budget, calibrate_conformal, calibrate_fpr, calibrate_rate, BudgetRow, Calibration,
     CalibrationMethod,
@@ -23,7 +26,11 @@ pub use governor::{
     CalibrationTarget, EpochLog, Governor, GovernorConfig, GovernorMeta, TrainReport,
 };
 pub use labels::{epsilon_90, labels};
-pub use mahalanobis::{Mahalanobis, MahalanobisStats};
+pub use mahalanobis::{Mahalanobis, MahalanobisConfig, MahalanobisStats};
 pub use roc::{auroc, average_precision, rates_at, roc_curve, RankedScores, Rates, Roc};
+pub use router::{
+    load_router, FitRouter, Router, RouterInput, RouterKind, GOVERNOR_META, ROUTER_META,
+    ROUTER_WEIGHTS,
+};
 pub use synthetic::{synthetic_scored, SyntheticConfig};
 pub use train::{train_governor, untrained_governor};

@@ -1,12 +1,24 @@
 //! Mahalanobis-distance baseline: distance of `embedding` to the training region under a
 //! Ledoit–Wolf shrinkage covariance (the estimator of `sklearn.covariance.LedoitWolf`,
-//! checked against it on committed fixtures). Higher = more anomalous.
+//! checked against it on committed fixtures). Higher = more anomalous. As a [`Router`] it
+//! is calibrated in-sample on the training region (§V-A) and saved as `router.json` +
+//! `router.safetensors`.
+
+use std::collections::HashMap;
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
+use gvla_core::Progress;
+use gvla_data::ScoredDecision;
 use serde::{Deserialize, Serialize};
 
+use crate::artifact::{bad, read_json, write_json, write_tensors, Tensors};
 use crate::linalg::{cholesky, gram, lower_inverse_transposed, matmul_f64};
-use crate::GovernorError;
+use crate::router::{check_labels, FitRouter, Router, RouterInput, RouterKind};
+use crate::router::{ROUTER_META, ROUTER_WEIGHTS};
+use crate::{calibrate_fpr, Calibration, GovernorError};
+
+const FORMAT: &str = "gvla-mahalanobis/1";
 
 /// A fitted Mahalanobis detector.
 #[derive(Debug, Clone)]
@@ -16,6 +28,33 @@ pub struct Mahalanobis {
     /// Wᵀ with W = L⁻¹, Σ_shrunk = L Lᵀ (row-major d×d).
     whiten_t: Vec<f64>,
     stats: MahalanobisStats,
+    calibration: Calibration,
+}
+
+/// Settings of [`FitRouter::fit`] for [`Mahalanobis`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MahalanobisConfig {
+    /// FPR on the training region that α is calibrated to (§V-A: 5%).
+    pub target_fpr: f64,
+}
+
+impl Default for MahalanobisConfig {
+    fn default() -> Self {
+        Self { target_fpr: 0.05 }
+    }
+}
+
+/// Everything in a saved Mahalanobis router's `router.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Meta {
+    kind: RouterKind,
+    format: String,
+    stats: MahalanobisStats,
+    calibration: Calibration,
+    /// gvla-governor version that fitted it.
+    version: String,
 }
 
 /// What the fit found (reported beside the evaluation).
@@ -46,8 +85,9 @@ fn check_rows(rows: &[&[f32]]) -> Result<usize, GovernorError> {
 }
 
 impl Mahalanobis {
-    /// Fits the mean and the Ledoit–Wolf shrunk covariance of `rows` (n ≥ 2).
-    pub fn fit(rows: &[&[f32]]) -> Result<Self, GovernorError> {
+    /// Fits the mean and the Ledoit–Wolf shrunk covariance of `rows` (n ≥ 2); α is left
+    /// above every score until calibrated ([`FitRouter::fit`] calibrates it).
+    pub fn from_embeddings(rows: &[&[f32]]) -> Result<Self, GovernorError> {
         let d = check_rows(rows)?;
         let n = rows.len();
         if n < 2 {
@@ -86,6 +126,7 @@ impl Mahalanobis {
             mean,
             whiten_t: lower_inverse_transposed(&l, d),
             stats: MahalanobisStats { n, d, shrinkage },
+            calibration: Calibration::manual(f64::MAX, "none (not calibrated)"),
         })
     }
 
@@ -139,6 +180,104 @@ impl Mahalanobis {
             }
         }
         Ok(z.iter().map(|v| v * v).sum())
+    }
+}
+
+impl FitRouter for Mahalanobis {
+    type Config = MahalanobisConfig;
+
+    /// Fits on every training embedding and calibrates α at the target FPR on the same
+    /// (in-sample) scores.
+    fn fit(
+        train: &[ScoredDecision],
+        labels: &[bool],
+        cfg: &MahalanobisConfig,
+        _progress: &dyn Progress,
+    ) -> Result<Self, GovernorError> {
+        check_labels(train, labels)?;
+        let rows = RouterInput::Embedding.rows(train, None)?;
+        let mut m = Self::from_embeddings(&rows)?;
+        let train_scores = Mahalanobis::score_batch(&m, &rows)?;
+        m.calibration = calibrate_fpr(
+            &train_scores,
+            labels,
+            cfg.target_fpr,
+            "training region (in-sample)",
+        )?;
+        Ok(m)
+    }
+}
+
+impl Router for Mahalanobis {
+    fn kind(&self) -> RouterKind {
+        RouterKind::Mahalanobis
+    }
+    fn name(&self) -> String {
+        format!("mahalanobis(d={}, alpha={:.4})", self.d, self.threshold())
+    }
+    fn input(&self) -> RouterInput {
+        RouterInput::Embedding
+    }
+    fn dim(&self) -> usize {
+        self.d
+    }
+    fn score(&self, x: &[f32]) -> Result<f64, GovernorError> {
+        Mahalanobis::score(self, x)
+    }
+    fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
+        Mahalanobis::score_batch(self, xs)
+    }
+    fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+    fn set_calibration(&mut self, calibration: Calibration) {
+        self.calibration = calibration;
+    }
+    fn save(&self, dir: &Path) -> Result<(), GovernorError> {
+        let d = self.d;
+        let dev = Device::Cpu;
+        let map = HashMap::from([
+            ("mean".to_string(), Tensor::from_slice(&self.mean, d, &dev)?),
+            (
+                "whiten_t".to_string(),
+                Tensor::from_slice(&self.whiten_t, (d, d), &dev)?,
+            ),
+        ]);
+        write_tensors(&dir.join(ROUTER_WEIGHTS), &map)?;
+        let meta = Meta {
+            kind: RouterKind::Mahalanobis,
+            format: FORMAT.into(),
+            stats: self.stats,
+            calibration: self.calibration.clone(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        };
+        write_json(&dir.join(ROUTER_META), &meta)
+    }
+}
+
+impl Mahalanobis {
+    /// Loads a detector saved by [`Router::save`], checking its kind, format and shapes.
+    pub fn load(dir: &Path) -> Result<Self, GovernorError> {
+        let mpath = dir.join(ROUTER_META);
+        let meta: Meta = read_json(&mpath)?;
+        if meta.kind != RouterKind::Mahalanobis || meta.format != FORMAT {
+            return Err(bad(
+                &mpath,
+                format!(
+                    "a {:?} router of format `{}`, expected `{FORMAT}`",
+                    meta.kind, meta.format
+                ),
+            ));
+        }
+        let d = meta.stats.d;
+        let w = Tensors::read(&dir.join(ROUTER_WEIGHTS))?;
+        Ok(Self {
+            d,
+            mean: w.f64s("mean", &[d])?,
+            whiten_t: w.f64s("whiten_t", &[d, d])?,
+            stats: meta.stats,
+            calibration: meta.calibration,
+        })
     }
 }
 

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 /// Settings of the synthetic table.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SyntheticConfig {
     pub d: usize,
     pub scene_dim: usize,

@@ -98,7 +98,7 @@ fn mahalanobis_equals_sklearn_ledoit_wolf() {
     let test = rows(&m["test"]);
     let tr: Vec<&[f32]> = train.iter().map(|r| r.as_slice()).collect();
     let te: Vec<&[f32]> = test.iter().map(|r| r.as_slice()).collect();
-    let maha = Mahalanobis::fit(&tr).unwrap();
+    let maha = Mahalanobis::from_embeddings(&tr).unwrap();
     assert!((maha.stats().shrinkage - m["shrinkage"].as_f64().unwrap()).abs() < 1e-9);
     let want = f64s(&m["sq_dist"]);
     close(&maha.score_batch(&te).unwrap(), &want, 1e-9, "batch");
@@ -114,9 +114,14 @@ fn aesop_equals_numpy_knn_cosine() {
     let q = rows(&a["queries"]);
     let b: Vec<&[f32]> = bank.iter().map(|r| r.as_slice()).collect();
     let qs: Vec<&[f32]> = q.iter().map(|r| r.as_slice()).collect();
-    let aesop = Aesop::fit(&b, a["k"].as_u64().unwrap() as usize).unwrap();
+    let aesop = Aesop::from_bank(&b, a["k"].as_u64().unwrap() as usize).unwrap();
     let want = f64s(&a["score"]);
-    close(&aesop.score_batch(&qs, None).unwrap(), &want, 1e-5, "batch");
+    close(
+        &aesop.score_batch_grouped(&qs, None).unwrap(),
+        &want,
+        1e-5,
+        "batch",
+    );
     let single: Vec<f64> = qs.iter().map(|r| aesop.score(r).unwrap()).collect();
     close(&single, &want, 1e-5, "single");
 }

@@ -5,6 +5,7 @@
 // Test helpers outside #[test] functions panic on failure by design.
 #![allow(clippy::unwrap_used)]
 
+use gvla_core::NoProgress;
 use gvla_data::ScoredDecision;
 use gvla_governor::{
     auroc, epsilon_90, labels, synthetic_scored, train_governor, Aesop, CalibrationTarget,
@@ -20,7 +21,7 @@ fn governor_auroc(
     test: &[ScoredDecision],
     cfg: &GovernorConfig,
 ) -> (Governor, f64) {
-    let (g, report) = train_governor(train, cfg, false).unwrap();
+    let (g, report) = train_governor(train, cfg, &NoProgress).unwrap();
     assert!(report.best_val_auroc.is_finite());
     let (s, y) = g.scores_and_labels(test).unwrap();
     (g, auroc(&s, &y).unwrap())
@@ -33,15 +34,15 @@ fn governor_beats_mahalanobis_and_aesop_on_shifted_region() {
     let y = labels(&test, eps);
     let (g, gov) = governor_auroc(&train, &test, &GovernorConfig::default());
 
-    let maha = Mahalanobis::fit(&embs(&train)).unwrap();
+    let maha = Mahalanobis::from_embeddings(&embs(&train)).unwrap();
     let maha_auc = auroc(&maha.score_batch(&embs(&test)).unwrap(), &y).unwrap();
     let nominal: Vec<&[f32]> = train
         .iter()
         .filter(|r| r.base_ade < eps)
         .map(|r| r.embedding.as_slice())
         .collect();
-    let aesop = Aesop::fit(&nominal, 5).unwrap();
-    let aesop_auc = auroc(&aesop.score_batch(&embs(&test), None).unwrap(), &y).unwrap();
+    let aesop = Aesop::from_bank(&nominal, 5).unwrap();
+    let aesop_auc = auroc(&aesop.score_batch_grouped(&embs(&test), None).unwrap(), &y).unwrap();
     let scene: Vec<&[f32]> = train
         .iter()
         .filter(|r| r.base_ade < eps)
@@ -51,8 +52,12 @@ fn governor_beats_mahalanobis_and_aesop_on_shifted_region() {
         .iter()
         .filter_map(|r| r.scene_embedding.as_deref())
         .collect();
-    let aesop_scene = Aesop::fit(&scene, 5).unwrap();
-    let aesop_scene_auc = auroc(&aesop_scene.score_batch(&test_scene, None).unwrap(), &y).unwrap();
+    let aesop_scene = Aesop::from_bank(&scene, 5).unwrap();
+    let aesop_scene_auc = auroc(
+        &aesop_scene.score_batch_grouped(&test_scene, None).unwrap(),
+        &y,
+    )
+    .unwrap();
     println!("test AUROC: governor {gov:.4}, Mahalanobis {maha_auc:.4}, AESOP(embedding) {aesop_auc:.4}, AESOP(scene) {aesop_scene_auc:.4}");
     assert!(gov > 0.8, "governor AUROC {gov}");
     assert!(gov > maha_auc + 0.05 && gov > aesop_auc + 0.05 && gov > aesop_scene_auc + 0.05);
@@ -108,10 +113,10 @@ fn same_seed_same_governor() {
         hidden: 32,
         ..Default::default()
     };
-    let (a, _) = train_governor(&train, &gcfg, false).unwrap();
-    let (b, _) = train_governor(&train, &gcfg, false).unwrap();
+    let (a, _) = train_governor(&train, &gcfg, &NoProgress).unwrap();
+    let (b, _) = train_governor(&train, &gcfg, &NoProgress).unwrap();
     let e = embs(&test);
     assert_eq!(a.score_batch(&e).unwrap(), b.score_batch(&e).unwrap());
-    let (c, _) = train_governor(&train, &GovernorConfig { seed: 1, ..gcfg }, false).unwrap();
+    let (c, _) = train_governor(&train, &GovernorConfig { seed: 1, ..gcfg }, &NoProgress).unwrap();
     assert_ne!(a.score_batch(&e).unwrap(), c.score_batch(&e).unwrap());
 }

@@ -1,13 +1,19 @@
-use crate::router::RouterError;
+//! `HybridError`: why a hybrid decision or the hybrid's construction failed.
+
+use gvla_governor::{GovernorError, RouterInput};
 use gvla_policy::PolicyError;
 
+/// Why a hybrid decision or the hybrid's construction failed.
 #[derive(Debug, thiserror::Error)]
 pub enum HybridError {
     /// The base policy failed on its own path (prefill or fast decode): there is no plan.
     #[error("base policy: {0}")]
     Base(#[source] PolicyError),
-    #[error("governor: {0}")]
-    Router(#[from] RouterError),
+    #[error("router: {0}")]
+    Router(#[from] GovernorError),
+    /// The runtime has only the base policy's terminal embedding to score.
+    #[error("router {router:?} reads `{}`; the runtime can score only `embedding`", .input.as_str())]
+    RouterInput { router: String, input: RouterInput },
     #[error("policy {0:?} does not support slow mode on shared weights and no reasoner was given")]
     NoSlowPath(String),
     #[error("reasoner {0:?} does not support slow mode")]

@@ -2,9 +2,9 @@
 //! embedding, and the route of eq. 8, with the fast plan as the anytime fallback.
 
 use crate::output::{Fallback, FallbackReason, HybridOutput, HybridTimings, RouteMode, SlowPath};
-use crate::router::Router;
 use crate::HybridError;
 use gvla_core::Context;
+use gvla_governor::{Router, RouterInput};
 use gvla_policy::{DecodeOptions, Mode, PlanOutput, Policy, PolicyError, Prefilled};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -27,7 +27,7 @@ pub enum FastPlanPolicy {
 
 /// Runtime settings of the hybrid policy (saved beside benchmark results).
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct HybridConfig {
     pub fast_plan: FastPlanPolicy,
     /// Decoding settings for both modes (greedy by default); the deadline is per call.
@@ -65,8 +65,15 @@ impl HybridPolicyBuilder {
         self
     }
 
-    /// Fails when neither the base (shared weights) nor a reasoner can run slow mode.
+    /// Fails when neither the base (shared weights) nor a reasoner can run slow mode, or
+    /// when the router reads an input other than the terminal embedding.
     pub fn build(self) -> Result<HybridPolicy, HybridError> {
+        if self.router.input() != RouterInput::Embedding {
+            return Err(HybridError::RouterInput {
+                router: self.router.name(),
+                input: self.router.input(),
+            });
+        }
         let slow_path = match &self.reasoner {
             Some(r) if r.info().supports_slow => SlowPath::Reasoner,
             Some(r) => return Err(HybridError::ReasonerCannotReason(r.info().name)),
@@ -132,8 +139,9 @@ impl HybridPolicy {
         &self.config
     }
 
+    /// α as reported (`HybridOutput::threshold`, `/healthz`); routing compares in f64.
     pub fn threshold(&self) -> f32 {
-        self.router.threshold()
+        self.router.threshold() as f32
     }
 
     /// One decision: prefill, governor score, route, and (on the slow route) the anytime
@@ -157,7 +165,8 @@ impl HybridPolicy {
         let route = match mode {
             RouteMode::Fast => Mode::Fast,
             RouteMode::Slow => Mode::Slow,
-            // eq. 8: fast where r_phi <= alpha.
+            // eq. 8: fast where r_phi <= alpha. The governor's f32 score and α widen to f64
+            // exactly, so this is its f32 comparison.
             RouteMode::Auto if score > threshold => Mode::Slow,
             RouteMode::Auto => Mode::Fast,
         };
@@ -184,8 +193,9 @@ impl HybridPolicy {
             mode_requested: mode,
             route,
             mode_used: plan.mode,
-            score,
-            threshold,
+            // Reported in f32 (the governor's own precision; the API's number type).
+            score: score as f32,
+            threshold: threshold as f32,
             reasoning: plan.reasoning,
             fallback,
             slow_path,

@@ -4,14 +4,13 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
 
-mod common;
-
-use common::fixture;
+use gvla_governor::{Calibration, GovernorError, Mahalanobis, Router, RouterInput, RouterKind};
 use gvla_hybrid::{
-    FallbackReason, FastPlanPolicy, HybridConfig, HybridError, HybridPolicy, RouteMode, Router,
-    SlowPath,
+    FallbackReason, FastPlanPolicy, HybridConfig, HybridError, HybridPolicy, RouteMode, SlowPath,
 };
 use gvla_policy::{ConstantVelocity, DecodeOptions, Mode, Policy, PolicyError};
+use gvla_testkit::fixture;
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -43,10 +42,7 @@ fn fast_route_equals_a_direct_fast_call() {
         assert_eq!(out.waypoints, direct.waypoints);
         assert_eq!(out.waypoints.len(), 24);
         assert_eq!((out.route, out.mode_used), (Mode::Fast, Mode::Fast));
-        assert_eq!(
-            out.score,
-            Router::score(f.governor.as_ref(), &direct.embedding).unwrap()
-        );
+        assert_eq!(out.score, f.governor.score(&direct.embedding).unwrap());
         assert!(out.timings.decode_fast_ms.is_some() && out.timings.decode_slow_ms.is_none());
         assert!(out.timings.total_ms >= out.timings.prefill_ms + out.timings.governor_ms);
         assert!(out.reasoning.is_none() && out.fallback.is_none() && out.slow_path.is_none());
@@ -222,10 +218,7 @@ fn separate_reasoner_runs_a_complete_slow_call() {
             .plan(ctx, Mode::Fast, &DecodeOptions::default())
             .unwrap()
             .embedding;
-        assert_eq!(
-            out.score,
-            Router::score(f.governor.as_ref(), &base_emb).unwrap()
-        );
+        assert_eq!(out.score, f.governor.score(&base_emb).unwrap());
     }
 }
 
@@ -251,4 +244,83 @@ fn governor_of_the_wrong_dimension_is_an_error_not_a_panic() {
     let f = fixture();
     let err = Router::score(f.governor.as_ref(), &[0.0; 3]).unwrap_err();
     assert!(err.to_string().contains("dimension"), "{err}");
+}
+
+#[test]
+fn any_router_on_the_embedding_is_served() {
+    // A Mahalanobis detector on the base's embeddings, α at the median score: the hybrid
+    // routes by its score exactly as by the governor's.
+    let f = fixture();
+    let opts = DecodeOptions::default();
+    let embs: Vec<Vec<f32>> = f.contexts[..30]
+        .iter()
+        .map(|c| f.shared.plan(c, Mode::Fast, &opts).unwrap().embedding)
+        .collect();
+    let refs: Vec<&[f32]> = embs.iter().map(|e| e.as_slice()).collect();
+    let mut m = Mahalanobis::from_embeddings(&refs).unwrap();
+    let mut scores = m.score_batch(&refs).unwrap();
+    scores.sort_by(f64::total_cmp);
+    m.set_calibration(Calibration::manual(scores[15], "test median"));
+    let router: Arc<dyn Router> = Arc::new(m);
+    let h = HybridPolicy::builder(f.shared.clone(), router.clone())
+        .build()
+        .unwrap();
+    assert!(h.router().name().starts_with("mahalanobis("));
+    for (ctx, e) in f.contexts[..30].iter().zip(&embs) {
+        let out = h.plan(ctx, RouteMode::Auto, None).unwrap();
+        let s = router.score(e).unwrap();
+        assert_eq!(out.score, s as f32);
+        let expected = if s > router.threshold() {
+            Mode::Slow
+        } else {
+            Mode::Fast
+        };
+        assert_eq!(out.route, expected);
+    }
+}
+
+/// A router of the scene embedding, which the runtime does not have.
+#[derive(Debug)]
+struct SceneRouter(Calibration);
+
+impl Router for SceneRouter {
+    fn kind(&self) -> RouterKind {
+        RouterKind::Aesop
+    }
+    fn name(&self) -> String {
+        "scene".into()
+    }
+    fn input(&self) -> RouterInput {
+        RouterInput::SceneEmbedding
+    }
+    fn dim(&self) -> usize {
+        1
+    }
+    fn score(&self, _x: &[f32]) -> Result<f64, GovernorError> {
+        Ok(0.0)
+    }
+    fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
+        Ok(vec![0.0; xs.len()])
+    }
+    fn calibration(&self) -> &Calibration {
+        &self.0
+    }
+    fn set_calibration(&mut self, c: Calibration) {
+        self.0 = c;
+    }
+    fn save(&self, _dir: &Path) -> Result<(), GovernorError> {
+        Ok(())
+    }
+}
+
+#[test]
+fn a_router_of_another_input_is_refused_at_construction() {
+    let f = fixture();
+    let router = Arc::new(SceneRouter(Calibration::manual(0.5, "test")));
+    let err = HybridPolicy::builder(f.shared.clone(), router)
+        .build()
+        .err()
+        .unwrap();
+    assert!(matches!(err, HybridError::RouterInput { .. }), "{err}");
+    assert!(err.to_string().contains("scene_embedding"), "{err}");
 }

@@ -16,7 +16,7 @@ pub enum Mode {
 
 /// Decoding settings. Greedy unless `temperature > 0`, in which case sampling uses `seed`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct DecodeOptions {
     pub temperature: f64,
     pub seed: u64,
@@ -157,4 +157,9 @@ pub enum PolicyError {
         #[source]
         source: std::io::Error,
     },
+}
+
+/// candle errors surface as [`PolicyError::Model`].
+pub(crate) fn model_err(e: candle_core::Error) -> PolicyError {
+    PolicyError::Model(e.to_string())
 }

@@ -2,11 +2,11 @@
 //! batches (the same shape as `scripts/torch_bench/bench_train.py`), and single-call
 //! latency of a policy in both modes with the prefill/decode split.
 
-use crate::adam::AdamW;
+use crate::api::model_err;
 use crate::api::{DecodeOptions, Mode, Policy, PolicyError};
-use crate::decode::model_err;
-use crate::model::{weighted_cross_entropy, MicroVlaNet, ModelConfig};
-use crate::params::Params;
+use crate::model::net::{weighted_cross_entropy, MicroVlaNet, ModelConfig};
+use crate::model::params::Params;
+use crate::train::adam::AdamW;
 use candle_core::{DType, Device, Tensor};
 use gvla_core::Context;
 use serde::{Deserialize, Serialize};

@@ -1,8 +1,8 @@
-//! Atomic file output: a temp file in the target directory, then a rename, so a failed
-//! run never leaves something that looks valid.
+//! File errors of the policy crate, and its door to the workspace's one atomic writer
+//! (`gvla_data::write_atomic`: temp file, fsync, 0644, rename, directory fsync).
 
 use crate::api::PolicyError;
-use std::io::Write;
+use gvla_data::DataError;
 use std::path::Path;
 
 pub(crate) fn io_err(path: &Path, source: std::io::Error) -> PolicyError {
@@ -12,15 +12,10 @@ pub(crate) fn io_err(path: &Path, source: std::io::Error) -> PolicyError {
     }
 }
 
+/// [`gvla_data::write_atomic`], its error as a [`PolicyError`] naming `path`.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), PolicyError> {
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    std::fs::create_dir_all(dir).map_err(|e| io_err(dir, e))?;
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(|e| io_err(dir, e))?;
-    tmp.write_all(bytes).map_err(|e| io_err(path, e))?;
-    tmp.as_file().sync_all().map_err(|e| io_err(path, e))?;
-    tmp.persist(path).map_err(|e| io_err(path, e.error))?;
-    Ok(())
+    gvla_data::write_atomic(path, bytes).map_err(|e| match e {
+        DataError::Io { path, source } => io_err(&path, source),
+        other => io_err(path, std::io::Error::other(other)),
+    })
 }

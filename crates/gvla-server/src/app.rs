@@ -82,6 +82,8 @@ async fn healthz(State(st): State<Arc<AppState>>) -> Response {
         status: "ok",
         policy: h.base().info().name,
         reasoner: h.reasoner().map(|r| r.info().name),
+        router: h.router().name(),
+        router_kind: h.router().kind(),
         governor: h.router().name(),
         threshold: h.threshold(),
         slow_path: h.slow_path().as_str(),

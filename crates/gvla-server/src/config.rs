@@ -1,9 +1,11 @@
+//! `ServerConfig`: the limits and settings of one server.
+
 use gvla_core::Horizons;
 use serde::{Deserialize, Serialize};
 
 /// Limits and settings of one server. Defaults suit the 2-core embedded default.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ServerConfig {
     /// Largest accepted request body; larger ones get 413.
     pub max_body_bytes: usize,
@@ -29,5 +31,18 @@ impl Default for ServerConfig {
             shutdown_grace_ms: 30_000,
             horizons: Horizons::default(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_fields_are_refused() {
+        let c: ServerConfig = serde_json::from_str(r#"{"max_queue": 3}"#).unwrap();
+        assert_eq!(c.max_queue, 3);
+        let e = serde_json::from_str::<ServerConfig>(r#"{"max_queues": 3}"#).unwrap_err();
+        assert!(e.to_string().contains("unknown field"), "{e}");
     }
 }

@@ -1,3 +1,5 @@
+//! `ServerError` (starting and running a server) and the error answers of `/v1/plan`.
+
 use crate::request::FieldError;
 use crate::response::{ErrorBody, ErrorDetail};
 use axum::http::{header, HeaderValue, StatusCode};

@@ -125,8 +125,18 @@ fn header(out: &mut String, name: &str, kind: &str, help: &str) {
 
 fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
     let mut o = String::new();
+    render_traffic(&mut o, s);
+    render_routing(&mut o, s);
+    render_refusals(&mut o, s);
+    render_load(&mut o, in_flight, queued);
+    render_stages(&mut o, s);
+    o
+}
+
+/// Requests by endpoint and decisions by route.
+fn render_traffic(o: &mut String, s: &State) {
     header(
-        &mut o,
+        o,
         "gvla_requests_total",
         "counter",
         "HTTP requests by endpoint, requested mode and status.",
@@ -135,7 +145,7 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
         let _ = writeln!(o, "gvla_requests_total{{endpoint=\"{endpoint}\",mode=\"{mode}\",status=\"{status}\"}} {n}");
     }
     header(
-        &mut o,
+        o,
         "gvla_decisions_total",
         "counter",
         "Completed decisions by requested mode, route and the mode whose plan was returned.",
@@ -143,22 +153,26 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
     for ((requested, route, used), n) in &s.decisions {
         let _ = writeln!(o, "gvla_decisions_total{{mode_requested=\"{requested}\",route=\"{route}\",mode_used=\"{used}\"}} {n}");
     }
+}
+
+/// What the governor decided on mode-auto decisions.
+fn render_routing(o: &mut String, s: &State) {
     header(
-        &mut o,
+        o,
         "gvla_auto_decisions_total",
         "counter",
         "Decisions routed by the governor (mode auto).",
     );
     let _ = writeln!(o, "gvla_auto_decisions_total {}", s.auto_decisions);
     header(
-        &mut o,
+        o,
         "gvla_auto_routed_slow_total",
         "counter",
         "Auto decisions the governor sent to the slow path.",
     );
     let _ = writeln!(o, "gvla_auto_routed_slow_total {}", s.auto_routed_slow);
     header(
-        &mut o,
+        o,
         "gvla_routed_fraction",
         "gauge",
         "Fraction of auto decisions routed to the slow path since start.",
@@ -169,8 +183,12 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
         s.auto_routed_slow as f64 / s.auto_decisions as f64
     };
     let _ = writeln!(o, "gvla_routed_fraction {frac}");
+}
+
+/// Fallbacks to the fast plan and requests refused before planning, every reason listed.
+fn render_refusals(o: &mut String, s: &State) {
     header(
-        &mut o,
+        o,
         "gvla_fallbacks_total",
         "counter",
         "Slow decisions answered with the fast plan, by reason.",
@@ -184,7 +202,7 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
         );
     }
     header(
-        &mut o,
+        o,
         "gvla_rejections_total",
         "counter",
         "Requests refused before planning, by reason.",
@@ -193,22 +211,30 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
         let n = s.rejections.get(reason).copied().unwrap_or(0);
         let _ = writeln!(o, "gvla_rejections_total{{reason=\"{reason}\"}} {n}");
     }
+}
+
+/// Decisions running and requests waiting, as sampled by the caller.
+fn render_load(o: &mut String, in_flight: usize, queued: usize) {
     header(
-        &mut o,
+        o,
         "gvla_in_flight",
         "gauge",
         "Decisions running on the blocking pool.",
     );
     let _ = writeln!(o, "gvla_in_flight {in_flight}");
     header(
-        &mut o,
+        o,
         "gvla_queued",
         "gauge",
         "Admitted requests waiting for a worker.",
     );
     let _ = writeln!(o, "gvla_queued {queued}");
+}
+
+/// One latency histogram per stage, empty stages included.
+fn render_stages(o: &mut String, s: &State) {
     header(
-        &mut o,
+        o,
         "gvla_stage_latency_seconds",
         "histogram",
         "Wall time per stage of a decision (queue = wait for a worker; total includes the queue).",
@@ -238,7 +264,6 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
             h.count
         );
     }
-    o
 }
 
 #[cfg(test)]

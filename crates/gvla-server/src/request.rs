@@ -176,27 +176,12 @@ pub fn build_context(
     history: Vec<Waypoint>,
     horizons: &Horizons,
 ) -> Result<Context, FieldError> {
-    let mut reader = image::ImageReader::new(std::io::Cursor::new(image_bytes))
-        .with_guessed_format()
-        .map_err(|e| field_err("image", format!("cannot read: {e}")))?;
-    match reader.format() {
-        Some(image::ImageFormat::Png | image::ImageFormat::Jpeg) => {}
-        Some(other) => {
-            return Err(field_err(
-                "image",
-                format!("{other:?} is not supported (PNG or JPEG)"),
-            ))
-        }
-        None => return Err(field_err("image", "not a PNG or JPEG image")),
-    }
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_IMAGE_SIDE);
-    limits.max_image_height = Some(MAX_IMAGE_SIDE);
-    reader.limits(limits);
-    let img = reader
-        .decode()
-        .map_err(|e| field_err("image", format!("cannot decode: {e}")))?
-        .to_rgb8();
+    // The workspace's one decoder (the one the policy trains on), with the service's limit.
+    let img =
+        gvla_data::decode_image_within(image_bytes, Some(MAX_IMAGE_SIDE)).map_err(|e| match e {
+            gvla_data::DataError::ImageBytes(m) => field_err("image", m),
+            other => field_err("image", other.to_string()),
+        })?;
     Context::new(img, history, horizons).map_err(|e| match e {
         gvla_core::CoreError::Image(m) => field_err("image", m),
         other => field_err("history", other.to_string()),

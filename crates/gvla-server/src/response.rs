@@ -1,5 +1,6 @@
 //! JSON bodies the server returns (documented in `openapi.json`).
 
+use gvla_governor::RouterKind;
 use gvla_hybrid::{mode_str, HybridOutput};
 use serde::Serialize;
 
@@ -103,6 +104,10 @@ pub struct HealthBody {
     pub status: &'static str,
     pub policy: String,
     pub reasoner: Option<String>,
+    /// The router's name (`Router::name`) and kind (governor, mahalanobis, aesop).
+    pub router: String,
+    pub router_kind: RouterKind,
+    /// The router's name again, under the key of the governor-only API.
     pub governor: String,
     pub threshold: f32,
     pub slow_path: &'static str,

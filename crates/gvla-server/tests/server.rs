@@ -1,17 +1,15 @@
 //! The real server on loopback, driven with a real HTTP client (reqwest), over real tiny
-//! models (see `gvla-hybrid/tests/common`). Every answer is checked against `openapi.json`.
+//! models (see `gvla-testkit`). Every answer is checked against `openapi.json`.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
 
-#[path = "../../gvla-hybrid/tests/common/mod.rs"]
-mod common;
 mod schema;
 
 use base64::Engine;
-use common::fixture;
 use gvla_hybrid::HybridPolicy;
 use gvla_policy::{DecodeOptions, Mode, Policy};
 use gvla_server::{Server, ServerConfig, ServerHandle, REQUEST_FIELDS};
+use gvla_testkit::fixture;
 use serde_json::{json, Value};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -161,6 +159,9 @@ async fn fast_slow_and_auto_over_http() {
         .await
         .unwrap();
     schema::check(&doc, "Health", &h).unwrap();
+    assert_eq!(h["router_kind"], "governor");
+    assert_eq!(h["router"], h["governor"]);
+    assert!(h["router"].as_str().unwrap().starts_with("governor(d="));
     handle.shutdown();
     handle.wait().await.unwrap();
 }

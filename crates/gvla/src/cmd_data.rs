@@ -65,7 +65,7 @@ pub struct ImportArgs {
 pub fn run(args: Args) -> anyhow::Result<()> {
     match args.cmd {
         DataCmd::Stats(a) => {
-            let (meta, decisions) = gvla_data::load_decisions(&a.dir)?;
+            let gvla_data::Dataset { meta, decisions } = gvla_data::load_decisions(&a.dir)?;
             let stats = gvla_data::dataset_stats(&meta, &decisions);
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&stats)?);
@@ -75,7 +75,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         }
         DataCmd::Show(a) => {
-            let (meta, decisions) = gvla_data::load_decisions(&a.dir)?;
+            let gvla_data::Dataset { meta, decisions } = gvla_data::load_decisions(&a.dir)?;
             let picked: Vec<&gvla_data::Decision> = if let Some(evs) = &a.event {
                 // Comma-separated kinds: `count` decisions of each, in the order given.
                 let mut out = Vec::new();

@@ -31,13 +31,16 @@ pub struct Args {
     /// labels) and d (latency budget).
     #[arg(long)]
     pub de_cal: Option<PathBuf>,
+    /// Output directory (table.md/csv, metrics.json, figures, config.json).
     #[arg(long)]
     pub out: PathBuf,
     /// An EvalConfig JSON; flags below override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// FPR the score-based routers are calibrated to on the training region (default 0.05).
     #[arg(long)]
     pub target_fpr: Option<f64>,
+    /// Seed of the random router and the bootstrap resamples (default 0).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Scene-level bootstrap resamples for the 95% intervals (0: none; default 1000).
@@ -60,8 +63,10 @@ pub struct Args {
     /// N/2 shifted test) with embedding length --synthetic-d.
     #[arg(long)]
     pub synthetic: Option<usize>,
+    /// Embedding length of the --synthetic pair.
     #[arg(long, default_value_t = 2560)]
     pub synthetic_d: usize,
+    /// No progress bars or summary on stderr.
     #[arg(long, default_value_t = false)]
     pub quiet: bool,
 }
@@ -136,7 +141,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let governor = match &a.governor {
         Some(p) => Governor::load(p)?,
         None => {
-            let (mut g, rep) = train_governor(&train, &GovernorConfig::default(), !a.quiet)?;
+            let bars = crate::progress::progress(a.quiet);
+            let (mut g, rep) = train_governor(&train, &GovernorConfig::default(), &*bars)?;
             g.set_provenance(match (a.synthetic, &a.train) {
                 (Some(n), _) => {
                     format!("gvla eval --synthetic {n} --synthetic-d {}", a.synthetic_d)

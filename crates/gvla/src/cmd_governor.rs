@@ -41,19 +41,25 @@ pub struct TrainArgs {
     /// A GovernorConfig JSON; flags below override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Hidden width of the 3-layer MLP (default 256).
     #[arg(long)]
     pub hidden: Option<usize>,
+    /// Maximum training epochs (early stopping on validation AUROC).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Seed of initialisation, batch order and the scene split.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// AdamW learning rate.
     #[arg(long)]
     pub lr: Option<f64>,
+    /// FPR on the held-out training scenes the stored α is calibrated to (default 0.05).
     #[arg(long)]
     pub target_fpr: Option<f64>,
     /// Only train on rows of this region (default: all rows of the table).
     #[arg(long)]
     pub region: Option<String>,
+    /// No progress bars.
     #[arg(long, default_value_t = false)]
     pub quiet: bool,
 }
@@ -78,6 +84,7 @@ pub enum CalibrateMode {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct CalibrateArgs {
+    /// Governor directory to calibrate (governor.json is rewritten unless --dry-run).
     #[arg(long)]
     pub governor: PathBuf,
     /// Calibration table.
@@ -114,10 +121,13 @@ pub struct CalibrateArgs {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
+    /// Embedding length of the timed governor.
     #[arg(long, default_value_t = 2560)]
     pub d: usize,
+    /// Hidden width of the timed governor.
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
+    /// Timed scoring calls.
     #[arg(long, default_value_t = 2000)]
     pub iters: usize,
     /// Decision latency the overhead is compared with, ms (Table I: π_b ≈ 3.5 s).
@@ -130,17 +140,22 @@ pub struct BenchArgs {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct SynthArgs {
+    /// Output Parquet file of synthetic scored decisions.
     #[arg(long)]
     pub out: PathBuf,
+    /// Synthetic training-region decisions.
     #[arg(long, default_value_t = 8000)]
     pub n_train: usize,
+    /// Synthetic shifted test-region decisions.
     #[arg(long, default_value_t = 4000)]
     pub n_test: usize,
+    /// Embedding length.
     #[arg(long, default_value_t = 64)]
     pub d: usize,
     /// Failure-signal strength in the embedding (0: none).
     #[arg(long, default_value_t = 1.0)]
     pub signal: f64,
+    /// Seed of the synthetic generator.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -182,7 +197,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
             a.scored.display()
         );
     }
-    let (mut g, rep) = train_governor(&rows, &cfg, !a.quiet)?;
+    let (mut g, rep) = train_governor(&rows, &cfg, &*crate::progress::progress(a.quiet))?;
     let region = a
         .region
         .as_deref()
@@ -227,7 +242,7 @@ fn calibrate_budget(
 ) -> anyhow::Result<gvla_governor::Calibration> {
     let cost_ms = match a.router_cost_ms {
         Some(c) => c,
-        None => gvla_eval::governor_cost_ms(g, rows, 200)?,
+        None => gvla_eval::router_cost_ms(g, rows, 200)?,
     };
     let rule = gvla_eval::LatencyRule::Router {
         cost_ms,

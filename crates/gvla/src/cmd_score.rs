@@ -4,8 +4,9 @@
 
 use anyhow::Context as _;
 use clap::ValueEnum;
+use gvla_data::is_val_scene;
 use gvla_policy::{
-    is_val_scene, load_policy, merge_slow, score_decisions, write_summary, ScoreMode, ScoreOptions,
+    load_policy, merge_slow, score_decisions, write_summary, ScoreMode, ScoreOptions,
 };
 use std::path::PathBuf;
 
@@ -34,6 +35,7 @@ pub struct Args {
     /// Separate slow weights (θ_b ≠ θ_s); default: `--policy` answers l_s too.
     #[arg(long)]
     pub slow_policy: Option<String>,
+    /// Which columns to compute: fast (π_b), slow (π_s, with --merge) or both.
     #[arg(long, value_enum, default_value = "fast")]
     pub mode: ModeArg,
     /// Decision dataset directory.
@@ -51,15 +53,19 @@ pub struct Args {
     /// Score only one side of the scene split used in training.
     #[arg(long, value_enum, default_value = "all")]
     pub split: SplitArg,
+    /// Share of scenes in the validation side of --split (as in `gvla train`).
     #[arg(long, default_value_t = 0.1)]
     pub val_frac: f64,
+    /// Seed of the scene split (as in `gvla train`).
     #[arg(long, default_value_t = 0)]
     pub split_seed: u64,
     /// Score at most this many decisions (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max: usize,
+    /// Cap on chain-of-thought tokens of a slow decision.
     #[arg(long, default_value_t = 96)]
     pub max_reasoning_tokens: usize,
+    /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
 }
@@ -69,7 +75,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.mode != ModeArg::Slow || args.merge.is_some(),
         "--mode slow needs --merge FAST.parquet (the base columns), or use --mode both"
     );
-    let (_meta, mut decisions) = gvla_data::load_decisions(&args.data)
+    let gvla_data::Dataset {
+        meta,
+        mut decisions,
+    } = gvla_data::load_decisions(&args.data)
         .with_context(|| format!("loading {}", args.data.display()))?;
     decisions.retain(|d| match args.split {
         SplitArg::All => true,
@@ -79,8 +88,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.max > 0 {
         decisions.truncate(args.max);
     }
-    let policy = load_policy(&args.policy)?;
-    let slow = args.slow_policy.as_deref().map(load_policy).transpose()?;
+    let policy = load_policy(&args.policy, &meta.horizons)?;
+    let slow = args
+        .slow_policy
+        .as_deref()
+        .map(|s| load_policy(s, &meta.horizons))
+        .transpose()?;
     let mode = match args.mode {
         ModeArg::Fast => ScoreMode::Fast,
         ModeArg::Slow => ScoreMode::Slow,
@@ -102,9 +115,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         first,
         second,
         &decisions,
+        &meta.horizons,
         &opts,
         Some(&parts),
-        !args.no_progress,
+        &*crate::progress::progress(args.no_progress),
     )?;
     if let Some(m) = &args.merge {
         let mut fast =

@@ -5,7 +5,7 @@
 use anyhow::{bail, Context as _};
 use gvla_core::{Context, Horizons};
 use gvla_data::Decision;
-use gvla_governor::Governor;
+use gvla_governor::load_router;
 use gvla_hybrid::{
     bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
 };
@@ -25,9 +25,11 @@ pub struct Args {
     /// on shared weights, reusing the fast prefill's KV cache.
     #[arg(long)]
     pub reasoner: Option<String>,
-    /// Governor directory (`gvla governor train` output).
-    #[arg(long)]
+    /// Router directory of any kind: a governor (`gvla governor train` output:
+    /// governor.json + governor.safetensors) or a saved detector (router.json + weights).
+    #[arg(long, alias = "router")]
     pub governor: PathBuf,
+    /// Address to listen on (host:port).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
     /// Decisions running at once (default: the number of cores).
@@ -39,6 +41,7 @@ pub struct Args {
     /// Per-request limit from arrival, ms (504 after).
     #[arg(long, default_value_t = 30_000)]
     pub timeout_ms: u64,
+    /// Largest accepted request body, bytes (413 beyond).
     #[arg(long, default_value_t = 8 << 20)]
     pub max_body_bytes: usize,
     /// How long in-flight requests may take to drain after Ctrl-C/SIGTERM, ms.
@@ -46,7 +49,7 @@ pub struct Args {
     pub shutdown_grace_ms: u64,
     /// When a slow decision decodes its fast fallback plan: eager, lazy, or
     /// eager-under-deadline (eager only when the request has a deadline).
-    #[arg(long, default_value = "eager-under-deadline")]
+    #[arg(long, default_value = "eager-under-deadline", value_parser = ["eager", "lazy", "eager-under-deadline"])]
     pub fast_plan: String,
     /// Cap on chain-of-thought tokens.
     #[arg(long, default_value_t = 96)]
@@ -60,6 +63,7 @@ pub struct Args {
     /// Decisions from --bench-data to measure.
     #[arg(long, default_value_t = 24)]
     pub bench_n: usize,
+    /// Repetitions of each measured decision in --bench.
     #[arg(long, default_value_t = 3)]
     pub bench_reps: usize,
     /// Write the benchmark report (JSON) here as well.
@@ -70,7 +74,7 @@ pub struct Args {
     #[arg(long)]
     pub write_requests: Option<PathBuf>,
     /// Mode of the requests written by --write-requests.
-    #[arg(long, default_value = "auto")]
+    #[arg(long, default_value = "auto", value_parser = ["auto", "fast", "slow"])]
     pub requests_mode: String,
     /// TEST INSTRUMENTATION: delay every slow path by this many ms (stops at the request's
     /// deadline). For exercising fallbacks, overload and draining; never in production.
@@ -88,24 +92,26 @@ fn fast_plan(s: &str) -> anyhow::Result<FastPlanPolicy> {
 }
 
 fn open_policy(spec: &str, what: &str) -> anyhow::Result<Arc<dyn Policy>> {
-    let p = load_policy(spec).with_context(|| format!("loading {what} {spec:?}"))?;
+    // The service parses requests with its config's horizons; a baseline plans on the same.
+    let horizons = ServerConfig::default().horizons;
+    let p = load_policy(spec, &horizons).with_context(|| format!("loading {what} {spec:?}"))?;
     Ok(Arc::from(p))
 }
 
 fn build(args: &Args, config: HybridConfig) -> anyhow::Result<HybridPolicy> {
     let base = open_policy(&args.policy, "--policy")?;
-    let governor = Governor::load(&args.governor)
+    let router = load_router(&args.governor)
         .with_context(|| format!("loading --governor {}", args.governor.display()))?;
     let dim = base.info().embedding_dim;
-    if governor.dim() != dim {
+    if router.dim() != dim {
         bail!(
             "--governor {} expects embeddings of dimension {}, but --policy {} produces {dim}",
             args.governor.display(),
-            governor.dim(),
+            router.dim(),
             args.policy
         );
     }
-    let mut b = HybridPolicy::builder(base, Arc::new(governor)).config(config);
+    let mut b = HybridPolicy::builder(base, Arc::from(router)).config(config);
     if let Some(r) = &args.reasoner {
         b = b.reasoner(open_policy(r, "--reasoner")?);
     }
@@ -147,7 +153,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// `n` decisions spread over the whole dataset (not just its first scene).
 fn sample_decisions(dir: &Path, n: usize) -> anyhow::Result<(Horizons, Vec<Decision>)> {
-    let (meta, decisions) = gvla_data::load_decisions(dir)
+    let gvla_data::Dataset { meta, decisions } = gvla_data::load_decisions(dir)
         .with_context(|| format!("loading --bench-data {}", dir.display()))?;
     if decisions.is_empty() {
         bail!("--bench-data {}: no decisions", dir.display());
@@ -183,9 +189,7 @@ fn write_requests(args: &Args, out: &Path) -> anyhow::Result<()> {
         text.push_str(&serde_json::to_string(&body)?);
         text.push('\n');
     }
-    let tmp = out.with_extension("tmp");
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
+    gvla_data::write_atomic(out, text.as_bytes())?;
     eprintln!("wrote {} requests to {}", decisions.len(), out.display());
     Ok(())
 }
@@ -208,10 +212,7 @@ fn bench(args: &Args, config: &HybridConfig) -> anyhow::Result<()> {
     let json = serde_json::to_string_pretty(&report)?;
     println!("{json}");
     if let Some(out) = &args.bench_out {
-        let tmp = out.with_extension("json.tmp");
-        std::fs::write(&tmp, format!("{json}\n"))
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
+        gvla_data::write_atomic(out, format!("{json}\n").as_bytes())?;
     }
     Ok(())
 }

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
     /// Region: `us` (training) or `de` (withheld transfer region).
-    #[arg(long, default_value = "us")]
+    #[arg(long, default_value = "us", value_parser = ["us", "de"])]
     pub region: String,
     /// Number of 20 s scenes.
     #[arg(long, default_value_t = 200)]
@@ -53,6 +53,7 @@ pub fn load_config(path: Option<&PathBuf>) -> anyhow::Result<SimConfig> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let region: Region = args.region.parse()?;
     let cfg = load_config(args.config.as_ref())?;
+    let progress = crate::progress::progress(args.quiet);
     if args.audit {
         let baseline = if args.bench {
             Some(gvla_data::audit_on_threads(
@@ -61,12 +62,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.scenes,
                 args.seed,
                 1,
-                !args.quiet,
+                &*progress,
             )?)
         } else {
             None
         };
-        let r = gvla_data::audit(&cfg, region, args.scenes, args.seed, !args.quiet)?;
+        let r = gvla_data::audit(&cfg, region, args.scenes, args.seed, &*progress)?;
         if let Some(b) = &baseline {
             anyhow::ensure!(
                 b.collisions == r.collisions && b.decisions == r.decisions,
@@ -103,7 +104,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let out = args.out.context("--out DIR is required (or use --audit)")?;
     let start = std::time::Instant::now();
-    let meta = gvla_data::simulate_to_dir(&cfg, region, args.scenes, args.seed, &out, !args.quiet)?;
+    let meta = gvla_data::simulate_to_dir(&cfg, region, args.scenes, args.seed, &out, &*progress)?;
     eprintln!(
         "wrote {} decisions from {} {} scenes to {} in {:.1} s",
         meta.decisions,

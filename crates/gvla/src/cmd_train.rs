@@ -3,11 +3,12 @@
 
 use anyhow::Context as _;
 use clap::Subcommand;
+use gvla_core::Horizons;
+use gvla_data::{split_by_scene, Dataset, Decision};
 use gvla_policy::{
-    split_by_scene, train_base, train_reasoner, MeanTrajectory, ReasonerConfig, TemplateLabeller,
-    TrainConfig,
+    train_base, train_reasoner, MeanTrajectory, ReasonerConfig, TemplateLabeller, TrainConfig,
 };
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
@@ -25,13 +26,15 @@ pub struct Common {
     #[arg(long)]
     pub out: PathBuf,
     /// Size/epochs preset: full, quick (CI) or tiny (tests).
-    #[arg(long, default_value = "full")]
+    #[arg(long, default_value = "full", value_parser = ["full", "quick", "tiny"])]
     pub preset: String,
     /// A JSON training config overriding the preset (fields default to the preset's).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Epochs (overrides the preset and --config).
     #[arg(long)]
     pub epochs: Option<usize>,
+    /// Seed of initialisation and batch order (overrides the preset and --config).
     #[arg(long)]
     pub seed: Option<u64>,
     /// Share of scenes held out for validation (split by a seeded hash of the scene id).
@@ -40,6 +43,7 @@ pub struct Common {
     /// Seed of the scene split (the demo and `gvla score --split` must use the same).
     #[arg(long, default_value_t = 0)]
     pub split_seed: u64,
+    /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
 }
@@ -63,13 +67,16 @@ pub enum TrainCmd {
     Mean(Common),
     /// Benchmark: training-step throughput of a preset's network on synthetic batches.
     BenchStep {
-        #[arg(long, default_value = "full")]
+        /// Size preset of the benchmarked network: full, quick or tiny.
+        #[arg(long, default_value = "full", value_parser = ["full", "quick", "tiny"])]
         preset: String,
+        /// Sequences per synthetic batch.
         #[arg(long, default_value_t = 32)]
         batch: usize,
         /// Tokens after the prompt prefix (24 = a fast sequence).
         #[arg(long, default_value_t = 24)]
         tokens: usize,
+        /// Timed training steps.
         #[arg(long, default_value_t = 20)]
         steps: usize,
         /// Vocabulary size of the synthetic batches.
@@ -93,8 +100,9 @@ pub enum TrainCmd {
     },
 }
 
-fn load_split(c: &Common) -> anyhow::Result<(Vec<gvla_data::Decision>, Vec<gvla_data::Decision>)> {
-    let (_meta, decisions) = gvla_data::load_decisions(&c.data)
+/// The dataset's horizons (its `meta.json`) and its (train, validation) scene split.
+fn load_split(c: &Common) -> anyhow::Result<(Horizons, Vec<Decision>, Vec<Decision>)> {
+    let Dataset { meta, decisions } = gvla_data::load_decisions(&c.data)
         .with_context(|| format!("loading {}", c.data.display()))?;
     let (train, val) = split_by_scene(decisions, c.val_frac, c.split_seed);
     anyhow::ensure!(
@@ -103,31 +111,14 @@ fn load_split(c: &Common) -> anyhow::Result<(Vec<gvla_data::Decision>, Vec<gvla_
         c.val_frac
     );
     tracing::info!(train = train.len(), val = val.len(), "scene split");
-    Ok((train, val))
+    Ok((meta.horizons, train, val))
 }
 
 fn overlay<T: serde::de::DeserializeOwned + serde::Serialize>(
     base: T,
     path: &Option<PathBuf>,
 ) -> anyhow::Result<T> {
-    let Some(p) = path else { return Ok(base) };
-    let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-    let mut v = serde_json::to_value(&base)?;
-    let over: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-    merge(&mut v, over);
-    serde_json::from_value(v).with_context(|| format!("config {}", p.display()))
-}
-
-fn merge(a: &mut serde_json::Value, b: serde_json::Value) {
-    match (a, b) {
-        (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
-            for (k, v) in b {
-                merge(a.entry(k).or_insert(serde_json::Value::Null), v);
-            }
-        }
-        (a, b) => *a = b,
-    }
+    crate::overlay::from_file(base, path.as_deref())
 }
 
 fn train_cfg(c: &Common, base: TrainConfig) -> anyhow::Result<TrainConfig> {
@@ -147,54 +138,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let preset = TrainConfig::preset(&c.preset)
                 .with_context(|| format!("unknown preset {:?}", c.preset))?;
             let cfg = train_cfg(&c, preset)?;
-            let (train, val) = load_split(&c)?;
-            let rep = train_base(&cfg, &train, &val, &c.out, !c.no_progress)?;
+            let (horizons, train, val) = load_split(&c)?;
+            let bars = crate::progress::progress(c.no_progress);
+            let rep = train_base(&cfg, &horizons, &train, &val, &c.out, bars.as_ref())?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
         }
         TrainCmd::Reasoner {
             common: c,
             base,
             scored,
-        } => {
-            let mut cfg = ReasonerConfig::preset(&c.preset)
-                .with_context(|| format!("unknown preset {:?}", c.preset))?;
-            cfg = overlay(cfg, &c.config)?;
-            cfg.train = train_cfg(
-                &Common {
-                    config: None,
-                    ..c.clone()
-                },
-                cfg.train,
-            )?;
-            let (train, val) = load_split(&c)?;
-            let rows = match &scored {
-                Some(p) => Some(
-                    gvla_data::read_scored(p)
-                        .with_context(|| format!("reading {}", p.display()))?,
-                ),
-                None => None,
-            };
-            let (rep, lt) = train_reasoner(
-                &cfg,
-                &base,
-                &train,
-                rows.as_deref(),
-                &val,
-                &TemplateLabeller,
-                &c.out,
-                !c.no_progress,
-            )?;
-            println!(
-                "{}",
-                serde_json::to_string_pretty(&serde_json::json!({"train": rep, "long_tail": lt}))?
-            );
-        }
+        } => reasoner(&c, &base, scored.as_deref())?,
         TrainCmd::Mean(c) => {
-            let (train, _) = load_split(&c)?;
-            let horizons = gvla_core::Horizons {
-                future_steps: train.first().map_or(24, |d| d.future.len()),
-                ..gvla_core::Horizons::default()
-            };
+            let (horizons, train, _) = load_split(&c)?;
             let m = MeanTrajectory::fit(horizons, &train)?;
             m.save(&c.out)?;
             println!(
@@ -215,9 +170,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("unknown preset {preset:?}"))?
                 .model;
             if let Some(m) = model {
-                let mut v = serde_json::to_value(&cfg)?;
-                merge(&mut v, serde_json::from_str(&m).context("--model JSON")?);
-                cfg = serde_json::from_value(v).context("--model JSON")?;
+                let over = serde_json::from_str(&m).context("--model JSON")?;
+                cfg = crate::overlay::apply(&cfg, over).context("--model JSON")?;
             }
             cfg.vocab_size = vocab;
             let b = gvla_policy::bench_train(&cfg, batch, tokens, steps)?;
@@ -228,23 +182,63 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             data,
             calls,
             fast_only,
-        } => {
-            let (meta, decisions) = gvla_data::load_decisions(&data)
-                .with_context(|| format!("loading {}", data.display()))?;
-            let ctxs = decisions
-                .iter()
-                .take(calls)
-                .map(|d| gvla_policy::decision_context(d, &meta.horizons))
-                .collect::<Result<Vec<_>, _>>()?;
-            let p = gvla_policy::load_policy(&policy)?;
-            let b = gvla_policy::bench_latency(
-                p.as_ref(),
-                &ctxs,
-                &gvla_policy::DecodeOptions::default(),
-                !fast_only,
-            )?;
-            println!("{}", serde_json::to_string_pretty(&b)?);
-        }
+        } => bench_latency(&policy, &data, calls, fast_only)?,
     }
+    Ok(())
+}
+
+/// `gvla train reasoner`: π_s post-trained from the base checkpoint `base`.
+fn reasoner(c: &Common, base: &Path, scored: Option<&Path>) -> anyhow::Result<()> {
+    let mut cfg = ReasonerConfig::preset(&c.preset)
+        .with_context(|| format!("unknown preset {:?}", c.preset))?;
+    cfg = overlay(cfg, &c.config)?;
+    cfg.train = train_cfg(
+        &Common {
+            config: None,
+            ..c.clone()
+        },
+        cfg.train,
+    )?;
+    let (_, train, val) = load_split(c)?;
+    let rows = match scored {
+        Some(p) => {
+            Some(gvla_data::read_scored(p).with_context(|| format!("reading {}", p.display()))?)
+        }
+        None => None,
+    };
+    let (rep, lt) = train_reasoner(
+        &cfg,
+        base,
+        &train,
+        rows.as_deref(),
+        &val,
+        &TemplateLabeller,
+        &c.out,
+        &*crate::progress::progress(c.no_progress),
+    )?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({"train": rep, "long_tail": lt}))?
+    );
+    Ok(())
+}
+
+/// `gvla train bench-latency`: measured decision latency of a policy on real decisions.
+fn bench_latency(policy: &str, data: &Path, calls: usize, fast_only: bool) -> anyhow::Result<()> {
+    let Dataset { meta, decisions } =
+        gvla_data::load_decisions(data).with_context(|| format!("loading {}", data.display()))?;
+    let ctxs = decisions
+        .iter()
+        .take(calls)
+        .map(|d| gvla_policy::decision_context(d, &meta.horizons))
+        .collect::<Result<Vec<_>, _>>()?;
+    let p = gvla_policy::load_policy(policy, &meta.horizons)?;
+    let b = gvla_policy::bench_latency(
+        p.as_ref(),
+        &ctxs,
+        &gvla_policy::DecodeOptions::default(),
+        !fast_only,
+    )?;
+    println!("{}", serde_json::to_string_pretty(&b)?);
     Ok(())
 }

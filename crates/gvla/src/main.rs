@@ -11,6 +11,7 @@ mod cmd_serve;
 mod cmd_sim;
 mod cmd_train;
 mod demo;
+mod overlay;
 mod progress;
 
 // The default allocator costs 25–50% of training throughput (shared/notes).

@@ -48,7 +48,6 @@ impl Progress for Bars {
     }
 }
 
-#[allow(dead_code)] // used once the libraries take a Progress (issue 10)
 /// The progress sink for a command: bars unless `quiet`.
 pub fn progress(quiet: bool) -> Box<dyn Progress> {
     if quiet {

@@ -115,6 +115,18 @@ fn quick_preset_writes_a_complete_report() {
         let tail = r["long_tail"]["base"]["n"].as_u64().unwrap();
         assert!(all > 0 && tail > 0 && tail < all, "{r}");
     }
+    // The quick preset trains on ≈ 1.5 k `us` decisions, and even there π_b must learn
+    // something: on held-out `us` scenes it beats constant-velocity extrapolation.
+    let us_val = &regions[0]["population"];
+    assert_eq!(regions[0]["region"], "us_val");
+    let (fast, cv) = (
+        us_val["base"]["mean"].as_f64().unwrap(),
+        us_val["constant_velocity"]["mean"].as_f64().unwrap(),
+    );
+    assert!(
+        fast < cv,
+        "π_b {fast} m is not below constant velocity {cv} m on us_val"
+    );
     let examples = m["examples"].as_array().unwrap();
     assert!(!examples.is_empty());
     for e in examples {

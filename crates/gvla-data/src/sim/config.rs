@@ -1,5 +1,6 @@
 //! Generator configuration. Everything a region is made of lives in [`RegionProfile`], so
 //! `us` and `de` differ only in data; the whole config is saved in every dataset's `meta.json`.
+//! Every struct refuses unknown fields, so a typo in a config file is an error, not a default.
 
 use crate::{DataError, Region};
 use gvla_core::Horizons;
@@ -7,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 /// The front-view raster: ego at the bottom centre, heading up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RasterConfig {
     pub width: u32,
     pub height: u32,
@@ -36,6 +37,7 @@ impl Default for RasterConfig {
 
 /// One road type (highway or urban) in one region.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RoadProfile {
     pub lanes_min: u32,
     pub lanes_max: u32,
@@ -56,6 +58,7 @@ pub struct RoadProfile {
 
 /// Marking colours (RGB) and dash pattern of a region.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct MarkingStyle {
     pub left_edge: [u8; 3],
     pub lane_line: [u8; 3],
@@ -71,6 +74,7 @@ pub struct MarkingStyle {
 /// Probability per scene of each long-tail event (infeasible ones, e.g. a pedestrian crossing on
 /// a highway, fall back to no event).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct EventMix {
     pub lead_emergency_brake: f64,
     pub cut_in: f64,
@@ -82,7 +86,9 @@ pub struct EventMix {
     pub on_ramp_merge: f64,
 }
 
+/// Everything a region is made of: road types, markings, event mix and driver behaviour.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct RegionProfile {
     pub urban_fraction: f64,
     pub highway: RoadProfile,
@@ -102,7 +108,7 @@ pub struct RegionProfile {
 
 /// The full generator configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SimConfig {
     pub horizons: Horizons,
     /// Scene length, s (paper: T_f = 20 s).
@@ -300,6 +306,40 @@ impl RegionProfile {
             politeness: 0.2,
             keep_right_bias: 0.4,
             lane_change_s: 3.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saved_configs_load_and_unknown_fields_are_refused() {
+        let cfg = SimConfig::default();
+        let json = serde_json::to_value(&cfg).unwrap();
+        let back: SimConfig = serde_json::from_value(json.clone()).unwrap();
+        assert_eq!(back, cfg);
+        // A partial config takes the defaults for the rest.
+        let partial: SimConfig = serde_json::from_str(r#"{"scene_s": 30.0}"#).unwrap();
+        assert_eq!(partial.scene_s, 30.0);
+        assert_eq!(partial.us, cfg.us);
+        for (pointer, key) in [
+            ("", "scene_len"),
+            ("/raster", "widht"),
+            ("/us", "urban_share"),
+            ("/de/highway", "lanes"),
+            ("/us/markings", "colour"),
+            ("/de/events", "meteor"),
+            ("/horizons", "dt"),
+        ] {
+            let mut v = json.clone();
+            v.pointer_mut(pointer)
+                .and_then(|o| o.as_object_mut())
+                .unwrap()
+                .insert(key.into(), 1.into());
+            let e = serde_json::from_value::<SimConfig>(v).unwrap_err();
+            assert!(e.to_string().contains(key), "{pointer}: {e}");
         }
     }
 }

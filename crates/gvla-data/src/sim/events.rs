@@ -1,7 +1,7 @@
 //! Long-tail events: chosen per scene from the region's mix, set up at the start and fired
 //! when the ego reaches the situation they need (so the expert can still react lawfully).
 
-use super::agents::{Obstacle, ObstacleKind, Pedestrian};
+use super::agents::{Obstacle, ObstacleKind, Pedestrian, Vehicle};
 use super::mobil::start_lane_change;
 use super::road::{Crosswalk, Light, Ramp};
 use super::setup::{make_vehicle, VehicleSpec};
@@ -75,94 +75,19 @@ impl Plan {
             view_ahead,
         };
         let ego = world.ego().clone();
-        let lw = world.road.lane_width;
         // How far ahead the situation should be: reached around t = 6..12 s.
         let ahead = ego.v.max(8.0) * rng.random_range(6.0..11.0);
+        // Each helper draws from `rng` in the order the scene's bytes depend on.
         match kind {
             EventKind::StalledVehicle | EventKind::Debris | EventKind::LaneClosureMerge => {
                 let s0 = ego.s + ahead.max(view_ahead + 20.0);
-                let (okind, len, d0, d1) = match kind {
-                    EventKind::StalledVehicle => {
-                        let c = world.road.lane_center(ego.lane) + rng.random_range(-0.3..0.3);
-                        (ObstacleKind::StalledVehicle, 4.6, c - 0.93, c + 0.93)
-                    }
-                    EventKind::Debris => {
-                        let c = world.road.lane_center(ego.lane) + rng.random_range(-0.4..0.4);
-                        let half = rng.random_range(0.6..1.1);
-                        (
-                            ObstacleKind::Debris,
-                            rng.random_range(1.2..3.0),
-                            c - half,
-                            c + half,
-                        )
-                    }
-                    _ => (
-                        ObstacleKind::LaneClosure,
-                        rng.random_range(150.0..260.0),
-                        ego.lane as f64 * lw + 0.15,
-                        (ego.lane + 1) as f64 * lw - 0.15,
-                    ),
-                };
-                world.obstacles.push(Obstacle {
-                    kind: okind,
-                    s0,
-                    s1: s0 + len,
-                    d0,
-                    d1,
-                    lane: ego.lane,
-                });
-                // No traffic inside or just before the blockage at the start.
-                world.vehicles.retain(|v| {
-                    v.ego || !(v.lane == ego.lane && v.front() > s0 - 40.0 && v.rear() < s0 + len)
-                });
-                plan.index = world.obstacles.len() - 1;
+                plan.index = setup_blockage(rng, world, kind, &ego, s0);
             }
             EventKind::PedestrianCrossing => {
-                let s = ego.s + ahead.max(view_ahead + 10.0);
-                world.road.lights.retain(|l| (l.s - s).abs() > 50.0);
-                world.road.crosswalks.retain(|c| (c.s - s).abs() > 50.0);
-                world.road.crosswalks.push(Crosswalk {
-                    s,
-                    half_len: 2.0,
-                    signalised: false,
-                });
-                let right = rng.random_bool(0.5);
-                let w = world.road.width();
-                let (d, target) = if right {
-                    (-1.6, w + 1.6)
-                } else {
-                    (w + 1.6, -1.6)
-                };
-                let walk_speed = rng.random_range(1.2..1.7);
-                world.peds.push(Pedestrian {
-                    s: s + rng.random_range(-1.0..1.0),
-                    d,
-                    vd: 0.0,
-                    vs: 0.0,
-                    crossing: false,
-                    step_out: None,
-                    walk_speed,
-                    target_d: target,
-                });
-                plan.index = world.peds.len() - 1;
+                plan.index = setup_crossing(rng, world, ego.s + ahead.max(view_ahead + 10.0));
             }
             EventKind::LightAmberRed => {
-                let s = ego.s + ahead.max(view_ahead + 10.0);
-                world.road.lights.retain(|l| (l.s - s).abs() > 60.0);
-                world.road.crosswalks.retain(|c| (c.s - s).abs() > 60.0);
-                world.road.lights.push(Light {
-                    s,
-                    state: LightState::Green,
-                    next_change: f64::INFINITY,
-                    amber_s: 3.0,
-                    red_s: 15.0,
-                });
-                world.road.crosswalks.push(Crosswalk {
-                    s: s + 3.5,
-                    half_len: 2.0,
-                    signalised: true,
-                });
-                plan.index = world.road.lights.len() - 1;
+                plan.index = setup_light(world, ego.s + ahead.max(view_ahead + 10.0));
             }
             EventKind::CutIn => setup_cut_in(rng, world, &mut plan, p),
             EventKind::OnRampMerge => {
@@ -361,6 +286,104 @@ impl Plan {
         }
         self.onset = Some(world.t);
     }
+}
+
+/// A stalled vehicle, debris or a lane closure in the ego lane from `s0` on, with no traffic
+/// inside or just before it at the start; returns the obstacle's index.
+fn setup_blockage(
+    rng: &mut ChaCha8Rng,
+    world: &mut World,
+    kind: EventKind,
+    ego: &Vehicle,
+    s0: f64,
+) -> usize {
+    let lw = world.road.lane_width;
+    let (okind, len, d0, d1) = match kind {
+        EventKind::StalledVehicle => {
+            let c = world.road.lane_center(ego.lane) + rng.random_range(-0.3..0.3);
+            (ObstacleKind::StalledVehicle, 4.6, c - 0.93, c + 0.93)
+        }
+        EventKind::Debris => {
+            let c = world.road.lane_center(ego.lane) + rng.random_range(-0.4..0.4);
+            let half = rng.random_range(0.6..1.1);
+            (
+                ObstacleKind::Debris,
+                rng.random_range(1.2..3.0),
+                c - half,
+                c + half,
+            )
+        }
+        _ => (
+            ObstacleKind::LaneClosure,
+            rng.random_range(150.0..260.0),
+            ego.lane as f64 * lw + 0.15,
+            (ego.lane + 1) as f64 * lw - 0.15,
+        ),
+    };
+    world.obstacles.push(Obstacle {
+        kind: okind,
+        s0,
+        s1: s0 + len,
+        d0,
+        d1,
+        lane: ego.lane,
+    });
+    // No traffic inside or just before the blockage at the start.
+    world
+        .vehicles
+        .retain(|v| v.ego || !(v.lane == ego.lane && v.front() > s0 - 40.0 && v.rear() < s0 + len));
+    world.obstacles.len() - 1
+}
+
+/// An unsignalised crosswalk at `s` (clear of other lights and crosswalks) and a pedestrian
+/// waiting on one side of it; returns the pedestrian's index.
+fn setup_crossing(rng: &mut ChaCha8Rng, world: &mut World, s: f64) -> usize {
+    world.road.lights.retain(|l| (l.s - s).abs() > 50.0);
+    world.road.crosswalks.retain(|c| (c.s - s).abs() > 50.0);
+    world.road.crosswalks.push(Crosswalk {
+        s,
+        half_len: 2.0,
+        signalised: false,
+    });
+    let right = rng.random_bool(0.5);
+    let w = world.road.width();
+    let (d, target) = if right {
+        (-1.6, w + 1.6)
+    } else {
+        (w + 1.6, -1.6)
+    };
+    let walk_speed = rng.random_range(1.2..1.7);
+    world.peds.push(Pedestrian {
+        s: s + rng.random_range(-1.0..1.0),
+        d,
+        vd: 0.0,
+        vs: 0.0,
+        crossing: false,
+        step_out: None,
+        walk_speed,
+        target_d: target,
+    });
+    world.peds.len() - 1
+}
+
+/// A green light at `s` (clear of other lights and crosswalks) with its signalised
+/// crosswalk just after; returns the light's index.
+fn setup_light(world: &mut World, s: f64) -> usize {
+    world.road.lights.retain(|l| (l.s - s).abs() > 60.0);
+    world.road.crosswalks.retain(|c| (c.s - s).abs() > 60.0);
+    world.road.lights.push(Light {
+        s,
+        state: LightState::Green,
+        next_change: f64::INFINITY,
+        amber_s: 3.0,
+        red_s: 15.0,
+    });
+    world.road.crosswalks.push(Crosswalk {
+        s: s + 3.5,
+        half_len: 2.0,
+        signalised: true,
+    });
+    world.road.lights.len() - 1
 }
 
 fn setup_cut_in(rng: &mut ChaCha8Rng, world: &mut World, plan: &mut Plan, p: &RegionProfile) {

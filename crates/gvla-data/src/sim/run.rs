@@ -3,47 +3,32 @@
 
 use super::scene::{simulate_scene, SceneOutput};
 use crate::{write_dataset, DataError, DatasetMeta, Region, SimConfig, SCHEMA_VERSION};
-use gvla_core::EventKind;
-use indicatif::{ProgressBar, ProgressStyle};
+use gvla_core::{EventKind, Progress};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-fn bar(n: usize, progress: bool, what: &str) -> ProgressBar {
-    if !progress {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(n as u64);
-    if let Ok(style) =
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} scenes ({per_sec}, eta {eta})")
-    {
-        pb.set_style(style.progress_chars("=> "));
-    }
-    pb.set_message(what.to_string());
-    pb
-}
-
-/// Simulates scenes `0..scenes` of `region`.
+/// Simulates scenes `0..scenes` of `region`, reporting each finished scene to `progress`
+/// (a task named after the region).
 pub fn simulate_scenes(
     cfg: &SimConfig,
     region: Region,
     scenes: usize,
     seed: u64,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<Vec<SceneOutput>, DataError> {
     cfg.validate()?;
-    let pb = bar(scenes, progress, region.as_str());
+    let task = progress.task(region.as_str(), scenes as u64);
     let out: Result<Vec<SceneOutput>, DataError> = (0..scenes)
         .into_par_iter()
         .map(|i| {
             let r = simulate_scene(cfg, region, i, seed);
-            pb.inc(1);
+            task.advance(1);
             r
         })
         .collect();
-    pb.finish_and_clear();
     out
 }
 
@@ -54,7 +39,7 @@ pub fn simulate_to_dir(
     scenes: usize,
     seed: u64,
     out: &Path,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<DatasetMeta, DataError> {
     let results = simulate_scenes(cfg, region, scenes, seed, progress)?;
     let collisions: usize = results.iter().map(|r| r.collisions.len()).sum();
@@ -106,7 +91,7 @@ pub fn audit(
     region: Region,
     scenes: usize,
     seed: u64,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<AuditReport, DataError> {
     let start = Instant::now();
     let results = simulate_scenes(cfg, region, scenes, seed, progress)?;
@@ -150,7 +135,7 @@ pub fn audit_on_threads(
     scenes: usize,
     seed: u64,
     threads: usize,
-    progress: bool,
+    progress: &dyn Progress,
 ) -> Result<AuditReport, DataError> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.max(1))

@@ -10,10 +10,10 @@
 
 use super::pipeline::Layout;
 use anyhow::{bail, Result};
+use gvla_core::Horizons;
+use gvla_data::scene_fold;
 use gvla_data::{write_scored, Decision, ScoredDecision};
-use gvla_policy::{
-    scene_fold, score_decisions, train_base, MicroVla, ScoreMode, ScoreOptions, TrainConfig,
-};
+use gvla_policy::{score_decisions, train_base, MicroVla, ScoreMode, ScoreOptions, TrainConfig};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
@@ -28,11 +28,13 @@ pub struct CrossFit {
 }
 
 /// Trains one base per fold on the other folds and scores the held-out fold with it; writes
-/// `scored/us_oof.parquet` (rows of the training decisions, errors out of fold).
+/// `scored/us_oof.parquet` (rows of the training decisions, errors out of fold). `horizons`
+/// are those of the `us` dataset.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     l: &Layout,
     base_cfg: &TrainConfig,
+    horizons: &Horizons,
     folds: usize,
     seed: u64,
     train: &[Decision],
@@ -48,19 +50,11 @@ pub fn run(
         mode: ScoreMode::Fast,
         ..opts.clone()
     };
-    let mut jobs = Vec::with_capacity(folds);
-    for k in 0..folds {
-        let (held, fit): (Vec<Decision>, Vec<Decision>) = train
-            .iter()
-            .cloned()
-            .partition(|d| scene_fold(&d.scene_id, folds, seed) == k);
-        if held.is_empty() || fit.is_empty() {
-            bail!("cross-fit fold {k} of {folds} is empty; use fewer folds or more scenes");
-        }
-        jobs.push((k, held, fit));
-    }
+    let jobs = fold_jobs(train, folds, seed)?;
     // The folds are independent and one small training barely uses a second core, so they
-    // run side by side; rows are merged in fold order (deterministic).
+    // run side by side (one bar each, stacked); rows are merged in fold order (deterministic).
+    let bars = crate::progress::progress(!progress);
+    let bars = &*bars;
     let fold =
         |(k, held, fit): &(usize, Vec<Decision>, Vec<Decision>)| -> Result<Vec<ScoredDecision>> {
             tracing::info!(
@@ -74,10 +68,12 @@ pub fn run(
                 seed: base_cfg.seed.wrapping_add(*k as u64 + 1),
                 ..base_cfg.clone()
             };
-            train_base(&cfg, fit, val, &dir, progress)?;
+            train_base(&cfg, horizons, fit, val, &dir, bars)?;
             let policy = MicroVla::load(&dir)?;
             let shards = l.shards(&format!("us_oof_fold{k}"));
-            Ok(score_decisions(&policy, None, held, &opts, Some(&shards), progress)?.0)
+            let scored =
+                score_decisions(&policy, None, held, horizons, &opts, Some(&shards), bars)?;
+            Ok(scored.0)
         };
     let parts: Vec<Result<Vec<ScoredDecision>>> = std::thread::scope(|s| {
         let handles: Vec<_> = jobs.iter().map(|j| s.spawn(move || fold(j))).collect();
@@ -109,6 +105,25 @@ pub fn run(
         oof_ade_mean: pairs.iter().map(|p| p.0).sum::<f64>() / n,
         in_sample_ade_mean: pairs.iter().map(|p| p.1).sum::<f64>() / n,
     })
+}
+
+/// Fold k, its held-out decisions, and the decisions of the other folds.
+type FoldJob = (usize, Vec<Decision>, Vec<Decision>);
+
+/// One [`FoldJob`] per fold.
+fn fold_jobs(train: &[Decision], folds: usize, seed: u64) -> Result<Vec<FoldJob>> {
+    let mut jobs = Vec::with_capacity(folds);
+    for k in 0..folds {
+        let (held, fit): (Vec<Decision>, Vec<Decision>) = train
+            .iter()
+            .cloned()
+            .partition(|d| scene_fold(&d.scene_id, folds, seed) == k);
+        if held.is_empty() || fit.is_empty() {
+            bail!("cross-fit fold {k} of {folds} is empty; use fewer folds or more scenes");
+        }
+        jobs.push((k, held, fit));
+    }
+    Ok(jobs)
 }
 
 /// The governor's training rows: the deployed base's rows (embeddings) with `base_ade`

@@ -3,9 +3,9 @@
 
 use super::pipeline::Layout;
 use anyhow::{anyhow, Result};
-use gvla_core::Waypoint;
+use gvla_core::{LongTail, Waypoint};
 use gvla_data::{
-    decode_image, load_decisions, read_scored, Decision, RasterConfig, ScoredDecision,
+    decode_image, load_decisions, read_scored, Dataset, Decision, RasterConfig, ScoredDecision,
 };
 use gvla_governor::Governor;
 use plotters::prelude::*;
@@ -37,11 +37,14 @@ pub struct Example {
 /// order of preference, and draws each one.
 pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
     let rows = read_scored(&l.scored("de"))?;
-    let (meta, ds) = load_decisions(&l.data("de"))?;
+    let Dataset {
+        meta,
+        decisions: ds,
+    } = load_decisions(&l.data("de"))?;
     let by_id: HashMap<&str, &Decision> = ds.iter().map(|d| (d.id.as_str(), d)).collect();
     let raster = meta.generator.map(|g| g.raster).unwrap_or_default();
     let alpha = f64::from(g.threshold());
-    let eps = g.epsilon_90();
+    let tail = LongTail::new(g.epsilon_90());
     let mut scored: Vec<(f64, &ScoredDecision)> = Vec::new();
     for r in &rows {
         scored.push((f64::from(g.score(&r.embedding)?), r));
@@ -54,19 +57,19 @@ pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
     let kinds: [(&str, Pick); 4] = [
         (
             "caught long tail",
-            Box::new(move |s, r| s > alpha && r.base_ade >= eps),
+            Box::new(move |s, r| s > alpha && tail.contains(r.base_ade)),
         ),
         (
             "mundane, kept fast",
-            Box::new(move |s, r| s <= alpha && r.base_ade < eps),
+            Box::new(move |s, r| s <= alpha && !tail.contains(r.base_ade)),
         ),
         (
             "false alarm",
-            Box::new(move |s, r| s > alpha && r.base_ade < eps),
+            Box::new(move |s, r| s > alpha && !tail.contains(r.base_ade)),
         ),
         (
             "missed long tail",
-            Box::new(move |s, r| s <= alpha && r.base_ade >= eps),
+            Box::new(move |s, r| s <= alpha && tail.contains(r.base_ade)),
         ),
     ];
     let dir = l.root.join("examples");
@@ -178,7 +181,31 @@ fn panel(
         root.draw(&PathElement::new(px, c.stroke_width(3)))
             .map_err(e)?;
     }
+    let legend: Vec<(RGBColor, &str)> = lines.iter().map(|(_, c, n)| (*c, *n)).collect();
     let x0 = (raster.width * SCALE + 20) as i32;
+    caption(&root, x0, d, r, score, alpha, kind, &legend, path)?;
+    root.present().map_err(e)?;
+    drop(root); // releases the buffer
+    let img = image::RgbImage::from_raw(PANEL.0, PANEL.1, rgb)
+        .ok_or_else(|| anyhow!("panel buffer size for {}", path.display()))?;
+    gvla_data::write_atomic(path, &gvla_data::encode_png(&img)?)?;
+    Ok(())
+}
+
+/// The text column of a panel: decision, event, route, errors, legend, chain of thought.
+#[allow(clippy::too_many_arguments)]
+fn caption<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    x0: i32,
+    d: &Decision,
+    r: &ScoredDecision,
+    score: f64,
+    alpha: f64,
+    kind: &str,
+    legend: &[(RGBColor, &str)],
+    path: &std::path::Path,
+) -> Result<()> {
+    let e = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow!("drawing {}: {e:?}", path.display());
     let mut y = 10;
     let mut text = |s: &str, size: u32, c: &RGBColor| -> Result<()> {
         root.draw(&Text::new(
@@ -219,17 +246,12 @@ fn panel(
         15,
         &BLACK,
     )?;
-    for (_, c, name) in &lines {
+    for (c, name) in legend {
         text(&format!("━━ {name}"), 14, c)?;
     }
     text("chain of thought (slow policy):", 15, &BLACK)?;
     for l in wrap(r.reasoning.as_deref().unwrap_or("(none)"), 70) {
         text(&l, 13, &RGBColor(60, 60, 60))?;
     }
-    root.present().map_err(e)?;
-    drop(root); // releases the buffer
-    let img = image::RgbImage::from_raw(PANEL.0, PANEL.1, rgb)
-        .ok_or_else(|| anyhow!("panel buffer size for {}", path.display()))?;
-    gvla_data::write_atomic(path, &gvla_data::encode_png(&img)?)?;
     Ok(())
 }

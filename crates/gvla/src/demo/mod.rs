@@ -4,6 +4,7 @@
 
 mod crossfit;
 mod examples;
+mod flow;
 mod pipeline;
 mod preset;
 mod report;
@@ -19,15 +20,16 @@ pub use preset::DemoConfig;
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
     /// `full` (the README's run) or `quick` (CI-sized).
-    #[arg(long, default_value = "full")]
+    #[arg(long, default_value = "full", value_parser = ["full", "quick"])]
     pub preset: String,
     /// Output directory (artifacts, caches, report).
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
-    /// Master seed of every random step.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// A JSON `DemoConfig` overriding the preset (missing fields take the preset's defaults).
+    /// Master seed of every random step (default: the --config file's seed, else 1).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// A JSON `DemoConfig` overriding fields of --preset (nested objects merge field by
+    /// field; missing fields keep the preset's values).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Run the loop for this many master seeds (`--seed`, `--seed`+1, …) into `OUT/seed-S/`
@@ -43,21 +45,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let cfg = match &args.config {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
-            serde_json::from_str::<DemoConfig>(&text)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?
-        }
-        None => match DemoConfig::preset(&args.preset) {
-            Some(c) => c.with_seed(args.seed),
-            None => bail!(
-                "unknown preset `{}` (expected `full` or `quick`)",
-                args.preset
-            ),
-        },
-    };
+    let cfg = config(&args)?;
     if args.seeds == 1 && !args.aggregate_only {
         return pipeline::run(&cfg, &args.out, !args.no_progress);
     }
@@ -72,4 +60,32 @@ pub fn run(args: Args) -> Result<()> {
     println!("{}", seeds::aggregate(&args.out, &list)?);
     println!("across seeds: {}", args.out.join("seeds.md").display());
     Ok(())
+}
+
+/// The preset under the master seed (`--seed`, else the `--config` file's `seed`, else 1),
+/// overlaid with the `--config` file: seeds the file sets for one stage explicitly win,
+/// every other stage's seed derives from the master seed.
+fn config(args: &Args) -> Result<DemoConfig> {
+    let Some(preset) = DemoConfig::preset(&args.preset) else {
+        bail!(
+            "unknown preset `{}` (expected `full` or `quick`)",
+            args.preset
+        );
+    };
+    let Some(path) = &args.config else {
+        return Ok(preset.with_seed(args.seed.unwrap_or(1)));
+    };
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    let mut overlay: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let file_seed = overlay.get("seed").and_then(serde_json::Value::as_u64);
+    let seed = args.seed.or(file_seed).unwrap_or(1);
+    if let Some(o) = overlay.as_object_mut() {
+        o.insert("seed".into(), seed.into());
+    }
+    let mut merged = serde_json::to_value(preset.with_seed(seed))?;
+    crate::overlay::merge(&mut merged, overlay);
+    serde_json::from_value::<DemoConfig>(merged)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }

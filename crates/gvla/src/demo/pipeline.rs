@@ -1,18 +1,18 @@
 //! The demo's stages, in the paper's order (§IV-D, §V).
 
+use super::flow::Ctx;
 use super::preset::DemoConfig;
 use super::stages::Stages;
-use super::{crossfit, examples, report, summary};
+use super::{examples, report, summary};
 use anyhow::{Context as _, Result};
+use gvla_core::{Horizons, LongTail};
 use gvla_data::write_atomic;
 use gvla_data::{
-    load_decisions, read_scored, simulate_to_dir, write_scored, Decision, Region, ScoredDecision,
+    is_val_scene, load_decisions, read_scored, split_by_scene, write_scored, Dataset, Decision,
+    ScoredDecision,
 };
-use gvla_governor::{epsilon_90, train_governor, CalibrationTarget, Governor, GovernorConfig};
-use gvla_policy::{
-    is_val_scene, label_cot, score_decisions, split_by_scene, train_base, train_reasoner,
-    ConstantVelocity, MeanTrajectory, MicroVla, Policy, ScoreMode, ScoreOptions, TemplateLabeller,
-};
+use gvla_governor::{epsilon_90, Governor};
+use gvla_policy::{label_cot, score_decisions, Policy, ScoreMode, ScoreOptions};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -45,13 +45,13 @@ pub struct Curation {
     pub population: usize,
 }
 
-fn load(dir: &Path) -> Result<Vec<Decision>> {
-    Ok(load_decisions(dir)?.1)
+pub(super) fn load(dir: &Path) -> Result<Dataset> {
+    Ok(load_decisions(dir)?)
 }
 
-fn us_split(cfg: &DemoConfig, l: &Layout) -> Result<(Vec<Decision>, Vec<Decision>)> {
+pub(super) fn us_split(cfg: &DemoConfig, l: &Layout) -> Result<(Vec<Decision>, Vec<Decision>)> {
     Ok(split_by_scene(
-        load(&l.data("us"))?,
+        load(&l.data("us"))?.decisions,
         cfg.val_fraction,
         cfg.seed,
     ))
@@ -61,18 +61,22 @@ fn ids(ds: &[Decision]) -> std::collections::HashSet<String> {
     ds.iter().map(|d| d.id.clone()).collect()
 }
 
-/// Scores `ds` with `fast` (and `slow`, in `Both` mode) into `name.parquet`, resumable by shard.
-fn score_into(
+/// Scores `ds` (of a dataset with horizons `h`) with `fast` (and `slow`, in `Both` mode) into
+/// `name.parquet`, resumable by shard.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn score_into(
     l: &Layout,
     name: &str,
     fast: &dyn Policy,
     slow: Option<&dyn Policy>,
     ds: &[Decision],
+    h: &Horizons,
     opts: &ScoreOptions,
     progress: bool,
 ) -> Result<gvla_policy::ScoreSummary> {
     std::fs::create_dir_all(l.root.join("scored"))?;
-    let (rows, s) = score_decisions(fast, slow, ds, opts, Some(&l.shards(name)), progress)?;
+    let bars = crate::progress::progress(!progress);
+    let (rows, s) = score_decisions(fast, slow, ds, h, opts, Some(&l.shards(name)), &*bars)?;
     write_scored(&l.scored(name), &rows)?;
     Ok(s)
 }
@@ -95,235 +99,25 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         mode: ScoreMode::Both,
         ..cfg.score.clone()
     };
-
-    let sim = |region: Region, scenes: usize, seed: u64| {
-        let dir = l.data(region.as_str());
-        move || {
-            Ok(simulate_to_dir(
-                &cfg.sim, region, scenes, seed, &dir, progress,
-            )?)
-        }
+    let cx = Ctx {
+        cfg,
+        l: &l,
+        progress,
+        fast_opts: &fast_opts,
+        both_opts: &both_opts,
     };
-    let us = st.run(
-        "simulate-us",
-        &(&cfg.sim, cfg.us_scenes, cfg.seed),
-        sim(Region::Us, cfg.us_scenes, cfg.seed),
-    )?;
-    let de_seed = cfg.seed.wrapping_add(1_000_003);
-    let de = st.run(
-        "simulate-de",
-        &(&cfg.sim, cfg.de_scenes, de_seed),
-        sim(Region::De, cfg.de_scenes, de_seed),
-    )?;
-
-    let base_out = [l.model("base"), l.model("mean_trajectory.json")];
-    let base = st.run_with_outputs(
-        "train-base",
-        &(&us.fingerprint, &cfg.base, cfg.val_fraction),
-        &base_out,
-        || {
-            let (train, val) = us_split(cfg, &l)?;
-            let mt = MeanTrajectory::fit(us.summary.horizons.clone(), &train)?;
-            std::fs::create_dir_all(l.root.join("models"))?;
-            mt.save(&l.model("mean_trajectory.json"))?;
-            Ok(train_base(
-                &cfg.base,
-                &train,
-                &val,
-                &l.model("base"),
-                progress,
-            )?)
-        },
-    )?;
-
-    // Score shards resume an interrupted run; from other models they are stale.
-    let us_shards = [l.shards("us_fast")];
-    let score_us = st.run_with_outputs(
-        "score-us-fast",
-        &(&base.fingerprint, &fast_opts),
-        &us_shards,
-        || {
-            let policy = MicroVla::load(&l.model("base"))?;
-            score_into(
-                &l,
-                "us_fast",
-                &policy,
-                None,
-                &load(&l.data("us"))?,
-                &fast_opts,
-                progress,
-            )
-        },
-    )?;
-
+    let (us, de) = cx.simulate(&mut st)?;
+    let base = cx.train_base(&mut st, &us)?;
+    let score_us = cx.score_us(&mut st, &base)?;
     let curate = st.run("curate-long-tail", &score_us.fingerprint, || {
         curate(&l, cfg)
     })?;
-
-    let reasoner_out = [l.model("reasoner")];
-    let reasoner = st.run_with_outputs(
-        "train-reasoner",
-        &(&curate.fingerprint, &cfg.reasoner),
-        &reasoner_out,
-        || {
-            let (train, val) = us_split(cfg, &l)?;
-            let scored = read_scored(&l.scored("us_fast"))?;
-            let (rep, tail) = train_reasoner(
-                &cfg.reasoner,
-                &l.model("base"),
-                &train,
-                Some(&scored),
-                &val,
-                &TemplateLabeller,
-                &l.model("reasoner"),
-                progress,
-            )?;
-            Ok((rep, tail))
-        },
-    )?;
-
-    let eval_shards: Vec<PathBuf> = ["us_val", "de"]
-        .iter()
-        .flat_map(|r| [r.to_string(), format!("{r}_cv"), format!("{r}_mean_traj")])
-        .map(|n| l.shards(&n))
-        .collect();
-    let score_eval = st.run_with_outputs(
-        "score-us-val-and-de",
-        &(&reasoner.fingerprint, &de.fingerprint, &both_opts),
-        &eval_shards,
-        || {
-            let fast = MicroVla::load(&l.model("base"))?;
-            let slow = MicroVla::load(&l.model("reasoner"))?;
-            let cv = ConstantVelocity::new(us.summary.horizons.clone());
-            let mt = MeanTrajectory::load(&l.model("mean_trajectory.json"))?;
-            let (_, val) = us_split(cfg, &l)?;
-            let de_ds = load(&l.data("de"))?;
-            let mut summaries = Vec::new();
-            for (name, ds) in [("us_val", &val), ("de", &de_ds)] {
-                summaries.push(score_into(
-                    &l,
-                    name,
-                    &fast,
-                    Some(&slow),
-                    ds,
-                    &both_opts,
-                    progress,
-                )?);
-                score_into(
-                    &l,
-                    &format!("{name}_cv"),
-                    &cv,
-                    None,
-                    ds,
-                    &fast_opts,
-                    progress,
-                )?;
-                score_into(
-                    &l,
-                    &format!("{name}_mean_traj"),
-                    &mt,
-                    None,
-                    ds,
-                    &fast_opts,
-                    progress,
-                )?;
-            }
-            Ok(summaries)
-        },
-    )?;
-
-    let folds = cfg.governor_label_folds;
-    let crossfit_out: Vec<PathBuf> = (0..folds)
-        .flat_map(|k| {
-            [
-                l.model(&format!("fold{k}")),
-                l.shards(&format!("us_oof_fold{k}")),
-            ]
-        })
-        .collect();
-    let crossfit = st.run_with_outputs(
-        "cross-fit-base",
-        &(&score_us.fingerprint, &cfg.base, folds, &fast_opts),
-        &crossfit_out,
-        || {
-            if folds < 2 {
-                return Ok(None);
-            }
-            let (train, val) = us_split(cfg, &l)?;
-            let in_sample = train_rows(&l, &train)?;
-            let seed = cfg.seed.wrapping_add(77);
-            Ok(Some(crossfit::run(
-                &l, &cfg.base, folds, seed, &train, &val, &in_sample, &fast_opts, progress,
-            )?))
-        },
-    )?;
-
-    let gov = st.run(
-        "train-governor",
-        &(&crossfit.fingerprint, &curate.fingerprint, &cfg.governor),
-        || {
-            let mut rows = governor_train_rows(cfg, &l)?;
-            if crossfit.summary.is_some() {
-                rows = crossfit::with_oof_errors(rows, &read_scored(&l.scored("us_oof"))?)?;
-            }
-            // Labels against the deployed base's in-sample ε_90 (one long-tail definition).
-            let gcfg = GovernorConfig {
-                epsilon_90: Some(curate.summary.epsilon_90),
-                ..cfg.governor.clone()
-            };
-            let (g, rep) = train_governor(&rows, &gcfg, progress)?;
-            g.save(&l.root.join("governor"))?;
-            Ok(rep)
-        },
-    )?;
-
-    let cal = st.run(
-        "calibrate-governor",
-        &(&gov.fingerprint, &score_eval.fingerprint, cfg.target_fpr),
-        || {
-            let dir = l.root.join("governor");
-            let mut g = Governor::load(&dir)?;
-            let val = read_scored(&l.scored("us_val"))?;
-            let conformal = g.calibrate(
-                &val,
-                CalibrationTarget::Conformal(cfg.target_fpr),
-                "us validation scenes",
-            )?;
-            let c = g.calibrate(
-                &val,
-                CalibrationTarget::Fpr(cfg.target_fpr),
-                "us validation scenes",
-            )?;
-            g.set_calibration(c.clone());
-            g.save(&dir)?;
-            Ok((c, conformal))
-        },
-    )?;
-
-    let eval_deps = (
-        &cal.fingerprint,
-        &cfg.eval,
-        cfg.de_calibration_fraction,
-        cfg.seed,
-    );
-    let eval = st.run("evaluate-de", &eval_deps, || {
-        let g = Governor::load(&l.root.join("governor"))?;
-        let train = governor_train_rows(cfg, &l)?;
-        let (de_cal, test) = split_de(cfg, read_scored(&l.scored("de"))?);
-        write_scored(&l.scored("de_cal"), &de_cal)?;
-        write_scored(&l.scored("de_test"), &test)?;
-        let us_val = read_scored(&l.scored("us_val"))?;
-        let data = gvla_eval::CalibrationData {
-            us_val: Some(&us_val),
-            de_cal: (!de_cal.is_empty()).then_some(de_cal.as_slice()),
-        };
-        let rep = gvla_eval::evaluate(&train, &test, &g, &data, &cfg.eval)?;
-        rep.write(&l.root.join("eval"))?;
-        for w in rep.warnings() {
-            eprintln!("{w}");
-        }
-        report::EvalSummary::of(&rep)
-    })?;
+    let reasoner = cx.train_reasoner(&mut st, &curate)?;
+    let score_eval = cx.score_eval(&mut st, &us, &de, &reasoner)?;
+    let crossfit = cx.crossfit(&mut st, &us, &score_us)?;
+    let gov = cx.train_governor(&mut st, &crossfit, &curate)?;
+    let cal = cx.calibrate(&mut st, &gov, &score_eval)?;
+    let eval = cx.evaluate(&mut st, &cal)?;
 
     let stage_log = st.log().to_vec();
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
@@ -365,7 +159,7 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
 
 /// (de calibration split, de test split): `de_calibration_fraction` of the `de` scenes, by a
 /// seeded scene hash, calibrate the governor's rows b–d; Table I is evaluated on the rest.
-fn split_de(
+pub(super) fn split_de(
     cfg: &DemoConfig,
     rows: Vec<ScoredDecision>,
 ) -> (Vec<ScoredDecision>, Vec<ScoredDecision>) {
@@ -376,12 +170,12 @@ fn split_de(
 
 /// The governor trains on the `us` scenes the base policy trained on; the held-out `us`
 /// scenes stay unseen by every model and are used to calibrate α.
-fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecision>> {
+pub(super) fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecision>> {
     train_rows(l, &us_split(cfg, l)?.0)
 }
 
 /// The fast scores of `train` (the `us` training split), in table order.
-fn train_rows(l: &Layout, train: &[Decision]) -> Result<Vec<ScoredDecision>> {
+pub(super) fn train_rows(l: &Layout, train: &[Decision]) -> Result<Vec<ScoredDecision>> {
     let keep = ids(train);
     Ok(read_scored(&l.scored("us_fast"))?
         .into_iter()
@@ -391,13 +185,13 @@ fn train_rows(l: &Layout, train: &[Decision]) -> Result<Vec<ScoredDecision>> {
 
 /// ε_90 of the base policy on the `us` training scenes and the chain-of-thought labels of the
 /// top 10% (§IV-D), written to `curated/long_tail.jsonl` for people to read.
-fn curate(l: &Layout, cfg: &DemoConfig) -> Result<Curation> {
+pub(super) fn curate(l: &Layout, cfg: &DemoConfig) -> Result<Curation> {
     let (train, _) = us_split(cfg, l)?;
     let rows = train_rows(l, &train)?;
-    let eps = epsilon_90(&rows)?;
+    let long_tail = LongTail::new(epsilon_90(&rows)?);
     let hard: std::collections::HashMap<&str, f64> = rows
         .iter()
-        .filter(|r| r.base_ade >= eps)
+        .filter(|r| long_tail.contains(r.base_ade))
         .map(|r| (r.decision_id.as_str(), r.base_ade))
         .collect();
     let mut lines = Vec::new();
@@ -418,7 +212,7 @@ fn curate(l: &Layout, cfg: &DemoConfig) -> Result<Curation> {
         (lines.join("\n") + "\n").as_bytes(),
     )?;
     Ok(Curation {
-        epsilon_90: eps,
+        epsilon_90: long_tail.epsilon_90,
         long_tail: hard.len(),
         population: rows.len(),
     })

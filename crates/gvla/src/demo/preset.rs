@@ -8,7 +8,7 @@ use gvla_policy::{ReasonerConfig, ScoreOptions, TrainConfig};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct DemoConfig {
     pub preset: String,
     pub seed: u64,

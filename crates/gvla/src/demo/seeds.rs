@@ -142,7 +142,7 @@ fn rows_of(ms: &[Value]) -> Vec<Row> {
         .collect()
 }
 
-fn cell(a: Option<&Across>, pct: bool) -> String {
+fn cell(a: Option<&Across>, pct: bool, seeds: usize) -> String {
     let Some(a) = a else {
         return "–".into();
     };
@@ -154,7 +154,7 @@ fn cell(a: Option<&Across>, pct: bool) -> String {
             format!("{x:.3}")
         }
     };
-    match a.ci {
+    let cell = match a.ci {
         Some([lo, hi]) => format!(
             "{}{} [{}, {}]",
             f(a.mean),
@@ -163,6 +163,11 @@ fn cell(a: Option<&Across>, pct: bool) -> String {
             f(hi)
         ),
         None => f(a.mean),
+    };
+    if a.values.len() < seeds {
+        format!("{cell} ({} of {seeds} seeds)", a.values.len())
+    } else {
+        cell
     }
 }
 
@@ -171,7 +176,9 @@ fn markdown(seeds: &[u64], rows: &[Row], extra: &[(String, Across)]) -> String {
         "# Table I across seeds {seeds:?} (withheld region `de`, test split)\n\n\
          Mean over {} seeds; [lo, hi] = Student-t 95 % interval of that mean (each seed \
          regenerates both regions and retrains every model). Per-seed reports with \
-         scene-level bootstrap intervals: `seed-S/report.md`.\n\n\
+         scene-level bootstrap intervals: `seed-S/report.md`. A cell whose quantity is \
+         undefined in some seeds (gap captured, where the oracle is not better than π_b) \
+         averages the seeds where it is defined and says how many.\n\n\
          | strategy | ADE mean (m) | Δ ADE mean | Δ ADE_90 mean | gap captured | activation | AUROC | AUPRC |\n\
          |---|---|---|---|---|---|---|---|\n",
         seeds.len()
@@ -181,13 +188,13 @@ fn markdown(seeds: &[u64], rows: &[Row], extra: &[(String, Across)]) -> String {
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.name,
-            cell(g("ade_mean"), false),
-            cell(g("ade_mean_rel"), true),
-            cell(g("ade90_mean_rel"), true),
-            cell(g("gap_captured"), true),
-            cell(g("activation"), true).replace('+', ""),
-            cell(g("test_auroc"), false),
-            cell(g("test_auprc"), false),
+            cell(g("ade_mean"), false, seeds.len()),
+            cell(g("ade_mean_rel"), true, seeds.len()),
+            cell(g("ade90_mean_rel"), true, seeds.len()),
+            cell(g("gap_captured"), true, seeds.len()),
+            cell(g("activation"), true, seeds.len()).replace('+', ""),
+            cell(g("test_auroc"), false, seeds.len()),
+            cell(g("test_auprc"), false, seeds.len()),
         );
     }
     s += "\n| quantity | mean [95 % interval] | per seed |\n|---|---|---|\n";
@@ -206,7 +213,7 @@ fn markdown(seeds: &[u64], rows: &[Row], extra: &[(String, Across)]) -> String {
             .collect();
         s += &format!(
             "| {name} | {} | {} |\n",
-            cell(Some(a), pct),
+            cell(Some(a), pct, seeds.len()),
             vals.join(", ")
         );
     }

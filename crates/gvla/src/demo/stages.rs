@@ -37,15 +37,10 @@ pub struct Stages {
     log: Vec<StageLog>,
 }
 
-/// FNV-1a over the JSON of a value: stable across runs and platforms.
+/// FNV-1a (unseeded) over the JSON of a value: stable across runs and platforms.
 pub fn fingerprint(parts: &impl Serialize) -> Result<String> {
     let bytes = serde_json::to_vec(parts)?;
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    Ok(format!("{h:016x}"))
+    Ok(format!("{:016x}", gvla_core::fnv1a64(&bytes, 0)))
 }
 
 impl Stages {

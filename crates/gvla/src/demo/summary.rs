@@ -4,7 +4,7 @@
 //! the share of slow outputs that parsed.
 
 use anyhow::{bail, Result};
-use gvla_core::{mean, median};
+use gvla_core::{mean, median, LongTail};
 use gvla_data::ScoredDecision;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -59,6 +59,7 @@ pub fn summarise(
     mean_traj: &[ScoredDecision],
 ) -> Result<RegionSummary> {
     let (cv, mt) = (ade_by_id(cv), ade_by_id(mean_traj));
+    let long_tail = LongTail::new(epsilon_90);
     let mut pop: [Vec<f64>; 4] = Default::default();
     let mut tail: [Vec<f64>; 4] = Default::default();
     for r in scored {
@@ -69,7 +70,7 @@ pub fn summarise(
         let row = [r.base_ade, slow, *c, *m];
         for (k, v) in row.iter().enumerate() {
             pop[k].push(*v);
-            if r.base_ade >= epsilon_90 {
+            if long_tail.contains(r.base_ade) {
                 tail[k].push(*v);
             }
         }

@@ -1,0 +1,163 @@
+//! Writing a scored-decisions table (the contract is in the parent module's docs).
+
+use super::{validate_scored, ScoredDecision, FORMAT};
+use crate::table::append_waypoints;
+use crate::DataError;
+use arrow_array::builder::{
+    BooleanBuilder, Float32Builder, Float64Builder, ListBuilder, StringBuilder,
+};
+use arrow_array::{Array, ArrayRef, RecordBatch};
+use arrow_schema::{DataType, Field, Schema};
+use gvla_core::Waypoint;
+use std::path::Path;
+use std::sync::Arc;
+
+pub(super) fn schema_of(batch_cols: &[(&'static str, ArrayRef, bool)]) -> Arc<Schema> {
+    Arc::new(Schema::new(
+        batch_cols
+            .iter()
+            .map(|(n, a, nullable)| Field::new(*n, a.data_type().clone(), *nullable))
+            .collect::<Vec<_>>(),
+    ))
+}
+
+pub(super) fn string_col<'a>(it: impl Iterator<Item = Option<&'a str>>) -> ArrayRef {
+    let mut b = StringBuilder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
+pub(super) fn f64_col(it: impl Iterator<Item = Option<f64>>) -> ArrayRef {
+    let mut b = Float64Builder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
+pub(super) fn bool_col(it: impl Iterator<Item = Option<bool>>) -> ArrayRef {
+    let mut b = BooleanBuilder::new();
+    for v in it {
+        b.append_option(v);
+    }
+    Arc::new(b.finish())
+}
+
+pub(super) fn f32_list_col<'a>(it: impl Iterator<Item = Option<&'a [f32]>>) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float32, false));
+    let mut b = ListBuilder::new(Float32Builder::new()).with_field(item);
+    for v in it {
+        match v {
+            Some(xs) => {
+                b.values().append_slice(xs);
+                b.append(true);
+            }
+            None => b.append(false),
+        }
+    }
+    Arc::new(b.finish())
+}
+
+fn waypoint_col<'a>(it: impl Iterator<Item = Option<&'a [Waypoint]>>) -> ArrayRef {
+    let item = Arc::new(Field::new("item", DataType::Float64, false));
+    let mut b = ListBuilder::new(Float64Builder::new()).with_field(item);
+    for v in it {
+        append_waypoints(&mut b, v);
+    }
+    Arc::new(b.finish())
+}
+
+fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
+    let cols: Vec<(&'static str, ArrayRef, bool)> = vec![
+        (
+            "decision_id",
+            string_col(rows.iter().map(|r| Some(r.decision_id.as_str()))),
+            false,
+        ),
+        (
+            "scene_id",
+            string_col(rows.iter().map(|r| Some(r.scene_id.as_str()))),
+            false,
+        ),
+        (
+            "region",
+            string_col(rows.iter().map(|r| Some(r.region.as_str()))),
+            false,
+        ),
+        (
+            "base_ade",
+            f64_col(rows.iter().map(|r| Some(r.base_ade))),
+            false,
+        ),
+        ("slow_ade", f64_col(rows.iter().map(|r| r.slow_ade)), true),
+        (
+            "base_latency_ms",
+            f64_col(rows.iter().map(|r| Some(r.base_latency_ms))),
+            false,
+        ),
+        (
+            "slow_latency_ms",
+            f64_col(rows.iter().map(|r| r.slow_latency_ms)),
+            true,
+        ),
+        (
+            "embedding",
+            f32_list_col(rows.iter().map(|r| Some(r.embedding.as_slice()))),
+            false,
+        ),
+        (
+            "scene_embedding",
+            f32_list_col(rows.iter().map(|r| r.scene_embedding.as_deref())),
+            true,
+        ),
+        (
+            "base_prefill_ms",
+            f64_col(rows.iter().map(|r| r.base_prefill_ms)),
+            true,
+        ),
+        (
+            "base_waypoints",
+            waypoint_col(rows.iter().map(|r| r.base_waypoints.as_deref())),
+            true,
+        ),
+        (
+            "slow_waypoints",
+            waypoint_col(rows.iter().map(|r| r.slow_waypoints.as_deref())),
+            true,
+        ),
+        (
+            "reasoning",
+            string_col(rows.iter().map(|r| r.reasoning.as_deref())),
+            true,
+        ),
+        (
+            "event",
+            string_col(rows.iter().map(|r| r.event.as_deref())),
+            true,
+        ),
+        (
+            "slow_parsed",
+            bool_col(rows.iter().map(|r| r.slow_parsed)),
+            true,
+        ),
+    ];
+    let schema = schema_of(&cols);
+    RecordBatch::try_new(schema, cols.into_iter().map(|(_, a, _)| a).collect())
+}
+
+/// Writes `rows` to `path` as a scored-decisions Parquet table (module docs), atomically.
+/// The rows are validated first; on any error nothing appears at `path`.
+pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
+    validate_scored(path, rows)?;
+    let arrow = |source| DataError::Arrow {
+        path: path.into(),
+        source,
+    };
+    let schema = to_batch(&[]).map_err(arrow)?.schema();
+    let batches = rows
+        .chunks(FORMAT.rows_per_group)
+        .map(|chunk| to_batch(chunk).map_err(arrow));
+    FORMAT.write(path, schema, batches)
+}

@@ -1,0 +1,253 @@
+//! The Parquet core shared by the two tables (`decisions.parquet` and the scored-decisions
+//! table): one set of writer properties (snappy, bounded row groups, a schema-version key
+//! in the file metadata), one atomic writer, one reader that checks the version key, and
+//! one waypoint layout (a list<float64> of `[dx0, dy0, dθ0, dx1, …]`).
+
+use crate::atomic::write_atomic_with;
+use crate::DataError;
+use arrow_array::builder::{Float64Builder, ListBuilder};
+use arrow_array::{Array, Float64Array, RecordBatch};
+use arrow_schema::SchemaRef;
+use gvla_core::Waypoint;
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use std::path::Path;
+
+/// File-metadata key holding a table's schema version.
+pub(crate) const VERSION_KEY: &str = "gvla.schema_version";
+
+/// What a reader does with a file that has no [`VERSION_KEY`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum MissingVersion {
+    /// Refuse it (the table always had the key, so its absence means a foreign file).
+    Refuse,
+    /// Read it as this version (tables written before the key existed).
+    Assume(u32),
+}
+
+/// One table's on-disk identity: its schema version and row-group size.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct TableFormat {
+    pub version: u32,
+    pub rows_per_group: usize,
+    pub missing_version: MissingVersion,
+}
+
+impl TableFormat {
+    fn properties(&self) -> WriterProperties {
+        WriterProperties::builder()
+            .set_compression(Compression::SNAPPY)
+            .set_max_row_group_row_count(Some(self.rows_per_group))
+            .set_key_value_metadata(Some(vec![KeyValue::new(
+                VERSION_KEY.to_string(),
+                self.version.to_string(),
+            )]))
+            .build()
+    }
+
+    /// Writes `batches` (each at most `rows_per_group` rows) to `path` atomically; on any
+    /// error nothing appears at `path`.
+    pub fn write<I>(&self, path: &Path, schema: SchemaRef, batches: I) -> Result<(), DataError>
+    where
+        I: IntoIterator<Item = Result<RecordBatch, DataError>>,
+    {
+        let pq = |source| DataError::Parquet {
+            path: path.into(),
+            source,
+        };
+        write_atomic_with(path, |file| {
+            let mut writer =
+                ArrowWriter::try_new(file, schema, Some(self.properties())).map_err(pq)?;
+            for batch in batches {
+                writer.write(&batch?).map_err(pq)?;
+            }
+            writer.close().map_err(pq)?;
+            Ok(())
+        })
+    }
+
+    /// Opens `path`, checks its version key, and returns its Arrow schema and a reader of
+    /// batches of `rows_per_group` rows.
+    pub fn open(&self, path: &Path) -> Result<(SchemaRef, Batches), DataError> {
+        let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        let pq = |source| DataError::Parquet {
+            path: path.into(),
+            source,
+        };
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
+        let kv = builder.metadata().file_metadata().key_value_metadata();
+        self.check_version(path, kv)?;
+        let schema = builder.schema().clone();
+        let reader = builder
+            .with_batch_size(self.rows_per_group)
+            .build()
+            .map_err(pq)?;
+        Ok((
+            schema,
+            Batches {
+                path: path.into(),
+                reader,
+            },
+        ))
+    }
+
+    fn check_version(&self, path: &Path, kv: Option<&Vec<KeyValue>>) -> Result<(), DataError> {
+        let found = kv
+            .into_iter()
+            .flatten()
+            .find(|k| k.key == VERSION_KEY)
+            .and_then(|k| k.value.clone());
+        let want = self.version;
+        match (found, self.missing_version) {
+            (Some(v), _) if v == want.to_string() => Ok(()),
+            (Some(v), _) => Err(DataError::schema(
+                path,
+                format!("schema version {v} is not supported (this build reads {want})"),
+            )),
+            (None, MissingVersion::Assume(v)) if v == want => Ok(()),
+            (None, MissingVersion::Assume(v)) => Err(DataError::schema(
+                path,
+                format!("no `{VERSION_KEY}` key (version {v}), but this build reads {want}"),
+            )),
+            (None, MissingVersion::Refuse) => Err(DataError::schema(
+                path,
+                format!("no `{VERSION_KEY}` key: not a gvla table"),
+            )),
+        }
+    }
+}
+
+/// The record batches of an opened table; errors name the file.
+pub(crate) struct Batches {
+    path: std::path::PathBuf,
+    reader: ParquetRecordBatchReader,
+}
+
+impl Iterator for Batches {
+    type Item = Result<RecordBatch, DataError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.reader.next().map(|b| {
+            b.map_err(|source| DataError::Arrow {
+                path: self.path.clone(),
+                source,
+            })
+        })
+    }
+}
+
+/// Appends one list row: the waypoints flattened `[dx0, dy0, dθ0, dx1, …]`, or a null row.
+pub(crate) fn append_waypoints(b: &mut ListBuilder<Float64Builder>, ws: Option<&[Waypoint]>) {
+    match ws {
+        Some(ws) => {
+            for w in ws {
+                b.values().append_slice(&[w.dx, w.dy, w.dtheta]);
+            }
+            b.append(true);
+        }
+        None => b.append(false),
+    }
+}
+
+/// The waypoints of one list row's values: non-null (dx, dy, dθ) triples, and exactly
+/// `expected` of them where a count is required. The error says what is wrong, for the
+/// caller to place at its file, row and column.
+pub(crate) fn unflatten_waypoints(
+    values: &dyn Array,
+    expected: Option<usize>,
+) -> Result<Vec<Waypoint>, String> {
+    let p = values
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .ok_or_else(|| format!("items have type {}", values.data_type()))?;
+    let count_ok = match expected {
+        Some(n) => p.len() == 3 * n,
+        None => p.len() % 3 == 0,
+    };
+    if !count_ok || p.null_count() > 0 {
+        let want = match expected {
+            Some(n) => format!("{} non-null values ({n} waypoints × 3)", 3 * n),
+            None => "non-null (dx, dy, dθ) triples".to_string(),
+        };
+        return Err(format!(
+            "expected {want}, got {} values ({} null)",
+            p.len(),
+            p.null_count()
+        ));
+    }
+    Ok(p.values()
+        .chunks_exact(3)
+        .map(|c| Waypoint::new(c[0], c[1], c[2]))
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use arrow_array::ArrayRef;
+    use arrow_schema::{Field, Schema};
+    use std::sync::Arc;
+
+    fn format(missing_version: MissingVersion) -> TableFormat {
+        TableFormat {
+            version: 1,
+            rows_per_group: 2,
+            missing_version,
+        }
+    }
+
+    fn waypoint_batch(rows: &[Option<Vec<Waypoint>>]) -> RecordBatch {
+        let mut b = ListBuilder::new(Float64Builder::new());
+        for r in rows {
+            append_waypoints(&mut b, r.as_deref());
+        }
+        let col: ArrayRef = Arc::new(b.finish());
+        let schema = Schema::new(vec![Field::new("w", col.data_type().clone(), true)]);
+        RecordBatch::try_new(Arc::new(schema), vec![col]).unwrap()
+    }
+
+    #[test]
+    fn waypoints_round_trip_with_version_key_and_snappy() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.parquet");
+        let rows = vec![Some(vec![Waypoint::new(1.0, 2.0, 0.5); 3]), None];
+        let batch = waypoint_batch(&rows);
+        let f = format(MissingVersion::Refuse);
+        f.write(&path, batch.schema(), [Ok(batch)]).unwrap();
+        let (_, batches) = f.open(&path).unwrap();
+        let back: Vec<RecordBatch> = batches.collect::<Result<_, _>>().unwrap();
+        let list = back[0]
+            .column(0)
+            .as_any()
+            .downcast_ref::<arrow_array::ListArray>()
+            .unwrap();
+        assert_eq!(
+            unflatten_waypoints(&list.value(0), Some(3)).unwrap(),
+            rows[0].clone().unwrap()
+        );
+        assert!(list.is_null(1));
+        let err = unflatten_waypoints(&list.value(0), Some(2)).unwrap_err();
+        assert!(err.contains("6 non-null values"), "{err}");
+        // A newer version is refused, naming the file.
+        let newer = TableFormat { version: 2, ..f };
+        let e = newer.open(&path).err().unwrap().to_string();
+        assert!(e.contains("t.parquet") && e.contains("version 1"), "{e}");
+    }
+
+    #[test]
+    fn a_file_without_the_key_is_refused_or_read_as_the_assumed_version() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.parquet");
+        let batch = waypoint_batch(&[None]);
+        let file = std::fs::File::create(&path).unwrap();
+        let mut w = ArrowWriter::try_new(file, batch.schema(), None).unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+        let e = format(MissingVersion::Refuse).open(&path).err().unwrap();
+        assert!(e.to_string().contains("not a gvla table"), "{e}");
+        assert!(format(MissingVersion::Assume(1)).open(&path).is_ok());
+    }
+}

@@ -1,0 +1,457 @@
+//! [`MicroVla`]: the micro VLA checkpoint as a [`Policy`]. One checkpoint answers both
+//! instructions (θ_b = θ_s: the slow call reuses the cached image+history prefix); with
+//! separate weights, load the base and the reasoner as two policies.
+
+use crate::api::model_err;
+use crate::api::{
+    BatchPlan, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled,
+    StageTimings, TokenCounts,
+};
+use crate::inputs::{batch_tensors, prepare, Prepared};
+use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
+use crate::model::params::Params;
+use crate::tokens::codebook::Codebook;
+use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
+use crate::vla::decode::{decode_rows, Phase, RowOut};
+use candle_core::{DType, Device, Tensor};
+use gvla_core::{Context, Horizons};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const CONFIG_FILE: &str = "config.json";
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+pub const CODEBOOK_FILE: &str = "codebook.json";
+pub const POLICY_FILE: &str = "policy.json";
+
+/// What a checkpoint is, beside the network shape.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PolicyMeta {
+    pub name: String,
+    /// "base" or "reasoner".
+    pub stage: String,
+    pub horizons: Horizons,
+    /// Whether the checkpoint was trained on chains of thought (slow mode meaningful).
+    pub trained_slow: bool,
+}
+
+impl Default for PolicyMeta {
+    fn default() -> Self {
+        Self {
+            name: "micro-vla".into(),
+            stage: "base".into(),
+            horizons: Horizons::default(),
+            trained_slow: false,
+        }
+    }
+}
+
+/// Everything needed to run a trained micro VLA.
+pub struct MicroVla {
+    pub(crate) net: MicroVlaNet,
+    pub(crate) cfg: ModelConfig,
+    pub(crate) tok: Tokenizer,
+    pub(crate) book: Codebook,
+    pub(crate) meta: PolicyMeta,
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, file: &str) -> Result<T, PolicyError> {
+    let path = dir.join(file);
+    let bytes = std::fs::read(&path).map_err(|e| crate::io::io_err(&path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| PolicyError::Checkpoint {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+/// A prefilled batch: the cache, the hidden after the instruction `[B, d]`, terminal
+/// embeddings and scene embeddings.
+pub(crate) type PrefillOut = (KvCache, Tensor, Vec<Vec<f32>>, Vec<Vec<f32>>);
+
+/// One batch generation: per-row outputs plus shared wall times.
+pub(crate) struct Generation {
+    pub rows: Vec<RowOut>,
+    pub embeddings: Vec<Vec<f32>>,
+    pub scene: Vec<Vec<f32>>,
+    pub prefill_ms: f64,
+    pub decode_ms: f64,
+}
+
+impl MicroVla {
+    pub fn from_parts(
+        cfg: ModelConfig,
+        params: &Params,
+        tok: Tokenizer,
+        book: Codebook,
+        meta: PolicyMeta,
+    ) -> Result<Self, PolicyError> {
+        let net = MicroVlaNet::new(&cfg, params).map_err(model_err)?;
+        Ok(Self {
+            net,
+            cfg,
+            tok,
+            book,
+            meta,
+        })
+    }
+
+    /// Loads `dir/{model.safetensors, config.json, tokenizer.json, codebook.json, policy.json}`.
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        let cfg: ModelConfig = read_json(dir, CONFIG_FILE)?;
+        cfg.validate().map_err(|reason| PolicyError::Checkpoint {
+            path: dir.join(CONFIG_FILE).display().to_string(),
+            reason,
+        })?;
+        let tok: Tokenizer = read_json(dir, TOKENIZER_FILE)?;
+        let book: Codebook = read_json(dir, CODEBOOK_FILE)?;
+        let meta: PolicyMeta = read_json(dir, POLICY_FILE)?;
+        if tok.vocab_size() != cfg.vocab_size || tok.n_codes as usize != book.len() {
+            return Err(PolicyError::Checkpoint {
+                path: dir.display().to_string(),
+                reason: format!(
+                    "tokenizer ({} tokens, {} codes), codebook ({} codes) and config ({} tokens) disagree",
+                    tok.vocab_size(),
+                    tok.n_codes,
+                    book.len(),
+                    cfg.vocab_size
+                ),
+            });
+        }
+        let params = Params::load(&dir.join(WEIGHTS_FILE), &cfg.param_specs(), &Device::Cpu)?;
+        Self::from_parts(cfg, &params, tok, book, meta)
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    pub fn tokenizer(&self) -> &Tokenizer {
+        &self.tok
+    }
+
+    pub fn codebook(&self) -> &Codebook {
+        &self.book
+    }
+
+    pub fn meta(&self) -> &PolicyMeta {
+        &self.meta
+    }
+
+    pub fn net(&self) -> &MicroVlaNet {
+        &self.net
+    }
+
+    pub fn prepare(&self, ctx: &Context) -> Prepared {
+        prepare(ctx.image(), ctx.history(), &self.cfg)
+    }
+
+    fn instr_tensor(b: usize, mode: Mode) -> Result<Tensor, PolicyError> {
+        let id = match mode {
+            Mode::Fast => FAST,
+            Mode::Slow => SLOW,
+        };
+        Tensor::from_vec(vec![id; b], (b, 1), &Device::Cpu)
+            .and_then(|t| t.to_dtype(DType::U32))
+            .map_err(model_err)
+    }
+
+    /// Position ids `[B, 1]` of the instruction token (`positions`: P in every layout).
+    fn instr_position(&self, b: usize) -> Result<Tensor, PolicyError> {
+        let p = self.cfg.prefix_len() as u32;
+        Tensor::from_vec(vec![p; b], (b, 1), &Device::Cpu).map_err(model_err)
+    }
+
+    /// Prefills `items` under `mode`; returns the cache, the hidden after the instruction,
+    /// the terminal embeddings and scene embeddings (mean final state of the image tokens).
+    pub(crate) fn prefill_batch(
+        &self,
+        items: &[&Prepared],
+        mode: Mode,
+    ) -> Result<PrefillOut, PolicyError> {
+        let (patches, history) =
+            batch_tensors(items, &self.cfg, &Device::Cpu).map_err(model_err)?;
+        let instr = Self::instr_tensor(items.len(), mode)?;
+        let pos = self.instr_position(items.len())?;
+        let mut cache = KvCache::default();
+        let hidden = self
+            .net
+            .prefill(&patches, &history, &instr, &pos, &mut cache)
+            .map_err(model_err)?;
+        let t = hidden.dim(1).map_err(model_err)?;
+        let last = hidden
+            .narrow(1, t - 1, 1)
+            .and_then(|h| h.squeeze(1))
+            .map_err(model_err)?;
+        let scene = hidden
+            .narrow(1, 0, self.cfg.image_tokens())
+            .and_then(|h| h.mean(1))
+            .and_then(|h| h.to_vec2::<f32>())
+            .map_err(model_err)?;
+        let emb = last.to_vec2::<f32>().map_err(model_err)?;
+        Ok((cache, last, emb, scene))
+    }
+
+    /// Prefill + decode of a batch under one mode.
+    pub(crate) fn generate(
+        &self,
+        items: &[&Prepared],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<Generation, PolicyError> {
+        let t0 = Instant::now();
+        let (mut cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
+        let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
+        if let Some(d) = opts.deadline {
+            if Instant::now() > d {
+                return Err(PolicyError::DeadlineExceeded { stage: "prefill" });
+            }
+        }
+        let t1 = Instant::now();
+        let start = match mode {
+            Mode::Fast => Phase::Action,
+            Mode::Slow => Phase::Thought,
+        };
+        let rows = decode_rows(
+            &self.net,
+            &self.tok,
+            &mut cache,
+            last,
+            start,
+            self.meta.horizons.future_steps,
+            opts,
+        )?;
+        Ok(Generation {
+            rows,
+            embeddings,
+            scene,
+            prefill_ms,
+            decode_ms: t1.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Turns one generated row into a plan (or `Unparseable`).
+    pub(crate) fn to_plan(
+        &self,
+        row: &RowOut,
+        item: &Prepared,
+        mode: Mode,
+        embedding: Vec<f32>,
+        timings: StageTimings,
+    ) -> Result<PlanOutput, PolicyError> {
+        let reasoning = match mode {
+            Mode::Fast => None,
+            Mode::Slow => Some(self.tok.decode_text(&row.thought).unwrap_or_default()),
+        };
+        if let Some(reason) = &row.error {
+            return Err(PolicyError::Unparseable {
+                reason: reason.clone(),
+                text: reasoning.unwrap_or_default(),
+            });
+        }
+        let waypoints = self
+            .book
+            .decode(&item.raw_history, &row.codes)
+            .filter(|w| w.len() == self.meta.horizons.future_steps)
+            .ok_or_else(|| PolicyError::Unparseable {
+                reason: format!("{} waypoint tokens decoded", row.codes.len()),
+                text: reasoning.clone().unwrap_or_default(),
+            })?;
+        Ok(PlanOutput {
+            mode,
+            waypoints,
+            tokens: TokenCounts {
+                prompt: self.cfg.prefix_len() + 1,
+                reasoning: row.thought.len() + usize::from(mode == Mode::Slow),
+                action: row.codes.len(),
+            },
+            reasoning,
+            embedding,
+            timings,
+        })
+    }
+
+    /// Plans many contexts, `batch` at a time. Per-decision timings are the batch's wall
+    /// times divided by its size (throughput, not single-call latency).
+    pub fn plan_many(
+        &self,
+        ctxs: &[Context],
+        mode: Mode,
+        opts: &DecodeOptions,
+        batch: usize,
+    ) -> Result<Vec<Result<BatchPlan, PolicyError>>, PolicyError> {
+        let mut out = Vec::with_capacity(ctxs.len());
+        for chunk in ctxs.chunks(batch.max(1)) {
+            let prepared: Vec<Prepared> = chunk.iter().map(|c| self.prepare(c)).collect();
+            let refs: Vec<&Prepared> = prepared.iter().collect();
+            let g = self.generate(&refs, mode, opts)?;
+            let n = chunk.len() as f64;
+            let timings = StageTimings {
+                prefill_ms: g.prefill_ms / n,
+                decode_ms: g.decode_ms / n,
+                total_ms: (g.prefill_ms + g.decode_ms) / n,
+            };
+            for (((row, item), emb), scene) in
+                g.rows.iter().zip(&prepared).zip(g.embeddings).zip(g.scene)
+            {
+                out.push(
+                    self.to_plan(row, item, mode, emb, timings)
+                        .map(|plan| BatchPlan {
+                            plan,
+                            scene_embedding: Some(scene),
+                        }),
+                );
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A context prefilled under l_b with its cache (batch of one).
+struct MicroPrefilled<'a> {
+    vla: &'a MicroVla,
+    item: Prepared,
+    cache: KvCache,
+    last: Tensor,
+    embedding: Vec<f32>,
+    prefill_ms: f64,
+}
+
+impl Prefilled for MicroPrefilled<'_> {
+    fn embedding(&self) -> &[f32] {
+        &self.embedding
+    }
+
+    fn prefill_ms(&self) -> f64 {
+        self.prefill_ms
+    }
+
+    fn decode_fast(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
+        let t = Instant::now();
+        let prompt = self.vla.cfg.prefix_len() + 1;
+        self.cache.truncate(prompt).map_err(model_err)?;
+        let rows = decode_rows(
+            &self.vla.net,
+            &self.vla.tok,
+            &mut self.cache,
+            self.last.clone(),
+            Phase::Action,
+            self.vla.meta.horizons.future_steps,
+            opts,
+        )?;
+        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+        let timings = StageTimings {
+            prefill_ms: self.prefill_ms,
+            decode_ms,
+            total_ms: self.prefill_ms + decode_ms,
+        };
+        let row = rows
+            .first()
+            .ok_or(PolicyError::Model("empty decode".into()))?;
+        self.vla
+            .to_plan(row, &self.item, Mode::Fast, self.embedding.clone(), timings)
+    }
+
+    /// Reuses the cached image+history prefix: drops l_b, appends l_s, decodes. The
+    /// reported prefill is the shared prefill plus the l_s step.
+    fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
+        let t = Instant::now();
+        self.cache
+            .truncate(self.vla.cfg.prefix_len())
+            .map_err(model_err)?;
+        let slow = Tensor::from_vec(vec![SLOW], 1, &Device::Cpu)
+            .and_then(|t| t.to_dtype(DType::U32))
+            .map_err(model_err)?;
+        let last = self
+            .vla
+            .net
+            .step(
+                &slow,
+                &self.vla.instr_position(1)?.squeeze(1).map_err(model_err)?,
+                &mut self.cache,
+            )
+            .map_err(model_err)?;
+        let instr_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        let rows = decode_rows(
+            &self.vla.net,
+            &self.vla.tok,
+            &mut self.cache,
+            last,
+            Phase::Thought,
+            self.vla.meta.horizons.future_steps,
+            opts,
+        )?;
+        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let prefill_ms = self.prefill_ms + instr_ms;
+        let timings = StageTimings {
+            prefill_ms,
+            decode_ms,
+            total_ms: prefill_ms + decode_ms,
+        };
+        let row = rows
+            .first()
+            .ok_or(PolicyError::Model("empty decode".into()))?;
+        self.vla
+            .to_plan(row, &self.item, Mode::Slow, self.embedding.clone(), timings)
+    }
+}
+
+impl Policy for MicroVla {
+    fn info(&self) -> PolicyInfo {
+        PolicyInfo {
+            name: format!("{}-{}", self.meta.name, self.meta.stage),
+            embedding_dim: self.cfg.d_model,
+            supports_slow: self.meta.trained_slow,
+        }
+    }
+
+    fn plan(
+        &self,
+        ctx: &Context,
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<PlanOutput, PolicyError> {
+        let item = self.prepare(ctx);
+        let g = self.generate(&[&item], mode, opts)?;
+        let timings = StageTimings {
+            prefill_ms: g.prefill_ms,
+            decode_ms: g.decode_ms,
+            total_ms: g.prefill_ms + g.decode_ms,
+        };
+        let (row, emb) = g
+            .rows
+            .first()
+            .zip(g.embeddings.into_iter().next())
+            .ok_or(PolicyError::Model("empty generation".into()))?;
+        self.to_plan(row, &item, mode, emb, timings)
+    }
+
+    fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError> {
+        let t = Instant::now();
+        let item = self.prepare(ctx);
+        let (cache, last, emb, _) = self.prefill_batch(&[&item], Mode::Fast)?;
+        let embedding = emb
+            .into_iter()
+            .next()
+            .ok_or(PolicyError::Model("empty prefill".into()))?;
+        Ok(Box::new(MicroPrefilled {
+            vla: self,
+            item,
+            cache,
+            last,
+            embedding,
+            prefill_ms: t.elapsed().as_secs_f64() * 1e3,
+        }))
+    }
+
+    fn plan_batch(
+        &self,
+        ctxs: &[Context],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<Vec<Result<BatchPlan, PolicyError>>, PolicyError> {
+        self.plan_many(ctxs, mode, opts, 32)
+    }
+}
