@@ -246,21 +246,10 @@ fn json<T: Serialize>(v: &T, dir: &Path) -> Result<Vec<u8>, EvalError> {
     })
 }
 
-/// Temp file in the same directory, then rename.
+/// Writes through the one atomic-write rule (`gvla_data::write_atomic`), errors naming the file.
 pub(crate) fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), EvalError> {
-    let io = |source| EvalError::Io {
+    gvla_data::write_atomic(path, bytes).map_err(|e| EvalError::Io {
         path: path.to_path_buf(),
-        source,
-    };
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
-    std::io::Write::write_all(&mut tmp, bytes).map_err(io)?;
-    // Temp files are created 0600; a report is an ordinary readable file.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o644)).map_err(io)?;
-    }
-    tmp.persist(path).map_err(|e| io(e.error))?;
-    Ok(())
+        source: std::io::Error::other(e.to_string()),
+    })
 }
