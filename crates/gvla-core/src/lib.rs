@@ -9,6 +9,7 @@
 mod context;
 mod error;
 mod facts;
+mod fallback;
 mod hash;
 mod horizons;
 mod long_tail;
@@ -23,6 +24,7 @@ pub use facts::{
     AgentFact, EventKind, LeadFact, LightFact, LightState, Maneuver, ObstacleFact, PedestrianFact,
     SceneFacts,
 };
+pub use fallback::slow_or_fallback;
 pub use hash::fnv1a64;
 pub use horizons::Horizons;
 pub use long_tail::LongTail;

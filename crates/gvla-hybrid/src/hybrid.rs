@@ -217,7 +217,8 @@ impl HybridPolicy {
     }
 
     /// The slow route: optionally the fast plan first, then the slow path under the
-    /// deadline; on deadline, unparseable text or a slow-model error, the fast plan.
+    /// deadline; on deadline, unparseable text or a slow-model error, the fast plan (the
+    /// fallback rule of `gvla_core::slow_or_fallback`, applied to plans).
     fn run_slow(
         &self,
         ctx: &Context,

@@ -93,8 +93,8 @@ pub(crate) fn score_chunk(
                     row.reasoning = s.plan.reasoning.clone();
                     row.slow_parsed = Some(true);
                 }
-                // The hybrid's rule: a slow output that does not parse falls back to the
-                // fast plan, after paying for the attempt.
+                // gvla_core::slow_or_fallback's rule: a slow output that does not parse
+                // falls back to the fast plan, after paying for the attempt.
                 Err(PolicyError::Unparseable { text, .. }) => {
                     unparseable += 1;
                     // Without base columns (slow-only run) `merge_slow` applies the fallback.

@@ -84,7 +84,8 @@ pub fn merge_slow(
                 r.slow_latency_ms = s.slow_latency_ms;
                 r.slow_waypoints = s.slow_waypoints.clone();
             }
-            // An unparseable slow output: the fast plan, after paying for the attempt.
+            // An unparseable slow output: the fast plan, after paying for the attempt
+            // (gvla_core::slow_or_fallback's rule).
             None => {
                 r.slow_ade = Some(r.base_ade);
                 r.slow_latency_ms = s.slow_latency_ms.map(|l| l + r.base_latency_ms);

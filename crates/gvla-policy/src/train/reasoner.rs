@@ -17,7 +17,7 @@ use crate::train::run::{run_job, Job};
 use crate::train::validate::Selection;
 use crate::vla::micro_vla::{MicroVla, WEIGHTS_FILE};
 use candle_core::Device;
-use gvla_core::{Horizons, Progress, Waypoint};
+use gvla_core::{Horizons, LongTail, Progress, Waypoint};
 use gvla_data::{Decision, ScoredDecision};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -30,8 +30,6 @@ use std::path::Path;
 pub struct ReasonerConfig {
     /// Loop settings; the network shape is always the base checkpoint's.
     pub train: TrainConfig,
-    /// Decisions with base ADE at or above this quantile form the long tail.
-    pub long_tail_quantile: f64,
     /// Copies of each long-tail chain-of-thought example per epoch.
     pub long_tail_repeat: usize,
     /// Share of ordinary decisions that also get a chain-of-thought example.
@@ -60,7 +58,6 @@ impl ReasonerConfig {
                 warmup_steps: 30,
                 ..TrainConfig::full()
             },
-            long_tail_quantile: 0.9,
             long_tail_repeat: 2,
             cot_ordinary_frac: 0.2,
             fast_frac: 0.1,
@@ -110,7 +107,7 @@ impl ReasonerConfig {
 }
 
 /// Base ADE per decision, from a scored table where given, else by running the base.
-fn base_ades(
+pub(crate) fn base_ades(
     base: &MicroVla,
     decisions: &[Decision],
     scored: Option<&[ScoredDecision]>,
@@ -162,14 +159,14 @@ pub struct LongTailReport {
 }
 
 /// The reasoner's training examples (see the module doc) and the mix in words; `ades` is
-/// the base ADE of each training decision, `thr` the long-tail threshold.
+/// the base ADE of each training decision, `thr` the long tail.
 #[allow(clippy::too_many_arguments)]
 fn reasoner_mix(
     cfg: &ReasonerConfig,
     seed: u64,
     train: &[Decision],
     ades: &[f64],
-    thr: f64,
+    thr: LongTail,
     tok: &Tokenizer,
     book: &Codebook,
     labeller: &dyn CotLabeller,
@@ -178,7 +175,7 @@ fn reasoner_mix(
     let mut examples: Vec<Example> = Vec::new();
     let (mut n_tail, mut n_cot, mut n_fast) = (0, 0, 0);
     for (i, (d, &e)) in train.iter().zip(ades).enumerate() {
-        let tail = e >= thr;
+        let tail = thr.contains(e);
         if tail || rng.random_bool(cfg.cot_ordinary_frac.clamp(0.0, 1.0)) {
             let ex = slow_example(i, d, &labeller.label(d), tok, book, cfg.cot_weight);
             let reps = if tail { cfg.long_tail_repeat.max(1) } else { 1 };
@@ -195,8 +192,8 @@ fn reasoner_mix(
         }
     }
     let mix = format!(
-        "{n_tail} long-tail decisions (base ADE >= {thr:.2} m, q{:.0}) with CoT x{}, {n_cot} ordinary with CoT, {n_fast} fast (l_b) examples; {} examples per epoch; labeller {}",
-        100.0 * cfg.long_tail_quantile, cfg.long_tail_repeat, examples.len(), labeller.name()
+        "{n_tail} long-tail decisions (base ADE >= eps_90 = {:.2} m) with CoT x{}, {n_cot} ordinary with CoT, {n_fast} fast (l_b) examples; {} examples per epoch; labeller {}",
+        thr.epsilon_90, cfg.long_tail_repeat, examples.len(), labeller.name()
     );
     (examples, mix)
 }
@@ -228,8 +225,10 @@ pub fn train_reasoner(
     };
     let horizons: Horizons = base.meta().horizons.clone();
     let ades = base_ades(&base, train, scored)?;
-    let thr = gvla_core::percentile(&ades, 100.0 * cfg.long_tail_quantile)
-        .ok_or_else(|| PolicyError::Input("base ADE contains NaN".into()))?;
+    // The curated long tail is THE long tail (gvla_core::LongTail): ε_90 of the base ADE over
+    // the training decisions, so curation, the reasoner's report and Table I agree.
+    let thr =
+        LongTail::fit(&ades).ok_or_else(|| PolicyError::Input("base ADE contains NaN".into()))?;
     let (tok, book) = (base.tokenizer().clone(), base.codebook().clone());
     let (examples, mix) = reasoner_mix(cfg, tcfg.seed, train, &ades, thr, &tok, &book, labeller);
     tracing::info!("reasoner mix: {mix}");
@@ -271,7 +270,7 @@ pub fn train_reasoner(
         stop_after: None,
         selection: cfg.select_checkpoint.then_some(Selection {
             base_ade: val_base.clone(),
-            threshold: thr,
+            long_tail: thr,
         }),
     };
     let report = run_job(job, out, progress, true)?;
@@ -288,16 +287,18 @@ pub fn train_reasoner(
 fn validation_subset(
     base: &MicroVla,
     val: &[Decision],
-    thr: f64,
+    thr: LongTail,
     max: usize,
 ) -> Result<(Vec<Decision>, Vec<f64>), PolicyError> {
     let ades = base_ades(base, val, None)?;
     let tail: Vec<usize> = (0..val.len())
-        .filter(|&i| ades[i] >= thr)
+        .filter(|&i| thr.contains(ades[i]))
         .take(max / 2)
         .collect();
     let rest = max.saturating_sub(tail.len());
-    let other = (0..val.len()).filter(|&i| ades[i] < thr).take(rest);
+    let other = (0..val.len())
+        .filter(|&i| !thr.contains(ades[i]))
+        .take(rest);
     let mut idx: Vec<usize> = tail.iter().copied().chain(other).collect();
     idx.sort_unstable();
     Ok((
@@ -315,26 +316,25 @@ fn long_tail(
     val: &[Decision],
     items: &[crate::inputs::Prepared],
     future: &[Vec<Waypoint>],
-    thr: f64,
+    thr: LongTail,
 ) -> Result<LongTailReport, PolicyError> {
     let rows = |vla: &MicroVla, mode: Mode| -> Result<Vec<Option<f64>>, PolicyError> {
         crate::train::validate::val_rows(vla, items, future, mode)
     };
-    // An unparseable slow output falls back to the base plan (the hybrid's rule).
     let s: Vec<f64> = rows(reasoner, Mode::Slow)?
         .into_iter()
         .zip(b)
-        .map(|(s, b)| s.unwrap_or(*b))
+        .map(|(s, &b)| gvla_core::slow_or_fallback(s, b))
         .collect();
     let rf: Vec<f64> = rows(reasoner, Mode::Fast)?
         .into_iter()
         .map(|a| a.unwrap_or(f64::NAN))
         .collect();
-    let idx: Vec<usize> = (0..b.len()).filter(|&i| b[i] >= thr).collect();
+    let idx: Vec<usize> = (0..b.len()).filter(|&i| thr.contains(b[i])).collect();
     let mean_at = |v: &[f64]| idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len().max(1) as f64;
     Ok(LongTailReport {
         n: idx.len(),
-        threshold_ade: thr,
+        threshold_ade: thr.epsilon_90,
         base_ade: mean_at(b),
         slow_ade: mean_at(&s),
         reasoner_fast_ade: mean_at(&rf),

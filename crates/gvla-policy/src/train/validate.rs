@@ -17,8 +17,8 @@ use std::path::Path;
 pub(crate) struct Selection {
     /// The base policy's ADE on each validation item.
     pub base_ade: Vec<f64>,
-    /// Long tail = base ADE ≥ this (ε_90 of the training decisions).
-    pub threshold: f64,
+    /// The long tail (ε_90 of the training decisions).
+    pub long_tail: gvla_core::LongTail,
 }
 
 impl Selection {
@@ -27,7 +27,7 @@ impl Selection {
         let s: Vec<f64> = slow
             .iter()
             .zip(&self.base_ade)
-            .map(|(s, b)| s.unwrap_or(*b))
+            .map(|(s, &b)| gvla_core::slow_or_fallback(*s, b))
             .collect();
         let parsed = slow.iter().filter(|s| s.is_some()).count() as f64 / slow.len().max(1) as f64;
         let ratio = |keep: &dyn Fn(usize) -> bool| {
@@ -39,7 +39,7 @@ impl Selection {
                 sum(&s) / sum(&self.base_ade).max(1e-9)
             }
         };
-        let tail = ratio(&|i| self.base_ade[i] >= self.threshold);
+        let tail = ratio(&|i| self.long_tail.contains(self.base_ade[i]));
         let all = ratio(&|_| true);
         (0.5 * tail + 0.5 * all, s, parsed)
     }
