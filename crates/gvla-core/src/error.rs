@@ -13,6 +13,12 @@ pub enum CoreError {
     },
     #[error("{field}: non-finite value at index {index}")]
     NonFinite { field: &'static str, index: usize },
+    #[error("{field}: value at index {index} is beyond ±{bound}")]
+    OutOfRange {
+        field: &'static str,
+        index: usize,
+        bound: f64,
+    },
     #[error("invalid horizons: {0}")]
     Horizons(String),
     #[error("image: {0}")]

@@ -18,7 +18,7 @@ mod progress;
 mod resample;
 mod se2;
 
-pub use context::Context;
+pub use context::{Context, MAX_HISTORY_ABS};
 pub use error::CoreError;
 pub use facts::{
     AgentFact, EventKind, LeadFact, LightFact, LightState, Maneuver, ObstacleFact, PedestrianFact,

@@ -2,6 +2,10 @@
 //! directory is written, fsynced, given mode 0644 (unix) and renamed over the target, then
 //! the directory is fsynced (best effort). A crash or error never leaves a half-written file
 //! under the final name, and the rename survives a power loss where the filesystem allows.
+//!
+//! A process killed mid-write leaves its temp file (`.tmp-<pid>-…`); the commands that
+//! write into a directory call [`remove_stale_temps`] on their next run, which removes the
+//! temp files of processes that are gone (never those of a live writer beside it).
 
 use crate::DataError;
 use std::io::Write;
@@ -25,8 +29,9 @@ where
         _ => Path::new("."),
     };
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    let prefix = format!("{TEMP_PREFIX}{}-", std::process::id());
     let mut tmp = tempfile::Builder::new()
-        .prefix(".tmp-")
+        .prefix(&prefix)
         .tempfile_in(dir)
         .map_err(|e| DataError::io(dir, e))?;
     fill(tmp.as_file_mut())?;
@@ -53,6 +58,60 @@ where
 fn sync_dir(dir: &Path) {
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
+    }
+}
+
+/// Name prefix of [`write_atomic`]'s temp files (then the writer's pid and a dash).
+const TEMP_PREFIX: &str = ".tmp-";
+
+/// Temp files without a readable pid (or where liveness cannot be checked) count as stale
+/// after this long: no atomic write takes a day.
+const STALE_AFTER: std::time::Duration = std::time::Duration::from_secs(24 * 3600);
+
+/// Removes the temp files that killed [`write_atomic`] calls left in `dir` (not its
+/// subdirectories); returns how many. A temp file whose writer is still running (its pid
+/// is alive, checked through `/proc` where there is one) is kept. A missing `dir` has none.
+pub fn remove_stale_temps(dir: &Path) -> Result<usize, DataError> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(DataError::io(dir, e)),
+    };
+    let mut removed = 0;
+    for entry in entries {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        let name = entry.file_name();
+        let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(TEMP_PREFIX)) else {
+            continue;
+        };
+        let meta = entry
+            .metadata()
+            .map_err(|e| DataError::io(entry.path(), e))?;
+        if !meta.is_file() || !is_stale(rest, &meta) {
+            continue;
+        }
+        match std::fs::remove_file(entry.path()) {
+            Ok(()) => removed += 1,
+            // Its writer finished (renamed it) between the listing and now.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(DataError::io(entry.path(), e)),
+        }
+    }
+    Ok(removed)
+}
+
+/// Whether the temp file named `.tmp-<rest>` belongs to no running writer.
+fn is_stale(rest: &str, meta: &std::fs::Metadata) -> bool {
+    let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
+    let proc_fs = Path::new("/proc/self").exists();
+    match pid {
+        Some(pid) if pid == std::process::id() => false,
+        Some(pid) if proc_fs => !Path::new(&format!("/proc/{pid}")).exists(),
+        _ => meta
+            .modified()
+            .ok()
+            .and_then(|m| m.elapsed().ok())
+            .is_some_and(|age| age > STALE_AFTER),
     }
 }
 
@@ -84,5 +143,20 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[test]
+    fn stale_temps_of_dead_writers_are_removed_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        // Above any pid_max Linux allows: this writer is gone.
+        let dead = dir.path().join(".tmp-4294967294-abc");
+        std::fs::write(&dead, b"half").unwrap();
+        let mine = dir.path().join(format!(".tmp-{}-xyz", std::process::id()));
+        std::fs::write(&mine, b"writing").unwrap();
+        let other = dir.path().join("keep.parquet");
+        std::fs::write(&other, b"data").unwrap();
+        assert_eq!(remove_stale_temps(dir.path()).unwrap(), 1);
+        assert!(!dead.exists() && mine.exists() && other.exists());
+        assert_eq!(remove_stale_temps(&dir.path().join("absent")).unwrap(), 0);
     }
 }

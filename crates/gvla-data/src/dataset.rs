@@ -94,6 +94,8 @@ pub fn write_dataset(
     }
     check_rows(&dir.join(DECISIONS_FILE), meta, decisions)?;
     std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    // Temp files of an earlier, killed write (`gvla sim`, `gvla data import`) go first.
+    crate::atomic::remove_stale_temps(dir)?;
     let meta_path = dir.join(META_FILE);
     let table_path = dir.join(DECISIONS_FILE);
     let meta_json = serde_json::to_vec_pretty(meta).map_err(|e| DataError::Json {
@@ -136,6 +138,63 @@ fn check_rows(path: &Path, meta: &DatasetMeta, decisions: &[Decision]) -> Result
         }
         if !d.t_s.is_finite() {
             return Err(err("t_s", format!("non-finite time {}", d.t_s)));
+        }
+    }
+    check_against_meta(path, meta, decisions)
+}
+
+/// `meta.json`'s counts, region and image size must describe the table: a reader trusts
+/// them (e.g. the image size a policy was trained for), so a mismatch is refused naming
+/// the field, on write and on read.
+fn check_against_meta(
+    path: &Path,
+    meta: &DatasetMeta,
+    decisions: &[Decision],
+) -> Result<(), DataError> {
+    let meta_path = path.with_file_name(META_FILE);
+    let scenes: std::collections::BTreeSet<&str> =
+        decisions.iter().map(|d| d.scene_id.as_str()).collect();
+    if scenes.len() != meta.scenes {
+        return Err(DataError::schema(
+            &meta_path,
+            format!(
+                "`scenes` is {}, but {} holds decisions of {} scenes",
+                meta.scenes,
+                DECISIONS_FILE,
+                scenes.len()
+            ),
+        ));
+    }
+    let (w, h) = (meta.image_width, meta.image_height);
+    for (row, d) in decisions.iter().enumerate() {
+        let err = |column: &str, message: String| DataError::Row {
+            path: path.into(),
+            row,
+            column: column.into(),
+            message,
+        };
+        if meta.region != "mixed" && d.region != meta.region {
+            return Err(err(
+                "region",
+                format!(
+                    "`{}`, but meta.json's `region` is `{}`",
+                    d.region, meta.region
+                ),
+            ));
+        }
+        let dims = image::ImageReader::new(std::io::Cursor::new(&d.image_png))
+            .with_guessed_format()
+            .ok()
+            .and_then(|r| r.into_dimensions().ok());
+        match dims {
+            Some(dims) if dims == (w, h) => {}
+            Some((iw, ih)) => {
+                return Err(err(
+                    "image_png",
+                    format!("{iw}×{ih} image, but meta.json's image size is {w}×{h}"),
+                ))
+            }
+            None => return Err(err("image_png", "not a PNG or JPEG image".into())),
         }
     }
     Ok(())
@@ -202,7 +261,8 @@ fn to_batch(
 }
 
 /// Reads a dataset directory: checks `meta.json` (schema version, horizons), the Parquet
-/// schema and every row (waypoint counts, finite values, facts JSON).
+/// schema and every row (waypoint counts, finite values, facts JSON), and that meta.json's
+/// `scenes`, `region` and image size describe the table.
 pub fn load_decisions(dir: &Path) -> Result<Dataset, DataError> {
     let meta_path = dir.join(META_FILE);
     if !meta_path.exists() {
@@ -225,6 +285,7 @@ pub fn load_decisions(dir: &Path) -> Result<Dataset, DataError> {
             format!("{} rows, but meta.json says {}", out.len(), meta.decisions),
         ));
     }
+    check_against_meta(&path, &meta, &out)?;
     Ok(Dataset {
         meta,
         decisions: out,

@@ -8,10 +8,18 @@
 //! ```
 //!
 //! Everything is parsed and checked before anything is written; the first bad row aborts the
-//! import with an error naming the file and line, and leaves no output behind.
+//! import with an error naming the file and line, and leaves no output behind. Frame paths
+//! are contained in their scene folder (see `import/frames.rs`); every listed frame is
+//! checked, used or not. A scene too short for one decision (history + future) is an
+//! error, so `meta.json`'s `scenes` always counts scenes that have decisions.
+
+mod frames;
+
+pub use frames::MAX_FRAME_BYTES;
 
 use crate::decision::{decode_image, encode_png};
 use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo, SCHEMA_VERSION};
+use frames::{csv_err, Frame};
 use gvla_core::{sample_decisions, Horizons, Maneuver, Pose, PoseLog, SceneFacts};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -49,14 +57,6 @@ impl Default for ImportConfig {
 struct SceneMeta {
     region: Option<String>,
     tags: Option<serde_json::Value>,
-}
-
-fn csv_err(path: &Path, line: usize, message: impl Into<String>) -> DataError {
-    DataError::Csv {
-        path: path.into(),
-        line,
-        message: message.into(),
-    }
 }
 
 /// Reads a CSV with exactly the given header; returns (line number, fields) per data row.
@@ -150,54 +150,15 @@ fn read_poses(path: &Path) -> Result<PoseLog, DataError> {
     PoseLog::new(ts, poses).map_err(|e| csv_err(path, rows.len() + 1, e.to_string()))
 }
 
-struct Frame {
-    t: f64,
-    line: usize,
-    path: PathBuf,
-}
-
 fn read_frames(path: &Path, scene_dir: &Path) -> Result<Vec<Frame>, DataError> {
     let rows = read_csv(path, &["t", "path"])?;
-    let mut out: Vec<Frame> = Vec::with_capacity(rows.len());
-    for (line, f) in rows {
-        let t = number(path, line, "t", &f[0])?;
-        if out.last().is_some_and(|p| t <= p.t) {
-            return Err(csv_err(
-                path,
-                line,
-                format!("t = {t} is not after the previous row"),
-            ));
-        }
-        if f[1].is_empty() {
-            return Err(csv_err(path, line, "empty `path`"));
-        }
-        out.push(Frame {
-            t,
-            line,
-            path: scene_dir.join(&f[1]),
-        });
-    }
-    if out.is_empty() {
-        return Err(csv_err(path, 2, "no frames"));
-    }
-    Ok(out)
+    frames::frames(path, scene_dir, rows, |line, s| number(path, line, "t", s))
 }
 
 fn load_frame(frames_csv: &Path, f: &Frame, cfg: &ImportConfig) -> Result<Vec<u8>, DataError> {
-    let bytes = std::fs::read(&f.path).map_err(|e| {
-        csv_err(
-            frames_csv,
-            f.line,
-            format!("frame {}: {e}", f.path.display()),
-        )
-    })?;
-    let img = decode_image(&bytes).map_err(|e| {
-        csv_err(
-            frames_csv,
-            f.line,
-            format!("frame {}: {e}", f.path.display()),
-        )
-    })?;
+    let bytes = frames::read(frames_csv, f)?;
+    let img = decode_image(&bytes)
+        .map_err(|e| csv_err(frames_csv, f.line, format!("frame `{}`: {e}", f.rel)))?;
     let img = image::imageops::resize(
         &img,
         cfg.image_width,
@@ -261,11 +222,22 @@ fn import_scene(
     let frames_csv = dir.join("frames.csv");
     let frames = read_frames(&frames_csv, dir)?;
     let (t0, grid) = log.resample(cfg.horizons.dt_s)?;
+    let windows = sample_decisions(&grid, t0, &cfg.horizons);
+    if windows.is_empty() {
+        let h = &cfg.horizons;
+        let need = (h.past_steps() + h.future_steps) as f64 * h.dt_s;
+        return Err(csv_err(
+            &dir.join("poses.csv"),
+            1,
+            format!(
+                "scene `{name}` is too short for one decision: {:.2} s of poses, a decision \
+                 needs about {need:.2} s (history + future); remove the scene or log more",
+                grid.len().saturating_sub(1) as f64 * h.dt_s
+            ),
+        ));
+    }
     let mut out = Vec::new();
-    for (k, w) in sample_decisions(&grid, t0, &cfg.horizons)
-        .into_iter()
-        .enumerate()
-    {
+    for (k, w) in windows.into_iter().enumerate() {
         let f = frames
             .iter()
             .min_by(|a, b| (a.t - w.t_s).abs().total_cmp(&(b.t - w.t_s).abs()))

@@ -15,6 +15,13 @@ use crate::mlp::{sigmoid, FlatMlp, MlpTensors};
 use crate::router::{Router, RouterInput, RouterKind, GOVERNOR_META};
 use crate::GovernorError;
 
+/// Largest hidden width h a governor may have: at the largest embedding dimension the
+/// first layer is then 134 M weights (0.5 GiB), the most a single-machine run allocates
+/// on purpose; beyond it an allocation would abort the process instead of erroring.
+pub const MAX_HIDDEN: usize = 8192;
+/// Largest embedding dimension d a governor accepts (the paper's d is 2560).
+pub const MAX_EMBEDDING_DIM: usize = 16384;
+
 /// Training settings; saved inside `governor.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -24,6 +24,7 @@ pub use calibrate::{
 pub use error::GovernorError;
 pub use governor::{
     CalibrationTarget, EpochLog, Governor, GovernorConfig, GovernorMeta, TrainReport,
+    MAX_EMBEDDING_DIM, MAX_HIDDEN,
 };
 pub use labels::{epsilon_90, labels};
 pub use mahalanobis::{Mahalanobis, MahalanobisConfig, MahalanobisStats};

@@ -20,7 +20,7 @@ use crate::roc::auroc;
 use crate::router::{check_labels, FitRouter};
 use crate::train_data::{Split, TrainData};
 use crate::vars::{probabilities, Vars};
-use crate::{calibrate_fpr, Calibration, GovernorError};
+use crate::{calibrate_fpr, Calibration, GovernorError, MAX_EMBEDDING_DIM, MAX_HIDDEN};
 
 fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
     let bad = |field, problem: &str| {
@@ -29,8 +29,8 @@ fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
             problem: problem.into(),
         })
     };
-    if cfg.hidden == 0 {
-        return bad("hidden", "must be ≥ 1");
+    if cfg.hidden == 0 || cfg.hidden > MAX_HIDDEN {
+        return bad("hidden", &format!("must be in 1..={MAX_HIDDEN}"));
     }
     if cfg.epochs == 0 || cfg.batch_size == 0 {
         return bad("epochs", "epochs and batch_size must be ≥ 1");
@@ -248,10 +248,13 @@ fn train_inner(
 /// A randomly initialised, untrained governor of the given shape (threshold 0.5): for
 /// latency benchmarks only, its scores mean nothing.
 pub fn untrained_governor(d: usize, hidden: usize, seed: u64) -> Result<Governor, GovernorError> {
-    if d == 0 || hidden == 0 {
+    if d == 0 || hidden == 0 || d > MAX_EMBEDDING_DIM || hidden > MAX_HIDDEN {
         return Err(GovernorError::Config {
             field: "hidden",
-            problem: "d and hidden must be ≥ 1".into(),
+            problem: format!(
+                "d must be in 1..={MAX_EMBEDDING_DIM} and hidden in 1..={MAX_HIDDEN} \
+                 (got d = {d}, hidden = {hidden})"
+            ),
         });
     }
     let nan = f64::NAN;

@@ -105,6 +105,12 @@ pub trait Prefilled: Send {
 /// A vision-language-action policy.
 pub trait Policy: Send + Sync {
     fn info(&self) -> PolicyInfo;
+    /// A digest of what determines this policy's outputs (e.g. its weights), where the
+    /// backend knows one: the provenance of resumable work. `None` (the default) makes
+    /// callers fall back to a digest of the policy's outputs on a probe input.
+    fn fingerprint(&self) -> Option<u64> {
+        None
+    }
     /// One complete call: prefill + decode in `mode`.
     fn plan(
         &self,

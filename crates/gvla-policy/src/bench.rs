@@ -116,7 +116,8 @@ pub struct LatencyBench {
     pub slow_fast_ratio: Option<f64>,
 }
 
-fn summarise(v: &[(f64, f64, f64, usize)], unparseable: usize) -> ModeLatency {
+/// Medians (and mean, spread) of single calls `(prefill, decode, total, generated tokens)`.
+pub(crate) fn summarise(v: &[(f64, f64, f64, usize)], unparseable: usize) -> ModeLatency {
     let col = |i: usize| -> Vec<f64> { v.iter().map(|r| [r.0, r.1, r.2][i]).collect() };
     let totals = col(2);
     let mean = gvla_core::mean(&totals).unwrap_or(0.0);

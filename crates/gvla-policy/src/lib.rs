@@ -5,6 +5,7 @@ mod baselines;
 mod bench;
 mod inputs;
 mod io;
+mod latent;
 mod model;
 mod score;
 mod select;
@@ -19,6 +20,12 @@ pub use api::{
 pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};
 pub use bench::{bench_latency, bench_train, LatencyBench, ModeLatency, TrainBench};
 pub use inputs::{batch_tensors, prepare, Prepared};
+pub use latent::bench::{bench_tiers, eval_tiers, TierAde, TierAdeRow, TierLatency};
+pub use latent::config::{LatentConfig, LatentTrainConfig, LATENT_FILE};
+pub use latent::policy::LatentVla;
+pub use latent::score::{score_latent, LatentScoreSummary};
+pub use latent::teacher::TeacherStats;
+pub use latent::train::{train_latent, LatentEpoch, LatentTrainReport};
 pub use model::net::{ForwardOut, KvCache, MicroVlaNet, ModelConfig};
 pub use model::ops::{layer_norm, softmax_last_dim};
 pub use model::params::Params;
@@ -32,7 +39,7 @@ pub use tokens::tokenizer::Tokenizer;
 pub use train::base::{codebook_ade, cv_ade, train_base};
 pub use train::config::{EpochReport, TrainConfig, TrainReport};
 pub use train::examples::decision_context;
-pub use train::reasoner::{train_reasoner, LongTailReport, ReasonerConfig};
+pub use train::reasoner::{base_ades, train_reasoner, LongTailReport, ReasonerConfig};
 pub use vla::micro_vla::{MicroVla, PolicyMeta};
 
 #[cfg(test)]

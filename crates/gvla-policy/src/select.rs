@@ -8,7 +8,7 @@ use gvla_core::Horizons;
 use std::path::Path;
 
 /// Opens a policy by spec: `constant-velocity` (or `cv`), a mean-trajectory `.json`
-/// file, or a micro VLA checkpoint directory. `horizons` are those of the data the policy
+/// file, or a micro VLA checkpoint directory (a latent student where it holds `latent.json`). `horizons` are those of the data the policy
 /// will plan on (a dataset's `meta.json`); only the constant-velocity baseline needs them,
 /// the other two carry their own.
 pub fn load_policy(spec: &str, horizons: &Horizons) -> Result<Box<dyn Policy>, PolicyError> {
@@ -16,7 +16,9 @@ pub fn load_policy(spec: &str, horizons: &Horizons) -> Result<Box<dyn Policy>, P
         "constant-velocity" | "cv" => Ok(Box::new(ConstantVelocity::new(horizons.clone()))),
         _ => {
             let p = Path::new(spec);
-            if p.is_dir() {
+            if p.is_dir() && p.join(crate::latent::config::LATENT_FILE).is_file() {
+                Ok(Box::new(crate::latent::policy::LatentVla::load(p)?))
+            } else if p.is_dir() {
                 Ok(Box::new(MicroVla::load(p)?))
             } else if p.extension().is_some_and(|e| e == "json") && p.is_file() {
                 Ok(Box::new(MeanTrajectory::load(p)?))

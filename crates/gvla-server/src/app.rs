@@ -3,6 +3,7 @@
 //! concurrency + queue is refused at once with 503, so the executor threads only move bytes.
 
 use crate::error::{error_response, ApiError};
+use crate::guard;
 use crate::metrics::Metrics;
 use crate::request::{build_context, parse_plan_request};
 use crate::response::{ErrorDetail, HealthBody, PlanResponse};
@@ -28,6 +29,8 @@ pub(crate) struct AppState {
     pub slots: Arc<Semaphore>,
     /// Workers: concurrency permits, held while a decision runs on the blocking pool.
     pub workers: Arc<Semaphore>,
+    /// Bodies being read (before admission): `max_uploads` permits.
+    pub uploads: Arc<Semaphore>,
 }
 
 impl AppState {
@@ -36,6 +39,7 @@ impl AppState {
         Self {
             slots: Arc::new(Semaphore::new(slots)),
             workers: Arc::new(Semaphore::new(config.max_concurrency)),
+            uploads: Arc::new(Semaphore::new(config.max_uploads)),
             hybrid,
             config,
             metrics: Metrics::default(),
@@ -60,7 +64,17 @@ pub(crate) fn router(state: Arc<AppState>) -> axum::Router {
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
+}
+
+async fn method_not_allowed() -> Response {
+    let detail = ErrorDetail {
+        code: "method_not_allowed",
+        message: "method not allowed on this endpoint (see /openapi.json)".into(),
+        field: None,
+    };
+    error_response(StatusCode::METHOD_NOT_ALLOWED, detail)
 }
 
 async fn not_found() -> Response {
@@ -94,7 +108,11 @@ async fn healthz(State(st): State<Arc<AppState>>) -> Response {
     axum::Json(body).into_response()
 }
 
-async fn metrics(State(st): State<Arc<AppState>>) -> Response {
+async fn metrics(State(st): State<Arc<AppState>>, headers: HeaderMap) -> Response {
+    if let Err(e) = guard::authorised(&st.config, &headers) {
+        st.metrics.request("metrics", "-", e.status().as_u16());
+        return e.into_response();
+    }
     st.metrics.request("metrics", "-", 200);
     let text = st.metrics.render(st.in_flight(), st.queued());
     (
@@ -116,6 +134,8 @@ async fn plan(State(st): State<Arc<AppState>>, headers: HeaderMap, body: Body) -
                 ApiError::Overloaded => st.metrics.rejection("overload"),
                 ApiError::TooLarge { .. } => st.metrics.rejection("body_too_large"),
                 ApiError::Timeout { .. } => st.metrics.rejection("timeout"),
+                ApiError::BodyTimeout { .. } => st.metrics.rejection("body_timeout"),
+                ApiError::Unauthorized => st.metrics.rejection("unauthorized"),
                 _ => {}
             }
             e.into_response()
@@ -142,21 +162,18 @@ async fn plan_inner(
     if declared.is_some_and(|n| n > cap as u64) {
         return ("-", Err(ApiError::TooLarge { limit: cap }));
     }
-    // Admission first, without waiting: an overloaded server answers in microseconds.
+    if let Err(e) = guard::authorised(&st.config, headers).and(guard::json_body(headers)) {
+        return ("-", Err(e));
+    }
+    // The body first, under its own timeout and outside admission: a slow upload holds an
+    // upload permit (bounded), never a slot that a ready request could use.
+    let bytes = match read_body(st, body, hard).await {
+        Ok(b) => b,
+        Err(e) => return ("-", Err(e)),
+    };
+    // Admission without waiting: an overloaded server answers in microseconds.
     let Ok(slot) = st.slots.clone().try_acquire_owned() else {
         return ("-", Err(ApiError::Overloaded));
-    };
-    let bytes = match tokio::time::timeout_at(hard, axum::body::to_bytes(body, cap)).await {
-        Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
-        Ok(Err(e)) if is_length_limit(&e) => return ("-", Err(ApiError::TooLarge { limit: cap })),
-        Ok(Err(e)) => {
-            let field = crate::request::FieldError {
-                field: "body".into(),
-                message: format!("cannot read body: {e}"),
-            };
-            return ("-", Err(ApiError::BadRequest(field)));
-        }
-        Ok(Ok(b)) => b,
     };
     let worker = match tokio::time::timeout_at(hard, st.workers.clone().acquire_owned()).await {
         Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
@@ -179,6 +196,34 @@ async fn plan_inner(
             Err(ApiError::Internal(format!("decision task failed: {e}"))),
         ),
         Ok(Ok(r)) => r,
+    }
+}
+
+/// Reads the body within `body_timeout_ms` (and the request's hard deadline), holding one
+/// of `max_uploads` permits meanwhile.
+async fn read_body(
+    st: &AppState,
+    body: Body,
+    hard: tokio::time::Instant,
+) -> Result<axum::body::Bytes, ApiError> {
+    let Ok(_upload) = st.uploads.clone().try_acquire_owned() else {
+        return Err(ApiError::Overloaded);
+    };
+    let body_ms = st.config.body_timeout_ms;
+    let cap = st.config.max_body_bytes;
+    let body_deadline = tokio::time::Instant::now() + Duration::from_millis(body_ms);
+    let until = body_deadline.min(hard);
+    match tokio::time::timeout_at(until, axum::body::to_bytes(body, cap)).await {
+        Err(_) if until == hard && hard < body_deadline => Err(ApiError::Timeout {
+            limit_ms: st.config.request_timeout_ms,
+        }),
+        Err(_) => Err(ApiError::BodyTimeout { limit_ms: body_ms }),
+        Ok(Err(e)) if is_length_limit(&e) => Err(ApiError::TooLarge { limit: cap }),
+        Ok(Err(e)) => Err(ApiError::BadRequest(crate::request::FieldError {
+            field: "body".into(),
+            message: format!("cannot read body: {e}"),
+        })),
+        Ok(Ok(b)) => Ok(b),
     }
 }
 

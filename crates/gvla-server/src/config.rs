@@ -19,6 +19,21 @@ pub struct ServerConfig {
     pub shutdown_grace_ms: u64,
     /// History length and horizons the policy expects.
     pub horizons: Horizons,
+    /// A client must send a request's complete headers within this; else the connection
+    /// is closed (slow-loris clients never reach a handler).
+    pub header_timeout_ms: u64,
+    /// A `/v1/plan` body must arrive completely within this (at the 8 MiB cap a minimum
+    /// rate of ~0.8 MiB/s); else 408. Bodies are read *before* an admission slot is
+    /// taken, so a slow upload never holds a slot that a ready request could use.
+    pub body_timeout_ms: u64,
+    /// Bodies being read at once; beyond it, 503 (bounds the memory slow uploads hold).
+    pub max_uploads: usize,
+    /// Open connections; further clients wait in the listen backlog.
+    pub max_connections: usize,
+    /// Where set, `/v1/plan` and `/metrics` need `Authorization: Bearer <token>` (401
+    /// otherwise); `/healthz` and `/openapi.json` stay open for probes.
+    #[serde(skip_serializing)]
+    pub auth_token: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -30,6 +45,11 @@ impl Default for ServerConfig {
             request_timeout_ms: 30_000,
             shutdown_grace_ms: 30_000,
             horizons: Horizons::default(),
+            header_timeout_ms: 5_000,
+            body_timeout_ms: 10_000,
+            max_uploads: 64,
+            max_connections: 256,
+            auth_token: None,
         }
     }
 }

@@ -25,9 +25,23 @@ pub enum ServerError {
 #[derive(Debug)]
 pub(crate) enum ApiError {
     BadRequest(FieldError),
-    TooLarge { limit: usize },
+    TooLarge {
+        limit: usize,
+    },
     Overloaded,
-    Timeout { limit_ms: u64 },
+    Timeout {
+        limit_ms: u64,
+    },
+    /// The body did not arrive within `body_timeout_ms` (a slow or stalled upload).
+    BodyTimeout {
+        limit_ms: u64,
+    },
+    /// `Content-Type` is set and is not JSON.
+    UnsupportedMediaType {
+        found: String,
+    },
+    /// No or a wrong bearer token where the server has one.
+    Unauthorized,
     Internal(String),
 }
 
@@ -38,6 +52,9 @@ impl ApiError {
             ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Overloaded => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Timeout { .. } => StatusCode::GATEWAY_TIMEOUT,
+            ApiError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+            ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -60,6 +77,21 @@ impl ApiError {
                 format!("request did not complete within {limit_ms} ms"),
                 None,
             ),
+            ApiError::BodyTimeout { limit_ms } => (
+                "body_timeout",
+                format!("request body did not arrive within {limit_ms} ms"),
+                Some("body".to_string()),
+            ),
+            ApiError::UnsupportedMediaType { found } => (
+                "unsupported_media_type",
+                format!("Content-Type is {found:?}; send application/json"),
+                None,
+            ),
+            ApiError::Unauthorized => (
+                "unauthorized",
+                "missing or wrong `Authorization: Bearer <token>`".to_string(),
+                None,
+            ),
             ApiError::Internal(m) => ("internal", m, None),
         };
         ErrorDetail {
@@ -78,10 +110,15 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
         let overloaded = matches!(self, ApiError::Overloaded);
+        let unauthorized = matches!(self, ApiError::Unauthorized);
         let mut resp = error_response(status, self.detail());
         if overloaded {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        }
+        if unauthorized {
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         resp
     }

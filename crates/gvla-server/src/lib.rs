@@ -6,7 +6,9 @@
 
 mod app;
 mod config;
+mod conn;
 mod error;
+mod guard;
 mod metrics;
 mod request;
 mod response;

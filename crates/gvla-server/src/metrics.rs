@@ -207,7 +207,13 @@ fn render_refusals(o: &mut String, s: &State) {
         "counter",
         "Requests refused before planning, by reason.",
     );
-    for reason in ["overload", "body_too_large", "timeout"] {
+    for reason in [
+        "overload",
+        "body_too_large",
+        "timeout",
+        "body_timeout",
+        "unauthorized",
+    ] {
         let n = s.rejections.get(reason).copied().unwrap_or(0);
         let _ = writeln!(o, "gvla_rejections_total{{reason=\"{reason}\"}} {n}");
     }

@@ -2,7 +2,7 @@
 //! names the field (JSON pointer style, e.g. `history[3][1]`) so a client can fix it.
 
 use base64::Engine;
-use gvla_core::{Context, Horizons, Waypoint};
+use gvla_core::{Context, Horizons, Waypoint, MAX_HISTORY_ABS};
 use gvla_hybrid::RouteMode;
 use serde_json::{Map, Value};
 use std::time::Duration;
@@ -110,9 +110,15 @@ fn parse_history(obj: &Map<String, Value>, expected: usize) -> Result<Vec<Waypoi
             }
             let mut v = [0.0f64; 3];
             for (j, x) in xs.iter().enumerate() {
-                v[j] = x.as_f64().filter(|f| f.is_finite()).ok_or_else(|| {
-                    field_err(format!("history[{i}][{j}]"), "expected a finite number")
-                })?;
+                v[j] = x
+                    .as_f64()
+                    .filter(|f| f.is_finite() && f.abs() <= MAX_HISTORY_ABS)
+                    .ok_or_else(|| {
+                        field_err(
+                            format!("history[{i}][{j}]"),
+                            format!("expected a finite number within ±{MAX_HISTORY_ABS}"),
+                        )
+                    })?;
             }
             Ok(Waypoint::new(v[0], v[1], v[2]))
         })

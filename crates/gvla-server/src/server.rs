@@ -1,6 +1,7 @@
 //! `Server`, `ServerBuilder`, `ServerHandle`: bind, serve, and drain on shutdown.
 
 use crate::app::{router, AppState};
+use crate::conn::{serve, ConnLimits};
 use crate::{ServerConfig, ServerError};
 use gvla_hybrid::HybridPolicy;
 use std::future::Future;
@@ -44,6 +45,19 @@ impl ServerBuilder {
                 "max_body_bytes and request_timeout_ms must be > 0".into(),
             ));
         }
+        if c.header_timeout_ms == 0 || c.body_timeout_ms == 0 {
+            return Err(ServerError::Config(
+                "header_timeout_ms and body_timeout_ms must be > 0".into(),
+            ));
+        }
+        if c.max_uploads == 0 || c.max_connections == 0 {
+            return Err(ServerError::Config(
+                "max_uploads and max_connections must be >= 1".into(),
+            ));
+        }
+        if c.auth_token.as_deref().is_some_and(|t| t.trim().is_empty()) {
+            return Err(ServerError::Config("auth_token is empty".into()));
+        }
         c.horizons
             .validate()
             .map_err(|e| ServerError::Config(e.to_string()))?;
@@ -55,43 +69,27 @@ impl ServerBuilder {
             })?;
         let local_addr = listener.local_addr()?;
         let grace = Duration::from_millis(self.config.shutdown_grace_ms);
+        let limits = ConnLimits {
+            header_timeout: Duration::from_millis(self.config.header_timeout_ms),
+            max_connections: self.config.max_connections,
+        };
+        if !local_addr.ip().is_loopback() {
+            tracing::warn!(
+                %local_addr,
+                auth = self.config.auth_token.is_some(),
+                "listening on a non-loopback address: anyone who can reach it can plan \
+                 (set --auth-token-file, and put TLS in front; see docs/server.md)"
+            );
+        }
         let app = router(Arc::new(AppState::new(self.hybrid, self.config)));
         let (tx, rx) = watch::channel(false);
-        let task = tokio::spawn(serve(listener, app, rx, grace));
+        let task = tokio::spawn(serve(listener, app, rx, grace, limits));
         tracing::info!(%local_addr, "gvla server listening");
         Ok(ServerHandle {
             local_addr,
             shutdown: tx,
             task,
         })
-    }
-}
-
-async fn wait_for_signal(mut rx: watch::Receiver<bool>) {
-    // An Err means the handle was dropped: shut down as well.
-    let _ = rx.wait_for(|stop| *stop).await;
-}
-
-async fn serve(
-    listener: tokio::net::TcpListener,
-    app: axum::Router,
-    rx: watch::Receiver<bool>,
-    grace: Duration,
-) -> Result<(), ServerError> {
-    let server = axum::serve(listener, app).with_graceful_shutdown(wait_for_signal(rx.clone()));
-    let grace_expired = async move {
-        wait_for_signal(rx).await;
-        tokio::time::sleep(grace).await;
-    };
-    tokio::select! {
-        r = server => {
-            tracing::info!("gvla server drained");
-            r.map_err(ServerError::Io)
-        }
-        () = grace_expired => {
-            tracing::warn!(?grace, "shutdown grace elapsed with requests still in flight");
-            Ok(())
-        }
     }
 }
 

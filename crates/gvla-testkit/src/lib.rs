@@ -84,6 +84,7 @@ fn scored_rows(
                 reasoning: None,
                 event: None,
                 slow_parsed: None,
+                ..ScoredDecision::default()
             })
         })
         .collect()

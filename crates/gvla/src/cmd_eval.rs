@@ -60,11 +60,11 @@ pub struct Args {
     #[arg(long, value_enum)]
     pub routed_latency: Option<RoutedLatencyArg>,
     /// Instead of --train/--test: a synthetic pair of N decisions in all (N/2 training,
-    /// N/2 shifted test) with embedding length --synthetic-d.
-    #[arg(long)]
+    /// N/2 shifted test) with embedding length --synthetic-d (N in 0..=2000000).
+    #[arg(long, value_parser = crate::bounds::rows())]
     pub synthetic: Option<usize>,
-    /// Embedding length of the --synthetic pair.
-    #[arg(long, default_value_t = 2560)]
+    /// Embedding length of the --synthetic pair (1..=16384).
+    #[arg(long, default_value_t = 2560, value_parser = crate::bounds::dim())]
     pub synthetic_d: usize,
     /// No progress bars or summary on stderr.
     #[arg(long, default_value_t = false)]
@@ -137,9 +137,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let cfg = config(&a)?;
     let (train, test) = tables(&a)?;
     let t_load = t0.elapsed().as_secs_f64();
+    // Every input is read before the governor is trained, and a trained governor is saved
+    // only after the evaluation succeeded: a failed run leaves no governor behind that
+    // looks like the output of a finished one.
+    let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<Vec<ScoredDecision>>> {
+        p.as_ref()
+            .map(|p| read_scored(p).with_context(|| format!("reading {}", p.display())))
+            .transpose()
+    };
+    let (us_val, de_cal) = (read(&a.us_val)?, read(&a.de_cal)?);
     let t1 = Instant::now();
-    let governor = match &a.governor {
-        Some(p) => Governor::load(p)?,
+    let (governor, trained) = match &a.governor {
+        Some(p) => (Governor::load(p)?, None),
         None => {
             let bars = crate::progress::progress(a.quiet);
             let (mut g, rep) = train_governor(&train, &GovernorConfig::default(), &*bars)?;
@@ -150,25 +159,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 (None, Some(p)) => format!("gvla eval --train {}", p.display()),
                 (None, None) => "gvla eval".into(),
             });
-            g.save(&a.out.join("governor"))?;
-            eprintln!(
-                "trained a governor (val AUROC {:.4}, epoch {}/{}); saved to {}",
-                rep.best_val_auroc,
-                rep.best_epoch,
-                rep.epochs_run,
-                a.out.join("governor").display()
-            );
-            g
+            (g, Some(rep))
         }
     };
     let t_gov = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
-    let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<Vec<ScoredDecision>>> {
-        p.as_ref()
-            .map(|p| read_scored(p).with_context(|| format!("reading {}", p.display())))
-            .transpose()
-    };
-    let (us_val, de_cal) = (read(&a.us_val)?, read(&a.de_cal)?);
     let data = CalibrationData {
         us_val: us_val.as_deref(),
         de_cal: de_cal.as_deref(),
@@ -176,6 +171,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let report = evaluate(&train, &test, &governor, &data, &cfg)?;
     let t_eval = t2.elapsed().as_secs_f64();
     let t3 = Instant::now();
+    if let Some(rep) = trained {
+        let dir = a.out.join("governor");
+        governor.save(&dir)?;
+        eprintln!(
+            "trained a governor (val AUROC {:.4}, epoch {}/{}); saved to {}",
+            rep.best_val_auroc,
+            rep.best_epoch,
+            rep.epochs_run,
+            dir.display()
+        );
+    }
     report.write(&a.out)?;
     let t_write = t3.elapsed().as_secs_f64();
     println!("{}", report.table_markdown());

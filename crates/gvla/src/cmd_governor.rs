@@ -41,8 +41,8 @@ pub struct TrainArgs {
     /// A GovernorConfig JSON; flags below override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Hidden width of the 3-layer MLP (default 256).
-    #[arg(long)]
+    /// Hidden width of the 3-layer MLP (default 256; 1..=8192).
+    #[arg(long, value_parser = crate::bounds::hidden())]
     pub hidden: Option<usize>,
     /// Maximum training epochs (early stopping on validation AUROC).
     #[arg(long)]
@@ -121,14 +121,15 @@ pub struct CalibrateArgs {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Embedding length of the timed governor.
-    #[arg(long, default_value_t = 2560)]
+    /// Embedding length of the timed governor (1..=16384).
+    #[arg(long, default_value_t = 2560, value_parser = crate::bounds::dim())]
     pub d: usize,
-    /// Hidden width of the timed governor.
-    #[arg(long, default_value_t = 256)]
+    /// Hidden width of the timed governor (1..=8192).
+    #[arg(long, default_value_t = 256, value_parser = crate::bounds::hidden())]
     pub hidden: usize,
-    /// Timed scoring calls.
-    #[arg(long, default_value_t = 2000)]
+    /// Timed scoring calls (1..=10000000).
+    #[arg(long, default_value_t = 2000,
+          value_parser = crate::bounds::size(1, crate::bounds::MAX_ITERS))]
     pub iters: usize,
     /// Decision latency the overhead is compared with, ms (Table I: π_b ≈ 3.5 s).
     #[arg(long, default_value_t = 3500.0)]
@@ -143,14 +144,14 @@ pub struct SynthArgs {
     /// Output Parquet file of synthetic scored decisions.
     #[arg(long)]
     pub out: PathBuf,
-    /// Synthetic training-region decisions.
-    #[arg(long, default_value_t = 8000)]
+    /// Synthetic training-region decisions (0..=2000000).
+    #[arg(long, default_value_t = 8000, value_parser = crate::bounds::rows())]
     pub n_train: usize,
-    /// Synthetic shifted test-region decisions.
-    #[arg(long, default_value_t = 4000)]
+    /// Synthetic shifted test-region decisions (0..=2000000).
+    #[arg(long, default_value_t = 4000, value_parser = crate::bounds::rows())]
     pub n_test: usize,
-    /// Embedding length.
-    #[arg(long, default_value_t = 64)]
+    /// Embedding length (1..=16384).
+    #[arg(long, default_value_t = 64, value_parser = crate::bounds::dim())]
     pub d: usize,
     /// Failure-signal strength in the embedding (0: none).
     #[arg(long, default_value_t = 1.0)]

@@ -18,6 +18,8 @@ pub enum ModeArg {
     Slow,
     /// Base and slow columns in one run.
     Both,
+    /// Latent columns (the student π_z at `--policy`), merged into the table given by `--merge`.
+    Latent,
 }
 
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,7 +37,7 @@ pub struct Args {
     /// Separate slow weights (θ_b ≠ θ_s); default: `--policy` answers l_s too.
     #[arg(long)]
     pub slow_policy: Option<String>,
-    /// Which columns to compute: fast (π_b), slow (π_s, with --merge) or both.
+    /// Which columns to compute: fast (π_b), slow (π_s, with --merge), both, or latent (π_z, with --merge).
     #[arg(long, value_enum, default_value = "fast")]
     pub mode: ModeArg,
     /// Decision dataset directory.
@@ -68,6 +70,10 @@ pub struct Args {
     /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
+    /// Discard the finished shards of an earlier, interrupted run (`<out>.parts/`) and
+    /// start over; without it they are resumed if their inputs match, else refused.
+    #[arg(long)]
+    pub fresh: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -88,6 +94,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.max > 0 {
         decisions.truncate(args.max);
     }
+    if args.mode == ModeArg::Latent {
+        return crate::cmd_latent::score(&args, &decisions, &meta.horizons);
+    }
     let policy = load_policy(&args.policy, &meta.horizons)?;
     let slow = args
         .slow_policy
@@ -98,6 +107,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ModeArg::Fast => ScoreMode::Fast,
         ModeArg::Slow => ScoreMode::Slow,
         ModeArg::Both => ScoreMode::Both,
+        ModeArg::Latent => anyhow::bail!("--mode latent is scored by cmd_latent::score"),
     };
     let mut opts = ScoreOptions {
         mode,
@@ -106,6 +116,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;
     let parts = PathBuf::from(format!("{}.parts", args.out.display()));
+    if args.fresh && parts.exists() {
+        std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
+    }
+    // Temp files a killed run left beside the table (the shards' are cleaned on resume).
+    let out_dir = args.out.parent().filter(|d| !d.as_os_str().is_empty());
+    gvla_data::remove_stale_temps(out_dir.unwrap_or(std::path::Path::new(".")))?;
     // In slow-only mode the slow policy is the one that runs.
     let (first, second) = match (mode, &slow) {
         (ScoreMode::Slow, Some(s)) => (s.as_ref(), None),

@@ -47,6 +47,17 @@ pub struct Args {
     /// How long in-flight requests may take to drain after Ctrl-C/SIGTERM, ms.
     #[arg(long, default_value_t = 30_000)]
     pub shutdown_grace_ms: u64,
+    /// A client must send a request's headers within this, ms (else the connection closes).
+    #[arg(long, default_value_t = 5_000)]
+    pub header_timeout_ms: u64,
+    /// A request body must arrive completely within this, ms (408 after); read before
+    /// the request takes an admission slot.
+    #[arg(long, default_value_t = 10_000)]
+    pub body_timeout_ms: u64,
+    /// A file holding a bearer token: `/v1/plan` and `/metrics` then need
+    /// `Authorization: Bearer <token>`. Strongly advised with a non-loopback --addr.
+    #[arg(long)]
+    pub auth_token_file: Option<PathBuf>,
     /// When a slow decision decodes its fast fallback plan: eager, lazy, or
     /// eager-under-deadline (eager only when the request has a deadline).
     #[arg(long, default_value = "eager-under-deadline", value_parser = ["eager", "lazy", "eager-under-deadline"])]
@@ -142,6 +153,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         request_timeout_ms: args.timeout_ms,
         max_body_bytes: args.max_body_bytes,
         shutdown_grace_ms: args.shutdown_grace_ms,
+        header_timeout_ms: args.header_timeout_ms,
+        body_timeout_ms: args.body_timeout_ms,
+        auth_token: read_token(args.auth_token_file.as_deref())?,
         ..ServerConfig::default()
     };
     if let Some(n) = args.max_concurrency {
@@ -149,6 +163,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     serve_until_signal(hybrid, server, &args.addr)?;
     Ok(())
+}
+
+/// The bearer token of `--auth-token-file` (surrounding whitespace trimmed; empty refused).
+fn read_token(path: Option<&Path>) -> anyhow::Result<Option<String>> {
+    let Some(p) = path else { return Ok(None) };
+    let text = std::fs::read_to_string(p)
+        .with_context(|| format!("reading --auth-token-file {}", p.display()))?;
+    let token = text.trim();
+    if token.is_empty() {
+        bail!("--auth-token-file {}: the file is empty", p.display());
+    }
+    Ok(Some(token.to_string()))
 }
 
 /// `n` decisions spread over the whole dataset (not just its first scene).

@@ -1,5 +1,6 @@
-//! `gvla train base|reasoner|mean`: train the fast base policy π_b, post-train the slow
-//! reasoner π_s from it, or fit the mean-trajectory baseline.
+//! `gvla train base|reasoner|latent|mean`: train the fast base policy π_b, post-train the slow
+//! reasoner π_s from it, distil the latent student π_z from that (`cmd_latent`), or fit the
+//! mean-trajectory baseline.
 
 use anyhow::Context as _;
 use clap::Subcommand;
@@ -63,6 +64,19 @@ pub enum TrainCmd {
         #[arg(long)]
         scored: Option<PathBuf>,
     },
+    /// Distil the latent student π_z (Fast-ThinkAct, issue 11) from a reasoner checkpoint.
+    Latent {
+        #[command(flatten)]
+        common: Common,
+        /// The textual reasoner (teacher) checkpoint directory.
+        #[arg(long)]
+        teacher: PathBuf,
+        /// M, latent reasoning steps (default: the preset's, 6).
+        #[arg(long)]
+        latents: Option<usize>,
+    },
+    /// Benchmark: latency and ADE of every tier (textual, answer-only, latent) in one run.
+    BenchLatent(crate::cmd_latent::BenchArgs),
     /// Fit the mean-trajectory baseline (writes a JSON file).
     Mean(Common),
     /// Benchmark: training-step throughput of a preset's network on synthetic batches.
@@ -101,7 +115,7 @@ pub enum TrainCmd {
 }
 
 /// The dataset's horizons (its `meta.json`) and its (train, validation) scene split.
-fn load_split(c: &Common) -> anyhow::Result<(Horizons, Vec<Decision>, Vec<Decision>)> {
+pub(crate) fn load_split(c: &Common) -> anyhow::Result<(Horizons, Vec<Decision>, Vec<Decision>)> {
     let Dataset { meta, decisions } = gvla_data::load_decisions(&c.data)
         .with_context(|| format!("loading {}", c.data.display()))?;
     let (train, val) = split_by_scene(decisions, c.val_frac, c.split_seed);
@@ -121,7 +135,7 @@ fn overlay<T: serde::de::DeserializeOwned + serde::Serialize>(
     crate::overlay::from_file(base, path.as_deref())
 }
 
-fn train_cfg(c: &Common, base: TrainConfig) -> anyhow::Result<TrainConfig> {
+pub(crate) fn train_cfg(c: &Common, base: TrainConfig) -> anyhow::Result<TrainConfig> {
     let mut cfg = overlay(base, &c.config)?;
     if let Some(e) = c.epochs {
         cfg.epochs = e;
@@ -148,6 +162,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             base,
             scored,
         } => reasoner(&c, &base, scored.as_deref())?,
+        TrainCmd::Latent {
+            common: c,
+            teacher,
+            latents,
+        } => crate::cmd_latent::train(&c, &teacher, latents)?,
+        TrainCmd::BenchLatent(a) => crate::cmd_latent::bench(&a)?,
         TrainCmd::Mean(c) => {
             let (horizons, train, _) = load_split(&c)?;
             let m = MeanTrajectory::fit(horizons, &train)?;

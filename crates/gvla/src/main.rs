@@ -2,16 +2,19 @@
 
 use clap::{Parser, Subcommand};
 
+mod bounds;
 mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
 mod cmd_governor;
+mod cmd_latent;
 mod cmd_score;
 mod cmd_serve;
 mod cmd_sim;
 mod cmd_train;
 mod demo;
 mod overlay;
+mod pipe;
 mod progress;
 
 // The default allocator costs 25–50% of training throughput (shared/notes).
@@ -50,6 +53,7 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    pipe::exit_quietly_on_broken_pipe();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()

@@ -20,6 +20,11 @@
 //! | `reasoning`       | utf8                  | yes   | the slow policy's chain of thought |
 //! | `event`           | utf8                  | yes   | generator event tag (reports only, never a router input) |
 //! | `slow_parsed`     | bool                  | yes   | whether the slow output parsed; false: the slow columns hold the fallback to the base plan; null where the slow policy never ran |
+//! | `latent_ade`      | float64               | yes   | ADE of the latent tier π_z (issue 11), metres; null where it never ran |
+//! | `latent_latency_ms` | float64             | yes   | wall time of a complete latent call (prefill, M latent steps, one parallel readout), ms |
+//! | `latent_waypoints` | list<float64>        | yes   | the latent plan, same layout as `base_waypoints` |
+//! | `latent_reasoning` | utf8                 | yes   | the verbalised latent reasoning; null where no verbalizer ran |
+//! | `latent_parsed`   | bool                  | yes   | whether the latent readout was finite; false: the latent columns hold the fallback to the base plan; null where the latent tier never ran |
 //!
 //! The first eight columns are required; the optional ones may be absent from the file
 //! altogether (they then read as `None`). Extra columns are ignored. Reading fails, naming
@@ -31,13 +36,15 @@
 //!
 //! The file is written by the Parquet core the decision table uses (snappy, a
 //! `gvla.schema_version` key in the file metadata); a table without the key predates it and
-//! reads as version 1.
+//! reads as version 1. The latent columns were added without a version bump on purpose:
+//! they are optional and additive, so a table written now still reads in a build that
+//! predates them (extra columns are ignored) and an older table reads here (they are `None`).
 
 mod read;
 mod write;
 
-pub use read::read_scored;
-pub use write::write_scored;
+pub use read::{read_scored, read_scored_shard};
+pub use write::{write_scored, write_scored_shard};
 
 use crate::table::{MissingVersion, TableFormat};
 use crate::DataError;
@@ -77,6 +84,21 @@ pub struct ScoredDecision {
     /// policy never ran (or the table predates the column).
     #[serde(default)]
     pub slow_parsed: Option<bool>,
+    /// ADE of the latent tier π_z, metres; `None` where it never ran (or an older table).
+    #[serde(default)]
+    pub latent_ade: Option<f64>,
+    /// Wall time of a complete latent call, ms.
+    #[serde(default)]
+    pub latent_latency_ms: Option<f64>,
+    #[serde(default)]
+    pub latent_waypoints: Option<Vec<Waypoint>>,
+    /// The verbalised latent reasoning, where a verbalizer ran.
+    #[serde(default)]
+    pub latent_reasoning: Option<String>,
+    /// Whether the latent readout parsed (was finite): `Some(false)` means the latent
+    /// columns hold the fallback to the base plan.
+    #[serde(default)]
+    pub latent_parsed: Option<bool>,
 }
 
 /// Share of `rows` whose slow output parsed, over the rows where the slow policy ran
@@ -171,6 +193,8 @@ pub fn validate_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataE
         check_ms(Some(r.base_latency_ms)).map_err(|p| bad("base_latency_ms", p))?;
         check_ms(r.slow_latency_ms).map_err(|p| bad("slow_latency_ms", p))?;
         check_ms(r.base_prefill_ms).map_err(|p| bad("base_prefill_ms", p))?;
+        check_ade("latent_ade", r.latent_ade).map_err(|p| bad("latent_ade", p))?;
+        check_ms(r.latent_latency_ms).map_err(|p| bad("latent_latency_ms", p))?;
         check_embedding(path, row, r, "embedding", &r.embedding, &mut emb_len)?;
         if let Some(s) = &r.scene_embedding {
             check_embedding(path, row, r, "scene_embedding", s, &mut scene_len)?;

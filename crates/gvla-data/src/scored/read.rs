@@ -14,6 +14,14 @@ use crate::DataError;
 
 /// Reads a scored-decisions table and checks it against the contract (module docs).
 pub fn read_scored(path: &Path) -> Result<Vec<ScoredDecision>, DataError> {
+    let rows = read_scored_shard(path)?;
+    validate_scored(path, &rows)?;
+    Ok(rows)
+}
+
+/// Reads a file of [`super::write_scored_shard`]: the table's columns and types, without
+/// the row contract (partial rows of a resumable scoring run).
+pub fn read_scored_shard(path: &Path) -> Result<Vec<ScoredDecision>, DataError> {
     let (schema, batches) = FORMAT.open(path)?;
     for column in REQUIRED {
         if schema.field_with_name(column).is_err() {
@@ -30,7 +38,6 @@ pub fn read_scored(path: &Path) -> Result<Vec<ScoredDecision>, DataError> {
         let cols = Columns::parse(path, &batch)?;
         cols.append_rows(path, rows.len(), &mut rows)?;
     }
-    validate_scored(path, &rows)?;
     Ok(rows)
 }
 
@@ -56,6 +63,16 @@ struct Columns<'a> {
     reasoning: Option<StrCol<'a>>,
     event: Option<StrCol<'a>>,
     slow_parsed: Option<BoolCol<'a>>,
+    latent: Latent<'a>,
+}
+
+/// The latent tier's optional columns (issue 11); absent in older tables.
+struct Latent<'a> {
+    ade: Option<F64Col<'a>>,
+    latency_ms: Option<F64Col<'a>>,
+    waypoints: Option<ListCol<'a>>,
+    reasoning: Option<StrCol<'a>>,
+    parsed: Option<BoolCol<'a>>,
 }
 
 fn wrong(path: &Path, column: &'static str, a: &dyn Array, expected: &'static str) -> ScoredError {
@@ -155,6 +172,7 @@ impl<'a> Columns<'a> {
             slow_parsed: opt("slow_parsed")
                 .then(|| get(path, b, "slow_parsed").and_then(|a| bool_of(path, a, "slow_parsed")))
                 .transpose()?,
+            latent: Latent::parse(path, b)?,
         })
     }
 
@@ -215,9 +233,78 @@ impl<'a> Columns<'a> {
                 slow_parsed: self
                     .slow_parsed
                     .and_then(|a| (!a.is_null(i)).then(|| a.value(i))),
-                decision_id,
+                ..ScoredDecision::default()
             });
+            if let Some(r) = out.last_mut() {
+                r.decision_id = decision_id;
+                self.latent.fill(path, row, i, r)?;
+            }
         }
+        Ok(())
+    }
+}
+
+impl<'a> Latent<'a> {
+    fn parse(path: &Path, b: &'a RecordBatch) -> Result<Self, ScoredError> {
+        let has = |c: &str| b.column_by_name(c).is_some();
+        let f = |c| get(path, b, c).and_then(|a| f64_of(path, a, c));
+        Ok(Self {
+            ade: has("latent_ade").then(|| f("latent_ade")).transpose()?,
+            latency_ms: has("latent_latency_ms")
+                .then(|| f("latent_latency_ms"))
+                .transpose()?,
+            waypoints: has("latent_waypoints")
+                .then(|| {
+                    get(path, b, "latent_waypoints").and_then(|a| {
+                        list_of(
+                            path,
+                            a,
+                            "latent_waypoints",
+                            &DataType::Float64,
+                            "list<float64>",
+                        )
+                    })
+                })
+                .transpose()?,
+            reasoning: has("latent_reasoning")
+                .then(|| {
+                    get(path, b, "latent_reasoning")
+                        .and_then(|a| str_of(path, a, "latent_reasoning"))
+                })
+                .transpose()?,
+            parsed: has("latent_parsed")
+                .then(|| {
+                    get(path, b, "latent_parsed").and_then(|a| bool_of(path, a, "latent_parsed"))
+                })
+                .transpose()?,
+        })
+    }
+
+    /// Sets row `i`'s latent fields (file row `row`) on `r`, whose id is already set.
+    fn fill(
+        &self,
+        path: &Path,
+        row: usize,
+        i: usize,
+        r: &mut ScoredDecision,
+    ) -> Result<(), ScoredError> {
+        let opt_f = |a: Option<F64Col>| a.and_then(|a| (!a.is_null(i)).then(|| a.value(i)));
+        r.latent_ade = opt_f(self.ade);
+        r.latent_latency_ms = opt_f(self.latency_ms);
+        r.latent_reasoning = self
+            .reasoning
+            .and_then(|a| (!a.is_null(i)).then(|| a.value(i).to_string()));
+        r.latent_parsed = self
+            .parsed
+            .and_then(|a| (!a.is_null(i)).then(|| a.value(i)));
+        r.latent_waypoints = opt_waypoints(
+            path,
+            row,
+            &r.decision_id,
+            "latent_waypoints",
+            self.waypoints,
+            i,
+        )?;
         Ok(())
     }
 }

@@ -27,6 +27,11 @@ fn row(i: usize, d: usize) -> ScoredDecision {
         reasoning: (i == 2).then(|| "a pedestrian steps out; yield".into()),
         event: (i == 2).then(|| "pedestrian".into()),
         slow_parsed: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(5)),
+        latent_ade: i.is_multiple_of(2).then_some(0.125 * i as f64),
+        latent_latency_ms: i.is_multiple_of(2).then_some(12.5),
+        latent_waypoints: (i == 2).then(|| vec![Waypoint::new(0.5, -0.25, 0.0); 24]),
+        latent_reasoning: (i == 4).then(|| "lead brakes; slow down".into()),
+        latent_parsed: i.is_multiple_of(2).then_some(!i.is_multiple_of(8)),
     }
 }
 
@@ -266,4 +271,30 @@ fn written_tables_carry_the_version_key() {
     assert!(kv
         .iter()
         .any(|k| k.key == "gvla.schema_version" && k.value.as_deref() == Some("1")));
+}
+
+#[test]
+fn latent_columns_round_trip_and_older_tables_read_as_absent() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("t.parquet");
+    let rows: Vec<_> = (0..9).map(|i| row(i, 3)).collect();
+    write_scored(&path, &rows).unwrap();
+    let back = read_scored(&path).unwrap();
+    assert_eq!(back, rows);
+    assert_eq!(back[2].latent_waypoints.as_ref().map(Vec::len), Some(24));
+    assert_eq!(back[8].latent_parsed, Some(false));
+    // A table written before the latent tier existed (only the required columns, as a
+    // build before issue 11 writes them): every latent field reads as None.
+    let old = dir.path().join("old.parquet");
+    write_raw(&old, raw_cols(vec![vec![1.0], vec![2.0]], vec![1.0, 2.0]));
+    for r in read_scored(&old).unwrap() {
+        assert!(r.latent_ade.is_none() && r.latent_latency_ms.is_none());
+        assert!(r.latent_waypoints.is_none() && r.latent_reasoning.is_none());
+        assert!(r.latent_parsed.is_none());
+    }
+    // A non-finite latent ADE is refused on write, naming the column.
+    let mut bad = rows[0].clone();
+    bad.latent_ade = Some(f64::NAN);
+    let e = write_scored(&dir.path().join("bad.parquet"), &[bad]).unwrap_err();
+    assert!(e.to_string().contains("latent_ade"), "{e}");
 }

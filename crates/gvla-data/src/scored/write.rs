@@ -69,8 +69,39 @@ fn waypoint_col<'a>(it: impl Iterator<Item = Option<&'a [Waypoint]>>) -> ArrayRe
     Arc::new(b.finish())
 }
 
+/// The latent tier's optional columns (issue 11).
+fn latent_cols(rows: &[ScoredDecision]) -> Vec<(&'static str, ArrayRef, bool)> {
+    vec![
+        (
+            "latent_ade",
+            f64_col(rows.iter().map(|r| r.latent_ade)),
+            true,
+        ),
+        (
+            "latent_latency_ms",
+            f64_col(rows.iter().map(|r| r.latent_latency_ms)),
+            true,
+        ),
+        (
+            "latent_waypoints",
+            waypoint_col(rows.iter().map(|r| r.latent_waypoints.as_deref())),
+            true,
+        ),
+        (
+            "latent_reasoning",
+            string_col(rows.iter().map(|r| r.latent_reasoning.as_deref())),
+            true,
+        ),
+        (
+            "latent_parsed",
+            bool_col(rows.iter().map(|r| r.latent_parsed)),
+            true,
+        ),
+    ]
+}
+
 fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
-    let cols: Vec<(&'static str, ArrayRef, bool)> = vec![
+    let mut cols: Vec<(&'static str, ArrayRef, bool)> = vec![
         (
             "decision_id",
             string_col(rows.iter().map(|r| Some(r.decision_id.as_str()))),
@@ -143,6 +174,7 @@ fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowE
             true,
         ),
     ];
+    cols.extend(latent_cols(rows));
     let schema = schema_of(&cols);
     RecordBatch::try_new(schema, cols.into_iter().map(|(_, a, _)| a).collect())
 }
@@ -151,6 +183,14 @@ fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowE
 /// The rows are validated first; on any error nothing appears at `path`.
 pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
     validate_scored(path, rows)?;
+    write_scored_shard(path, rows)
+}
+
+/// Writes `rows` in the table's columns, atomically, without the row contract: the
+/// partial rows of a resumable scoring run (a slow-only shard has no embedding yet). Binary
+/// Parquet, so [`super::read_scored_shard`] returns every float bit for bit (a resumed run
+/// equals an uninterrupted one).
+pub fn write_scored_shard(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
     let arrow = |source| DataError::Arrow {
         path: path.into(),
         source,

@@ -384,6 +384,18 @@ impl MicroVlaNet {
         self.run(&x, &pos.unsqueeze(1)?, Some(cache))?.squeeze(1)
     }
 
+    /// Appends input *embeddings* `x [B, T, d]` (not token ids) at `pos [B, T]` to the
+    /// cache in one forward; returns their final hidden states `[B, T, d]`. The latent tier
+    /// (`latent`) feeds hidden states back as inputs and reads its query tokens through it.
+    pub fn extend(&self, x: &Tensor, pos: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        self.run(x, pos, Some(cache))
+    }
+
+    /// Input embedding rows `[N, d]` of `tokens [N]` (u32).
+    pub fn embed_tokens(&self, tokens: &Tensor) -> Result<Tensor> {
+        self.tok_embed.forward(tokens)
+    }
+
     /// Logits `[B, V]` for hidden states `[B, d]`.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         hidden.matmul(&self.tok_table.t()?)
@@ -391,7 +403,7 @@ impl MicroVlaNet {
 }
 
 /// Additive causal mask `[T, offset+T]`: query i sees keys 0..=offset+i.
-fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
+pub(crate) fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
     let total = offset + t;
     let m: Vec<f32> = (0..t)
         .flat_map(|i| {

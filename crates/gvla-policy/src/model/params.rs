@@ -98,28 +98,42 @@ impl Params {
         Ok(Self { vars })
     }
 
+    /// FNV-1a 64 of every parameter's name, shape and f32 values (little-endian), in name
+    /// order: the weights' identity, e.g. for the provenance of a resumable scoring run.
+    pub fn digest(&self) -> candle_core::Result<u64> {
+        let mut h = 0;
+        for (name, v) in &self.vars {
+            h = gvla_core::fnv1a64(name.as_bytes(), h);
+            for d in v.dims() {
+                h = gvla_core::fnv1a64(&(*d as u64).to_le_bytes(), h);
+            }
+            let values = v
+                .as_tensor()
+                .flatten_all()?
+                .to_dtype(candle_core::DType::F32)?
+                .to_vec1::<f32>()?;
+            let bytes: Vec<u8> = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+            h = gvla_core::fnv1a64(&bytes, h);
+        }
+        Ok(h)
+    }
+
     /// Writes all parameters atomically.
     pub fn save(&self, path: &Path) -> Result<(), PolicyError> {
         save_tensors(&self.tensors(), path)
     }
 }
 
-/// Atomic safetensors write (temp file in the same directory, then rename).
+/// Safetensors bytes written through the workspace's one atomic writer
+/// (`gvla_data::write_atomic`: temp file, fsync, 0644, rename), so a killed run never
+/// leaves a truncated checkpoint and the file has the same mode as every other output.
 pub(crate) fn save_tensors(
     tensors: &HashMap<String, Tensor>,
     path: &Path,
 ) -> Result<(), PolicyError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| crate::io::io_err(dir, e))?;
-    let tmp = tempfile::Builder::new()
-        .suffix(".safetensors.tmp")
-        .tempfile_in(dir)
-        .map_err(|e| crate::io::io_err(dir, e))?;
-    candle_core::safetensors::save(tensors, tmp.path()).map_err(|e| PolicyError::Checkpoint {
+    let bytes = safetensors::serialize(tensors, None).map_err(|e| PolicyError::Checkpoint {
         path: path.display().to_string(),
         reason: e.to_string(),
     })?;
-    tmp.persist(path)
-        .map_err(|e| crate::io::io_err(path, e.error))?;
-    Ok(())
+    crate::io::write_atomic(path, &bytes)
 }

@@ -8,9 +8,12 @@
 //! every row carries its own measured wall times instead.
 
 pub(crate) mod latency;
+pub(crate) mod provenance;
 pub(crate) mod rows;
 pub(crate) mod run;
 pub(crate) mod summary;
 
+#[cfg(test)]
+mod resume_tests;
 #[cfg(test)]
 mod tests;

@@ -2,8 +2,9 @@
 //! resumable shards.
 
 use crate::api::{DecodeOptions, Mode, Policy, PolicyError};
-use crate::io::io_err;
+use crate::io::{data_err, io_err};
 use crate::score::latency::{calibrate, LatencyModel};
+use crate::score::provenance::{check, provenance, Provenance};
 use crate::score::rows::{contexts, score_chunk};
 use crate::score::summary::{finish_summary, ScoreSummary};
 use crate::train::checkpoint::write_json;
@@ -48,11 +49,15 @@ impl Default for ScoreOptions {
     }
 }
 
+/// Version of the shard directory's layout; 2: Parquet shards and a provenance.
+const SHARDS_FORMAT: u32 = 2;
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub(crate) struct Manifest {
-    policy: String,
-    slow_policy: Option<String>,
-    mode: ScoreMode,
+    format: u32,
+    /// What the rows depend on; `None` where the run keeps no shards.
+    provenance: Option<Provenance>,
     decisions: usize,
     shard_size: usize,
     pub(crate) fast_latency: LatencyModel,
@@ -61,7 +66,9 @@ pub(crate) struct Manifest {
 
 /// Scores every decision; `horizons` are those of their dataset's `meta.json`. `slow`
 /// defaults to `policy` (θ_b = θ_s). Where `shard_dir` is given, finished shards are kept
-/// there and skipped on a rerun (resume).
+/// there (binary Parquet, so a resumed run equals an uninterrupted one bit for bit) and
+/// skipped on a rerun of the same inputs; a rerun with other decisions, weights or options
+/// is refused (see `score/provenance.rs`).
 pub fn score_decisions(
     policy: &dyn Policy,
     slow: Option<&dyn Policy>,
@@ -84,10 +91,10 @@ pub fn score_decisions(
     };
     let mut rows = Vec::with_capacity(decisions.len());
     for (si, shard) in decisions.chunks(manifest.shard_size).enumerate() {
-        let path = shard_dir.map(|d| d.join(format!("shard-{si:05}.json")));
+        let path = shard_dir.map(|d| d.join(format!("shard-{si:05}.parquet")));
         let done = match path.as_ref().filter(|p| p.exists()) {
             Some(p) => {
-                let done = read_shard(p)?;
+                let done = read_shard(p, shard)?;
                 summary.resumed_shards += 1;
                 task.advance(shard.len() as u64);
                 done
@@ -95,21 +102,22 @@ pub fn score_decisions(
             None => {
                 let done = score_shard(policy, slow_p, shard, horizons, opts, &manifest, &*task)?;
                 if let Some(p) = &path {
-                    write_json(p, &done)?;
+                    gvla_data::write_scored_shard(p, &done).map_err(|e| data_err(p, e))?;
                 }
                 done
             }
         };
-        summary.unparseable += done.unparseable;
-        rows.extend(done.rows);
+        // The shard's own flags, so a resumed shard counts exactly as a scored one.
+        summary.unparseable += done.iter().filter(|r| r.slow_parsed == Some(false)).count();
+        rows.extend(done);
     }
     drop(task);
     finish_summary(&rows, &mut summary);
     Ok((rows, summary))
 }
 
-/// The run's manifest: read back from `shard_dir` when a partial run left one (it must be
-/// the same run), else measured now (latency calibration) and saved there.
+/// The run's manifest: read back from `shard_dir` when a partial run left one (its
+/// provenance must match this run's), else measured now (latency calibration) and saved.
 fn open_manifest(
     policy: &dyn Policy,
     slow: Option<&dyn Policy>,
@@ -122,29 +130,43 @@ fn open_manifest(
         &decisions[..decisions.len().min(opts.calibration_calls + 1)],
         horizons,
     )?;
-    let fresh = || fresh_manifest(policy, slow, decisions.len(), opts, &cal_ctx);
     let Some(dir) = shard_dir else {
-        return fresh();
+        return fresh_manifest(policy, slow, decisions.len(), opts, &cal_ctx, None);
     };
+    let probe = cal_ctx
+        .first()
+        .ok_or_else(|| PolicyError::Input("no decisions to score".into()))?;
+    let now = provenance(policy, slow, decisions, horizons, opts, probe)?;
+    // Temp files of a run killed mid-write are never read; remove them.
+    gvla_data::remove_stale_temps(dir).map_err(|e| data_err(dir, e))?;
     let path = dir.join("manifest.json");
     if !path.exists() {
-        let m = fresh()?;
+        let m = fresh_manifest(policy, slow, decisions.len(), opts, &cal_ctx, Some(now))?;
         write_json(&path, &m)?;
         return Ok(m);
     }
+    let start_over = format!(
+        "delete {} (or pass `--fresh` to `gvla score`) to start over",
+        dir.display()
+    );
     let bytes = std::fs::read(&path).map_err(|e| io_err(&path, e))?;
-    let m: Manifest = serde_json::from_slice(&bytes)
-        .map_err(|e| PolicyError::Input(format!("{}: {e}", path.display())))?;
-    if m.policy != policy.info().name
-        || m.mode != opts.mode
-        || m.decisions != decisions.len()
-        || m.shard_size != opts.shard_size.max(1)
-    {
-        return Err(PolicyError::Input(format!(
-            "{}: partial scoring from a different run (policy/mode/data); remove it",
-            dir.display()
-        )));
-    }
+    let m: Manifest = serde_json::from_slice(&bytes).map_err(|e| {
+        PolicyError::Input(format!(
+            "{}: not a manifest of this gvla's scoring shards ({e}); {start_over}",
+            path.display()
+        ))
+    })?;
+    let stored = match (&m.provenance, m.format) {
+        (Some(p), SHARDS_FORMAT) => p,
+        _ => {
+            return Err(PolicyError::Input(format!(
+                "{}: shards of format {} (this gvla writes {SHARDS_FORMAT}); {start_over}",
+                path.display(),
+                m.format
+            )))
+        }
+    };
+    check(dir, stored, &now)?;
     Ok(m)
 }
 
@@ -155,12 +177,12 @@ fn fresh_manifest(
     decisions: usize,
     opts: &ScoreOptions,
     cal_ctx: &[Context],
+    provenance: Option<Provenance>,
 ) -> Result<Manifest, PolicyError> {
     let calls = opts.calibration_calls;
     Ok(Manifest {
-        policy: policy.info().name,
-        slow_policy: slow.map(|s| s.info().name),
-        mode: opts.mode,
+        format: SHARDS_FORMAT,
+        provenance,
         decisions,
         shard_size: opts.shard_size.max(1),
         fast_latency: match opts.mode {
@@ -180,9 +202,20 @@ fn fresh_manifest(
     })
 }
 
-fn read_shard(p: &Path) -> Result<ShardFile, PolicyError> {
-    let bytes = std::fs::read(p).map_err(|e| io_err(p, e))?;
-    serde_json::from_slice(&bytes).map_err(|e| PolicyError::Input(format!("{}: {e}", p.display())))
+/// A finished shard, checked to hold exactly the rows of `shard` (the manifest's
+/// provenance already matched; this catches a shard file from elsewhere).
+fn read_shard(p: &Path, shard: &[Decision]) -> Result<Vec<ScoredDecision>, PolicyError> {
+    let rows = gvla_data::read_scored_shard(p).map_err(|e| data_err(p, e))?;
+    let same =
+        rows.len() == shard.len() && rows.iter().zip(shard).all(|(r, d)| r.decision_id == d.id);
+    if !same {
+        return Err(PolicyError::Input(format!(
+            "{}: holds other decisions than this shard of the run; delete its folder to \
+             start over",
+            p.display()
+        )));
+    }
+    Ok(rows)
 }
 
 /// Scores one shard batch by batch, advancing `task` per batch.
@@ -194,20 +227,12 @@ fn score_shard(
     opts: &ScoreOptions,
     manifest: &Manifest,
     task: &dyn ProgressTask,
-) -> Result<ShardFile, PolicyError> {
+) -> Result<Vec<ScoredDecision>, PolicyError> {
     let mut rows = Vec::with_capacity(shard.len());
-    let mut unparseable = 0;
     for chunk in shard.chunks(opts.batch.max(1)) {
-        let (r, u) = score_chunk(policy, slow, chunk, horizons, opts, manifest)?;
+        let (r, _) = score_chunk(policy, slow, chunk, horizons, opts, manifest)?;
         rows.extend(r);
-        unparseable += u;
         task.advance(chunk.len() as u64);
     }
-    Ok(ShardFile { rows, unparseable })
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-struct ShardFile {
-    rows: Vec<ScoredDecision>,
-    unparseable: usize,
+    Ok(rows)
 }

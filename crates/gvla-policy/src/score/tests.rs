@@ -73,12 +73,8 @@ fn scores_both_modes_resumes_from_shards_and_merges() {
     )
     .unwrap();
     assert_eq!(s2.resumed_shards, 3);
-    assert_eq!(again.len(), rows.len());
-    for (a, b) in again.iter().zip(&rows) {
-        // JSON shards round-trip floats to within an ulp.
-        assert!(a.decision_id == b.decision_id && (a.base_ade - b.base_ade).abs() < 1e-9);
-        assert_eq!(a.embedding.len(), b.embedding.len());
-    }
+    // Binary shards: every float bit for bit.
+    assert_eq!(again, rows);
     // A different mode must not reuse these shards.
     let fast = ScoreOptions {
         mode: ScoreMode::Fast,

@@ -130,6 +130,18 @@ impl Codebook {
     }
 }
 
+/// The heading at `to` after moving from `from`: the direction of motion, held at `prev`
+/// when (nearly) stopped. The one heading rule of every reconstructed plan (the codebook
+/// decoder, the latent tier's parallel readout).
+pub(crate) fn heading_of_motion(prev: f64, from: (f64, f64), to: (f64, f64)) -> f64 {
+    let (mx, my) = (to.0 - from.0, to.1 - from.1);
+    if mx.hypot(my) > 0.05 {
+        my.atan2(mx)
+    } else {
+        prev
+    }
+}
+
 /// Reconstructs waypoints from codes one at a time.
 #[derive(Debug, Clone)]
 pub struct CodeDecoder {
@@ -154,11 +166,7 @@ impl CodeDecoder {
             px + ix as f64 * self.book.step_x,
             py + iy as f64 * self.book.step_y,
         );
-        let (mx, my) = (p.0 - self.prev.0, p.1 - self.prev.1);
-        // Heading follows the motion; held when (nearly) stopped.
-        if mx.hypot(my) > 0.05 {
-            self.heading = my.atan2(mx);
-        }
+        self.heading = heading_of_motion(self.heading, self.prev, p);
         self.out.push(Waypoint::new(p.0, p.1, self.heading));
         self.prev2 = self.prev;
         self.prev = p;

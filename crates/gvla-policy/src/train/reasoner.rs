@@ -106,8 +106,9 @@ impl ReasonerConfig {
     }
 }
 
-/// Base ADE per decision, from a scored table where given, else by running the base.
-pub(crate) fn base_ades(
+/// Base ADE per decision, from a scored table where given, else by running the base
+/// (reasoner curation, the latent tier's long tail in `gvla train bench-latent`).
+pub fn base_ades(
     base: &MicroVla,
     decisions: &[Decision],
     scored: Option<&[ScoredDecision]>,

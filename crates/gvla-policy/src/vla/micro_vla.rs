@@ -55,6 +55,8 @@ pub struct MicroVla {
     pub(crate) tok: Tokenizer,
     pub(crate) book: Codebook,
     pub(crate) meta: PolicyMeta,
+    /// [`Params::digest`] of the weights, seeded with the config: [`Policy::fingerprint`].
+    pub(crate) digest: u64,
 }
 
 fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, file: &str) -> Result<T, PolicyError> {
@@ -88,12 +90,18 @@ impl MicroVla {
         meta: PolicyMeta,
     ) -> Result<Self, PolicyError> {
         let net = MicroVlaNet::new(&cfg, params).map_err(model_err)?;
+        let cfg_json = serde_json::to_vec(&cfg).map_err(|e| PolicyError::Model(e.to_string()))?;
+        let digest = params
+            .digest()
+            .map_err(model_err)
+            .map(|w| gvla_core::fnv1a64(&cfg_json, w))?;
         Ok(Self {
             net,
             cfg,
             tok,
             book,
             meta,
+            digest,
         })
     }
 
@@ -147,7 +155,7 @@ impl MicroVla {
         prepare(ctx.image(), ctx.history(), &self.cfg)
     }
 
-    fn instr_tensor(b: usize, mode: Mode) -> Result<Tensor, PolicyError> {
+    pub(crate) fn instr_tensor(b: usize, mode: Mode) -> Result<Tensor, PolicyError> {
         let id = match mode {
             Mode::Fast => FAST,
             Mode::Slow => SLOW,
@@ -158,7 +166,7 @@ impl MicroVla {
     }
 
     /// Position ids `[B, 1]` of the instruction token (`positions`: P in every layout).
-    fn instr_position(&self, b: usize) -> Result<Tensor, PolicyError> {
+    pub(crate) fn instr_position(&self, b: usize) -> Result<Tensor, PolicyError> {
         let p = self.cfg.prefix_len() as u32;
         Tensor::from_vec(vec![p; b], (b, 1), &Device::Cpu).map_err(model_err)
     }
@@ -308,14 +316,36 @@ impl MicroVla {
     }
 }
 
-/// A context prefilled under l_b with its cache (batch of one).
-struct MicroPrefilled<'a> {
-    vla: &'a MicroVla,
-    item: Prepared,
-    cache: KvCache,
-    last: Tensor,
-    embedding: Vec<f32>,
-    prefill_ms: f64,
+/// A context prefilled under l_b with its cache (batch of one). The latent tier wraps it
+/// (same prefill, same governor embedding) and continues from its cache.
+pub(crate) struct MicroPrefilled<'a> {
+    pub(crate) vla: &'a MicroVla,
+    pub(crate) item: Prepared,
+    pub(crate) cache: KvCache,
+    pub(crate) last: Tensor,
+    pub(crate) embedding: Vec<f32>,
+    pub(crate) prefill_ms: f64,
+}
+
+impl MicroVla {
+    /// Prefills one context under l_b (the [`Policy::prefill`] of this policy, unboxed).
+    pub(crate) fn prefill_one(&self, ctx: &Context) -> Result<MicroPrefilled<'_>, PolicyError> {
+        let t = Instant::now();
+        let item = self.prepare(ctx);
+        let (cache, last, emb, _) = self.prefill_batch(&[&item], Mode::Fast)?;
+        let embedding = emb
+            .into_iter()
+            .next()
+            .ok_or(PolicyError::Model("empty prefill".into()))?;
+        Ok(MicroPrefilled {
+            vla: self,
+            item,
+            cache,
+            last,
+            embedding,
+            prefill_ms: t.elapsed().as_secs_f64() * 1e3,
+        })
+    }
 }
 
 impl Prefilled for MicroPrefilled<'_> {
@@ -407,6 +437,10 @@ impl Policy for MicroVla {
         }
     }
 
+    fn fingerprint(&self) -> Option<u64> {
+        Some(self.digest)
+    }
+
     fn plan(
         &self,
         ctx: &Context,
@@ -429,21 +463,7 @@ impl Policy for MicroVla {
     }
 
     fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError> {
-        let t = Instant::now();
-        let item = self.prepare(ctx);
-        let (cache, last, emb, _) = self.prefill_batch(&[&item], Mode::Fast)?;
-        let embedding = emb
-            .into_iter()
-            .next()
-            .ok_or(PolicyError::Model("empty prefill".into()))?;
-        Ok(Box::new(MicroPrefilled {
-            vla: self,
-            item,
-            cache,
-            last,
-            embedding,
-            prefill_ms: t.elapsed().as_secs_f64() * 1e3,
-        }))
+        Ok(Box::new(self.prefill_one(ctx)?))
     }
 
     fn plan_batch(

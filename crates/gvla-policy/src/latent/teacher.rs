@@ -1,0 +1,176 @@
+//! The teacher side of the distillation: τ⁺ of each training decision — the best of N
+//! teacher rollouts by ADE (rollout 0 greedy, the others sampled; no GRPO update of the
+//! teacher: Eq. 3's τ⁺ without Eq. 1) — and the teacher's final hidden state at `ACT` (its
+//! `<answer>` token) on τ⁺, teacher-forced. A decision where no rollout parsed takes the
+//! labeller's chain of thought as τ⁺ (what the teacher was trained on).
+
+use crate::api::{model_err, DecodeOptions, Mode, PolicyError};
+use crate::inputs::Prepared;
+use crate::latent::config::LatentTrainConfig;
+use crate::tokens::cot::CotLabeller;
+use crate::tokens::tokenizer::{ACT, SLOW};
+use crate::train::examples::{make_batch, Example};
+use crate::vla::micro_vla::MicroVla;
+use gvla_core::{Progress, Waypoint};
+use gvla_data::Decision;
+use serde::{Deserialize, Serialize};
+
+/// τ⁺ per training decision and the distillation target on it.
+pub(crate) struct TeacherTargets {
+    /// The teacher's final hidden state at `ACT` on τ⁺, per decision `[d]`.
+    pub answer: Vec<Vec<f32>>,
+    /// τ⁺'s chain of thought, per decision (the verbalizer's target).
+    pub cot: Vec<String>,
+    pub stats: TeacherStats,
+}
+
+/// How τ⁺ was found (recorded in the training report).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct TeacherStats {
+    pub rollouts: usize,
+    /// Decisions whose τ⁺ is a parsed rollout (the rest use the labeller's text).
+    pub from_rollouts: usize,
+    pub decisions: usize,
+    /// Mean ADE of τ⁺'s plan over the decisions where a rollout parsed.
+    pub best_ade: Option<f64>,
+    /// Mean ADE of the greedy rollout where it parsed, and on how many decisions.
+    pub greedy_ade: Option<f64>,
+    pub greedy_parsed: usize,
+}
+
+/// A row's best rollout so far: its ADE and its thought tokens.
+type Best = Option<(f64, Vec<u32>)>;
+
+/// Rollouts of one chunk: the best per row, and the greedy rollout's ADE.
+fn best_rollouts(
+    teacher: &MicroVla,
+    refs: &[&Prepared],
+    future: &[Vec<Waypoint>],
+    cfg: &LatentTrainConfig,
+) -> Result<(Vec<Best>, Vec<Option<f64>>), PolicyError> {
+    let mut best: Vec<Best> = vec![None; refs.len()];
+    let mut greedy = vec![None; refs.len()];
+    for n in 0..cfg.rollouts.max(1) {
+        let opts = DecodeOptions {
+            temperature: if n == 0 { 0.0 } else { cfg.rollout_temperature },
+            seed: cfg.train.seed.wrapping_add(n as u64),
+            ..DecodeOptions::default()
+        };
+        let g = teacher.generate(refs, Mode::Slow, &opts)?;
+        for (i, row) in g.rows.iter().enumerate() {
+            let plan = teacher
+                .book
+                .decode(&refs[i].raw_history, &row.codes)
+                .filter(|w| row.error.is_none() && w.len() == future[i].len());
+            let Some(a) = plan.and_then(|w| gvla_core::ade(&w, &future[i])) else {
+                continue;
+            };
+            if n == 0 {
+                greedy[i] = Some(a);
+            }
+            if best[i].as_ref().is_none_or(|(b, _)| a < *b) {
+                best[i] = Some((a, row.thought.clone()));
+            }
+        }
+    }
+    Ok((best, greedy))
+}
+
+/// The teacher's final hidden state at `ACT` after each thought, teacher-forced `[d]` each.
+fn answer_states(
+    teacher: &MicroVla,
+    items: &[Prepared],
+    idx: &[usize],
+    thoughts: &[Vec<u32>],
+) -> Result<Vec<Vec<f32>>, PolicyError> {
+    let examples: Vec<Example> = idx
+        .iter()
+        .zip(thoughts)
+        .map(|(&item, t)| {
+            let mut tokens = vec![SLOW];
+            tokens.extend(t);
+            tokens.push(ACT);
+            let n = tokens.len();
+            Example {
+                item,
+                tokens,
+                targets: vec![0; n],
+                weights: vec![0.0; n],
+            }
+        })
+        .collect();
+    let refs: Vec<&Example> = examples.iter().collect();
+    let b = make_batch(&refs, items, teacher.config(), &teacher.tok).map_err(model_err)?;
+    let h = teacher
+        .net
+        .hidden(&b.patches, &b.history, &b.tokens, &b.positions)
+        .map_err(model_err)?
+        .to_vec3::<f32>()
+        .map_err(model_err)?;
+    let p = teacher.config().prefix_len();
+    Ok(h.into_iter()
+        .zip(thoughts)
+        .map(|(rows, t)| rows[p + 1 + t.len()].clone())
+        .collect())
+}
+
+/// τ⁺ and the teacher's answer state for every training decision (see the module doc).
+pub(crate) fn teacher_targets(
+    teacher: &MicroVla,
+    decisions: &[Decision],
+    items: &[Prepared],
+    cfg: &LatentTrainConfig,
+    labeller: &dyn CotLabeller,
+    progress: &dyn Progress,
+) -> Result<TeacherTargets, PolicyError> {
+    let task = progress.task("teacher rollouts (tau+)", decisions.len() as u64);
+    let mut out = TeacherTargets {
+        answer: Vec::with_capacity(decisions.len()),
+        cot: Vec::with_capacity(decisions.len()),
+        stats: TeacherStats {
+            rollouts: cfg.rollouts.max(1),
+            decisions: decisions.len(),
+            ..TeacherStats::default()
+        },
+    };
+    let (mut best_sum, mut greedy_sum) = (0.0, 0.0);
+    let idx: Vec<usize> = (0..decisions.len()).collect();
+    for chunk in idx.chunks(64) {
+        let refs: Vec<&Prepared> = chunk.iter().map(|&i| &items[i]).collect();
+        let future: Vec<Vec<Waypoint>> =
+            chunk.iter().map(|&i| decisions[i].future.clone()).collect();
+        let (best, greedy) = best_rollouts(teacher, &refs, &future, cfg)?;
+        let mut thoughts = Vec::with_capacity(chunk.len());
+        for g in greedy.iter().flatten() {
+            out.stats.greedy_parsed += 1;
+            greedy_sum += g;
+        }
+        for (&i, b) in chunk.iter().zip(best) {
+            match b {
+                Some((a, t)) => {
+                    out.stats.from_rollouts += 1;
+                    best_sum += a;
+                    thoughts.push(t);
+                }
+                None => thoughts.push(teacher.tok.encode_text(&labeller.label(&decisions[i]))),
+            }
+        }
+        out.answer
+            .extend(answer_states(teacher, items, chunk, &thoughts)?);
+        out.cot.extend(
+            thoughts
+                .iter()
+                .map(|t| teacher.tok.decode_text(t).unwrap_or_default()),
+        );
+        task.advance(chunk.len() as u64);
+    }
+    let n = out.stats.from_rollouts;
+    if n > 0 {
+        out.stats.best_ade = Some(best_sum / n as f64);
+    }
+    let g = out.stats.greedy_parsed;
+    if g > 0 {
+        out.stats.greedy_ade = Some(greedy_sum / g as f64);
+    }
+    Ok(out)
+}

@@ -1,0 +1,28 @@
+//! A closed stdout (`gvla … | head -1`) ends the command quietly instead of panicking.
+//!
+//! Rust ignores SIGPIPE, so a write to a closed pipe returns EPIPE and `println!` panics
+//! ("failed printing to stdout: Broken pipe", exit 101). Restoring SIGPIPE needs `unsafe`
+//! (denied in this workspace), and output is printed from many places, so a panic hook
+//! recognises that one panic and exits with status 0 — the reader asked for no more
+//! output, which is how `ripgrep` and other Rust CLIs answer it. Every other panic keeps
+//! the default report.
+
+/// The standard library's message for a failed `print!`/`println!`.
+const PRINT_FAILED: &str = "failed printing to stdout";
+
+/// Installs the hook (once, first thing in `main`).
+pub fn exit_quietly_on_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let msg = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.contains(PRINT_FAILED) && msg.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default(info);
+    }));
+}

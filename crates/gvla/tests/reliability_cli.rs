@@ -1,0 +1,157 @@
+//! Reliability of the command line on hostile or unlucky use (issue 13): bounded size
+//! flags, a closed stdout pipe, a failed `eval` that leaves no governor behind, and a
+//! `score` resume that refuses foreign shards until `--fresh`.
+
+// Test helpers outside #[test] functions panic on failure by design.
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+use std::process::{Command, Output, Stdio};
+
+fn gvla(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_gvla"))
+        .args(args)
+        .current_dir(cwd)
+        .output()
+        .unwrap()
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// Fails on a panic or exit status 101, whatever else the command did.
+fn no_panic(o: &Output) {
+    let t = text(o);
+    assert!(
+        o.status.code() != Some(101) && !t.contains("panicked"),
+        "{t}"
+    );
+}
+
+#[test]
+fn size_flags_have_bounds_and_a_clear_usage_error() {
+    let dir = tempfile::tempdir().unwrap();
+    for (flag, args) in [
+        (
+            "--hidden",
+            &["governor", "bench", "--hidden", "1000000000000"][..],
+        ),
+        ("--d", &["governor", "bench", "--d", "0"]),
+        (
+            "--d",
+            &["governor", "synth", "--out", "x.parquet", "--d", "99999999"],
+        ),
+        (
+            "--synthetic",
+            &["eval", "--synthetic", "99999999999", "--out", "o"],
+        ),
+    ] {
+        let o = gvla(args, dir.path());
+        no_panic(&o);
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {t}");
+        assert!(t.contains(flag) && t.contains(".."), "{args:?}: {t}");
+    }
+}
+
+#[test]
+fn a_closed_stdout_pipe_ends_the_command_quietly() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gvla"))
+        .args([
+            "governor", "bench", "--d", "8", "--hidden", "4", "--iters", "10",
+        ])
+        .current_dir(dir.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // The reader goes away before the first line (as `| head -0` would).
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    no_panic(&o);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+}
+
+#[test]
+fn a_failed_eval_leaves_no_trained_governor() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = gvla(
+        &[
+            "eval",
+            "--synthetic",
+            "600",
+            "--synthetic-d",
+            "8",
+            "--bootstrap",
+            "0",
+            "--quiet",
+            "--de-cal",
+            "missing.parquet",
+            "--out",
+            "out",
+        ],
+        dir.path(),
+    );
+    no_panic(&o);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("missing.parquet"), "{}", text(&o));
+    assert!(
+        !dir.path().join("out/governor").exists(),
+        "a failed eval left a governor as if it had finished"
+    );
+}
+
+#[test]
+fn score_refuses_foreign_shards_until_fresh() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = gvla(&["sim", "--scenes", "2", "--out", "data", "--quiet"], d);
+    assert!(o.status.success(), "{}", text(&o));
+    // Shards a different run left (its manifest from an older layout), and a temp file
+    // of a killed write beside the table.
+    std::fs::create_dir_all(d.join("s.parquet.parts")).unwrap();
+    std::fs::write(
+        d.join("s.parquet.parts/manifest.json"),
+        br#"{"policy":"x"}"#,
+    )
+    .unwrap();
+    std::fs::write(d.join(".tmp-4294967294-killed"), b"half").unwrap();
+    let score = |extra: &[&str]| {
+        let mut args = vec![
+            "score",
+            "--policy",
+            "constant-velocity",
+            "--data",
+            "data",
+            "--out",
+            "s.parquet",
+            "--max",
+            "6",
+            "--no-progress",
+        ];
+        args.extend_from_slice(extra);
+        gvla(&args, d)
+    };
+    let refused = score(&[]);
+    no_panic(&refused);
+    assert!(!refused.status.success());
+    let t = text(&refused);
+    assert!(
+        t.contains("s.parquet.parts") && t.contains("--fresh"),
+        "{t}"
+    );
+    assert!(!d.join("s.parquet").exists());
+    let fresh = score(&["--fresh"]);
+    assert!(fresh.status.success(), "{}", text(&fresh));
+    assert!(d.join("s.parquet").exists() && !d.join("s.parquet.parts").exists());
+    assert!(
+        !d.join(".tmp-4294967294-killed").exists(),
+        "stale temp file kept"
+    );
+}
