@@ -117,7 +117,9 @@ fn incentive(world: &World, i: usize, lane: i32, a_now: f64, mandatory: bool) ->
 pub(crate) fn lane_changes(world: &mut World, acc: &[(f64, Constraint)]) {
     for (i, &(a_now, _)) in acc.iter().enumerate() {
         let me = &world.vehicles[i];
-        if me.lc.is_some() || me.v < 1.0 {
+        // An externally driven ego changes lanes through its controller, not MOBIL.
+        let external = i == 0 && world.ego_command.is_some();
+        if external || me.lc.is_some() || me.v < 1.0 {
             continue;
         }
         let blocked = lane_blocked(world, me.lane, me.s, MANDATORY_RANGE.min(4.0 + me.v * 6.0));

@@ -2,6 +2,7 @@
 
 mod agents;
 mod config;
+mod drive;
 mod events;
 mod facts;
 mod mobil;
@@ -13,5 +14,6 @@ mod setup;
 mod world;
 
 pub use config::{EventMix, MarkingStyle, RasterConfig, RegionProfile, RoadProfile, SimConfig};
+pub use drive::{Contact, ContactKind, EgoCommand, EgoState, SceneDriver};
 pub use run::{audit, audit_on_threads, simulate_scenes, simulate_to_dir, AuditReport};
 pub use scene::{scene_seed, simulate_scene, SceneOutput};

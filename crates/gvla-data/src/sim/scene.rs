@@ -81,7 +81,11 @@ pub fn simulate_scene(
 }
 
 /// The road, traffic, ego, the scene's event and pedestrians, at t = 0 before warm-up.
-fn set_up(cfg: &SimConfig, profile: &RegionProfile, rng: &mut ChaCha8Rng) -> (World, Plan) {
+pub(crate) fn set_up(
+    cfg: &SimConfig,
+    profile: &RegionProfile,
+    rng: &mut ChaCha8Rng,
+) -> (World, Plan) {
     let urban = rng.random_bool(profile.urban_fraction.clamp(0.0, 1.0));
     let road = build_road(rng, profile, urban);
     let traffic = spawn_traffic(rng, &road, profile);
@@ -103,7 +107,7 @@ fn set_up(cfg: &SimConfig, profile: &RegionProfile, rng: &mut ChaCha8Rng) -> (Wo
 }
 
 /// Runs [`WARMUP_S`] of traffic before the clock starts at 0, so it settles first.
-fn warm_up(cfg: &SimConfig, world: &mut World) {
+pub(crate) fn warm_up(cfg: &SimConfig, world: &mut World) {
     let warm = (WARMUP_S * cfg.log_hz).round() as u64;
     world.t = -(warm as f64) / cfg.log_hz;
     for _ in 0..warm {
@@ -170,10 +174,8 @@ fn run_logged(
 /// Appends the ego's current pose and state to the log.
 fn record_ego(world: &World, log: &mut SceneLog) {
     let e = world.ego();
-    let (x, y) = world.road.world(e.s, e.d);
     log.ts.push(world.t);
-    log.poses
-        .push(Pose::new(x, y, world.road.heading(e.s) + e.yaw));
+    log.poses.push(ego_pose(world));
     let lane_change =
         e.lc.map_or(0, |lc| if lc.to_d > lc.from_d { 1 } else { -1 });
     log.recs.push(EgoRecord {
@@ -183,6 +185,13 @@ fn record_ego(world: &World, log: &mut SceneLog) {
         lane_change,
         constraint: e.constraint,
     });
+}
+
+/// The ego's world pose: its Frenet position on the road, heading = road heading + yaw.
+pub(crate) fn ego_pose(world: &World) -> Pose {
+    let e = world.ego();
+    let (x, y) = world.road.world(e.s, e.d);
+    Pose::new(x, y, world.road.heading(e.s) + e.yaw)
 }
 
 /// Resamples the ego log onto the t_s grid and cuts one decision per rendered decision time.

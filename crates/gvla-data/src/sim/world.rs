@@ -1,9 +1,12 @@
 //! The traffic world and its time step: IDM longitudinal control against vehicles, obstacles,
 //! lights, crosswalks and pedestrians; lane-change progress; expert collision counting.
+//! An external controller may drive the ego instead of the expert (closed loop): see
+//! [`World::ego_command`] and `drive.rs`.
 
 use super::agents::{
     smoothstep, Constraint, Idm, Obstacle, Pedestrian, Vehicle, MAX_DECEL, MAX_LC_YAW, PED_RADIUS,
 };
+use super::drive::{integrate_external, Contact, ContactKind, EgoCommand};
 use super::road::Road;
 use gvla_core::LightState;
 
@@ -28,6 +31,11 @@ pub(crate) struct World {
     pub amber_stop_decel: f64,
     /// Expert collisions so far (distinct other parties).
     pub collisions: Vec<String>,
+    /// The same collisions, structured (one per entry of `collisions`, same order).
+    pub contacts: Vec<Contact>,
+    /// `Some`: an external controller drives the ego this step instead of the expert's
+    /// IDM/MOBIL (closed loop); `None`: the expert drives.
+    pub ego_command: Option<EgoCommand>,
     /// `order[k]` = index of the k-th vehicle by increasing s.
     order: Vec<usize>,
     pos: Vec<usize>,
@@ -51,6 +59,8 @@ impl World {
             keep_right_bias: 0.0,
             amber_stop_decel: 3.5,
             collisions: Vec::new(),
+            contacts: Vec::new(),
+            ego_command: None,
             order: Vec::new(),
             pos: Vec::new(),
         }
@@ -297,7 +307,14 @@ impl World {
     fn integrate(&mut self, acc: &[(f64, Constraint)]) {
         let (dt, lc_s) = (self.dt, self.lane_change_s);
         let _ = lc_s;
-        for (v, &(a, c)) in self.vehicles.iter_mut().zip(acc) {
+        let external = self.ego_command;
+        for (i, (v, &(a, c))) in self.vehicles.iter_mut().zip(acc).enumerate() {
+            if i == 0 {
+                if let Some(cmd) = external {
+                    integrate_external(v, &self.road, cmd, dt);
+                    continue;
+                }
+            }
             v.a = a;
             v.constraint = c;
             let v_new = (v.v + a * dt).max(0.0);
@@ -343,6 +360,17 @@ impl World {
     /// Oriented-box overlap of the ego with every vehicle, obstacle and pedestrian, in (s, d).
     fn check_collisions(&mut self) {
         let ego = self.vehicles[0].clone();
+        let contact =
+            |party: String, kind, other_v: f64, from_behind: bool, other_merging| Contact {
+                party,
+                kind,
+                t: self.t,
+                ego_speed: ego.v,
+                ego_lateral_speed: ego.lat_v,
+                other_speed: other_v,
+                from_behind,
+                other_merging,
+            };
         let mut hits = Vec::new();
         for o in &self.vehicles[1..] {
             if (o.s - ego.s).abs() < 12.0 && obb_overlap(&ego, o) {
@@ -353,44 +381,57 @@ impl World {
                 } else {
                     ""
                 };
-                hits.push(format!(
+                let text = format!(
                     "{what}vehicle {} at t={:.2}s (ego s={:.1} d={:.2} v={:.1} lc={}; other s={:.1} d={:.2} v={:.1} lane {})",
                     o.id, self.t, ego.s, ego.d, ego.v, ego.lc.is_some(), o.s, o.d, o.v, o.lane
-                ));
+                );
+                // Its centre behind the ego's: it ran into the ego from behind.
+                let c = contact(
+                    format!("vehicle {}", o.id),
+                    ContactKind::Vehicle,
+                    o.v,
+                    o.s < ego.s,
+                    o.lc.is_some(),
+                );
+                hits.push((text, c));
             }
         }
         let ego_box = corners(ego.s, ego.d, ego.length, ego.width, ego.yaw);
         for (k, o) in self.obstacles.iter().enumerate() {
             let b = [(o.s0, o.d0), (o.s1, o.d0), (o.s1, o.d1), (o.s0, o.d1)];
             if sat(&ego_box, &b) {
-                hits.push(format!(
-                    "{} {k} at t={:.2}s (ego v={:.1})",
-                    o.kind.as_str(),
-                    self.t,
-                    ego.v
+                let party = format!("{} {k}", o.kind.as_str());
+                let text = format!("{party} at t={:.2}s (ego v={:.1})", self.t, ego.v);
+                hits.push((
+                    text,
+                    contact(party, ContactKind::Obstacle, 0.0, false, false),
                 ));
             }
         }
         for (k, p) in self.peds.iter().enumerate() {
             let b = corners(p.s, p.d, 2.0 * PED_RADIUS, 2.0 * PED_RADIUS, 0.0);
             if sat(&ego_box, &b) {
-                hits.push(format!(
-                    "pedestrian {k} at t={:.2}s (ego v={:.1})",
-                    self.t, ego.v
+                let party = format!("pedestrian {k}");
+                let text = format!("{party} at t={:.2}s (ego v={:.1})", self.t, ego.v);
+                let speed = p.vd.hypot(p.vs);
+                hits.push((
+                    text,
+                    contact(party, ContactKind::Pedestrian, speed, false, false),
                 ));
             }
         }
         // One entry per other party: the first contact.
-        for h in hits {
+        for (h, c) in hits {
             let party: String = h.split(" at t=").next().unwrap_or("").to_string();
             if !self.collisions.iter().any(|c| c.starts_with(&party)) {
                 self.collisions.push(h);
+                self.contacts.push(c);
             }
         }
     }
 }
 
-fn corners(s: f64, d: f64, l: f64, w: f64, yaw: f64) -> [(f64, f64); 4] {
+pub(crate) fn corners(s: f64, d: f64, l: f64, w: f64, yaw: f64) -> [(f64, f64); 4] {
     let (sn, cs) = yaw.sin_cos();
     let pts = [
         (l / 2.0, w / 2.0),
