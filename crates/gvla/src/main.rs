@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod cmd_closed_loop;
 mod cmd_data;
 mod cmd_demo;
 mod cmd_eval;
@@ -45,6 +46,8 @@ enum Command {
     Eval(cmd_eval::Args),
     /// Serve the hybrid policy over HTTP.
     Serve(cmd_serve::Args),
+    /// Drive the policy in the simulator in closed loop and score every strategy.
+    ClosedLoop(cmd_closed_loop::Args),
     /// Run the whole GovernorVLA loop on the embedded default.
     Demo(cmd_demo::Args),
 }
@@ -65,6 +68,7 @@ fn main() -> anyhow::Result<()> {
         Command::Governor(a) => cmd_governor::run(a),
         Command::Eval(a) => cmd_eval::run(a),
         Command::Serve(a) => cmd_serve::run(a),
+        Command::ClosedLoop(a) => cmd_closed_loop::run(a),
         Command::Demo(a) => cmd_demo::run(a),
     }
 }
