@@ -1,6 +1,6 @@
-//! One scene in closed loop. The expert drives until the first plan takes effect (its log
-//! is the history every policy sees at the first decision); from then on the tracking
-//! controller drives the ego along the active plan. A decision is requested every stride
+//! One scene in closed loop. The expert drives until the first decision (its log is the
+//! history every policy sees then); from then on the tracking controller drives the ego
+//! along the active plan (before the first plan arrives: its current speed and heading). A decision is requested every stride
 //! while the planner is idle; its plan takes effect `latency × latency_scale` after the
 //! request (at the first simulation step at or after that time) and until then the ego
 //! keeps following its previous plan. A planner still thinking at a stride boundary is
@@ -250,6 +250,26 @@ impl LoopState {
     }
 }
 
+/// Before the first plan arrives there is no previous plan to follow: the controller
+/// takes over at the first request and holds the ego's speed and heading (a straight,
+/// constant-speed plan), so a slow first answer costs time on the road, not expert driving.
+fn hold_course(
+    drv: &SceneDriver,
+    run: &mut SceneRun,
+    state: &mut LoopState,
+    cfg: &ControllerConfig,
+) -> Result<(), ClosedLoopError> {
+    let h = &drv.config().horizons;
+    let (t, ego) = (drv.t(), drv.ego());
+    let hold: Vec<Waypoint> = (1..=h.future_steps)
+        .map(|k| Waypoint::new(ego.v * k as f64 * h.dt_s, 0.0, 0.0))
+        .collect();
+    state.active = Some(TimedPlan::new(ego.pose, t, h.dt_s, &hold)?);
+    state.controller = Some(Controller::new(cfg.clone(), ego.a, last_curvature(run)));
+    run.takeover_s = Some(t);
+    Ok(())
+}
+
 /// Requests one decision at the driver's current time and puts its plan in flight.
 fn decide(
     drv: &SceneDriver,
@@ -332,6 +352,9 @@ pub fn run_policy(
             })?;
             // A zero-latency plan drives from this very step.
             state.arrive(t, &mut run, &drv, &lc.controller);
+            if state.controller.is_none() {
+                hold_course(&drv, &mut run, &mut state, &lc.controller)?;
+            }
             let effect = state.pending.as_ref().map_or(t, |p| p.1);
             // The next stride time after now, and not before the answer arrived.
             while state.next_request <= t + EPS || state.next_request + EPS < effect {

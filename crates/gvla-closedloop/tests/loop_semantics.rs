@@ -164,3 +164,34 @@ fn bad_settings_are_refused_with_a_clear_error() {
         .to_string();
     assert!(e.contains("per-tier"), "{e}");
 }
+
+/// The expert's path, answered by the slow tier.
+struct SlowReplay(ExpertReplay);
+
+impl Planner for SlowReplay {
+    fn plan(&self, req: &PlanRequest<'_>) -> Result<Planned, ClosedLoopError> {
+        let mut p = self.0.plan(req)?;
+        p.tier = Tier::Slow;
+        Ok(p)
+    }
+}
+
+#[test]
+fn before_the_first_answer_the_controller_holds_speed_and_heading() {
+    let cfg = SimConfig::default();
+    let expert = run_expert(&cfg, Region::Us, 0, 1, 6.0).unwrap();
+    let planner = SlowReplay(ExpertReplay {
+        log: expert.pose_log().unwrap(),
+        horizons: cfg.horizons.clone(),
+        relative_to_expert: false,
+    });
+    let run = run_policy(&cfg, Region::Us, 0, 1, &planner, &per_tier(0.0, 700.0, 1.0)).unwrap();
+    // The controller, not the expert, drives from the first request on.
+    assert_eq!(run.takeover_s, Some(2.0));
+    assert!((run.decisions[0].effect_s - 2.7).abs() < 1e-9);
+    let (n0, n1) = (60, 80);
+    let (a, b) = (run.samples[n0].pose, run.samples[n1].pose);
+    // Held heading: a straight line from t = 2 s until the answer at 2.7 s.
+    let turn = gvla_core::wrap_angle(b.theta - a.theta).abs();
+    assert!(turn < 1e-3, "{turn}");
+}
