@@ -27,9 +27,9 @@ pub use scored::{
 };
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
-    audit, audit_on_threads, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir,
+    audit, audit_on_threads, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir, Agent,
     AuditReport, Contact, ContactKind, EgoCommand, EgoState, EventMix, MarkingStyle, RasterConfig,
-    RegionProfile, RoadProfile, SceneDriver, SceneOutput, SimConfig,
+    RegionProfile, RoadBox, RoadLayout, RoadProfile, SceneDriver, SceneOutput, SimConfig, TopDown,
 };
 pub use split::{is_val_scene, scene_fold, split_by_scene};
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};

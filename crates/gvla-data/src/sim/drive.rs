@@ -216,6 +216,11 @@ impl SceneDriver {
     pub fn profile(&self) -> &RegionProfile {
         &self.profile
     }
+
+    /// The world, read-only, for the snapshot module.
+    pub(super) fn world(&self) -> &World {
+        &self.world
+    }
 }
 
 /// One step of an externally driven ego: the kinematic unicycle in the road's Frenet frame
