@@ -7,7 +7,7 @@
 //! not interrupted: the next request waits for the first stride time after its answer.
 
 use gvla_core::{wrap_angle, Context, EventKind, Pose, PoseLog, Waypoint};
-use gvla_data::{Contact, EgoCommand, Region, SceneDriver, SimConfig};
+use gvla_data::{Contact, EgoCommand, Region, RoadLayout, SceneDriver, SimConfig, TopDown};
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{Controller, ControllerConfig, TimedPlan};
@@ -106,7 +106,7 @@ pub struct DecisionRecord {
 }
 
 /// Everything a run records.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SceneRun {
     pub scene: usize,
     pub samples: Vec<Sample>,
@@ -116,6 +116,20 @@ pub struct SceneRun {
     pub event_fired: bool,
     /// When the controller took over from the expert (`None`: the expert drove).
     pub takeover_s: Option<f64>,
+    /// Top-down snapshots, where [`Recording::frames_every`] asked for them.
+    pub frames: Vec<TopDown>,
+    pub layout: Option<RoadLayout>,
+}
+
+/// What a run records beyond the scores' samples (replay pictures).
+#[derive(Debug, Clone, Default)]
+pub struct Recording {
+    /// A top-down snapshot every this many simulation steps (0: none).
+    pub frames_every: usize,
+    /// Latencies to apply instead of the latency model's, ms, one per decision in order
+    /// (the applied latencies of an earlier run): a measured-latency run is then re-driven
+    /// exactly, as long as the planner answers the same.
+    pub latencies_ms: Option<Vec<f64>>,
 }
 
 impl SceneRun {
@@ -128,9 +142,20 @@ impl SceneRun {
             event: EventKind::None,
             event_fired: false,
             takeover_s: None,
+            frames: Vec::new(),
+            layout: None,
         };
         run.record(drv);
         run
+    }
+
+    fn snapshot(&mut self, drv: &SceneDriver, rec: &Recording) {
+        if rec.frames_every > 0 && drv.step_index().is_multiple_of(rec.frames_every) {
+            self.frames.push(drv.top_down());
+            if self.layout.is_none() {
+                self.layout = Some(drv.road_layout());
+            }
+        }
     }
 
     fn record(&mut self, drv: &SceneDriver) {
@@ -275,7 +300,7 @@ fn decide(
     drv: &SceneDriver,
     run: &mut SceneRun,
     planner: &dyn Planner,
-    lc: &LoopConfig,
+    (lc, rec): (&LoopConfig, &Recording),
     state: &mut LoopState,
 ) -> Result<(), ClosedLoopError> {
     let h = &drv.config().horizons;
@@ -301,7 +326,11 @@ fn decide(
     if let Some(w) = planned.start.filter(Waypoint::is_finite) {
         plan.poses[0] = origin.compose(&w);
     }
-    let latency_ms = lc.latency_ms(&planned);
+    let replayed = rec
+        .latencies_ms
+        .as_ref()
+        .and_then(|l| l.get(run.decisions.len()));
+    let latency_ms = replayed.copied().unwrap_or_else(|| lc.latency_ms(&planned));
     let effect_s = t + latency_ms / 1e3;
     run.decisions.push(DecisionRecord {
         t_s: t,
@@ -324,8 +353,28 @@ pub fn run_policy(
     planner: &dyn Planner,
     lc: &LoopConfig,
 ) -> Result<SceneRun, ClosedLoopError> {
+    run_recorded(
+        cfg,
+        region,
+        scene,
+        seed,
+        planner,
+        (lc, &Recording::default()),
+    )
+}
+
+/// [`run_policy`], recording what `rec` asks for.
+pub fn run_recorded(
+    cfg: &SimConfig,
+    region: Region,
+    scene: usize,
+    seed: u64,
+    planner: &dyn Planner,
+    (lc, rec): (&LoopConfig, &Recording),
+) -> Result<SceneRun, ClosedLoopError> {
     let mut drv = SceneDriver::new(cfg, region, scene, seed)?;
     let mut run = SceneRun::start(&drv, scene);
+    run.snapshot(&drv, rec);
     let (first, stride) = decision_clock(cfg);
     let mut state = LoopState {
         active: None,
@@ -339,11 +388,12 @@ pub fn run_policy(
             let cmd = state.command(&drv);
             drv.step(cmd);
             run.record(&drv);
+            run.snapshot(&drv, rec);
         }
         let t = drv.t();
         state.arrive(t, &mut run, &drv, &lc.controller);
         if n < total && state.pending.is_none() && t + EPS >= state.next_request {
-            decide(&drv, &mut run, planner, lc, &mut state).map_err(|e| {
+            decide(&drv, &mut run, planner, (lc, rec), &mut state).map_err(|e| {
                 ClosedLoopError::Decision {
                     scene,
                     t_s: t,

@@ -11,17 +11,20 @@
 mod controller;
 mod engine;
 mod error;
+mod extras;
 pub mod metrics;
 mod planner;
 mod report;
 mod run;
+pub mod sweep;
 
 pub use controller::{Controller, ControllerConfig, TimedPlan};
 pub use engine::{
-    decision_clock, run_expert, run_policy, DecisionRecord, LatencyModel, LoopConfig, Sample,
-    SceneRun,
+    decision_clock, run_expert, run_policy, run_recorded, DecisionRecord, LatencyModel, LoopConfig,
+    Recording, Sample, SceneRun,
 };
 pub use error::ClosedLoopError;
+pub use extras::{CurveRow, ReplayRun, ReplayScene};
 pub use metrics::{score_scene, SceneScores};
 pub use planner::{
     ExpertReplay, FastPolicy, Hybrid, PlanRequest, Planned, Planner, RandomRoute, Tier,

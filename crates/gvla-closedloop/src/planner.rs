@@ -11,7 +11,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::ClosedLoopError;
 
-/// Which tier answered a decision (its latency under a per-tier latency model).
+/// Which tier answered a decision (its latency under a per-tier latency model). A
+/// three-tier runtime's latent tier would be one more variant, with its own latency in
+/// `LatencyModel::PerTier` (docs/closed-loop.md, "Three-tier"); none is built here.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Tier {

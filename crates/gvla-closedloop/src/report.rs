@@ -10,8 +10,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::LoopConfig;
+use crate::extras::{CurveRow, ReplayScene};
 use crate::metrics::SceneScores;
 use crate::run::{ClosedLoopConfig, StrategyKey};
+use crate::sweep::ScaledPick;
 use crate::ClosedLoopError;
 
 /// Added to the run's seed for the resampling stream.
@@ -144,9 +146,18 @@ pub struct ClosedLoopReport {
     pub bootstrap_unit: String,
     pub replay: ReplayCheck,
     pub strategies: Vec<StrategyResult>,
+    /// The governor at the curve's extra thresholds (score-vs-activation curve).
+    #[serde(default)]
+    pub curve: Vec<CurveRow>,
+    /// How the latency-scaled governor's α was chosen.
+    #[serde(default)]
+    pub scaled: Option<ScaledPick>,
+    /// The replay picture's scene with its snapshots (not serialised: the picture holds it).
+    #[serde(skip)]
+    pub picture: Option<ReplayScene>,
 }
 
-fn aggregate(s: StrategyScores, resamples: usize, seed: u64) -> StrategyResult {
+pub(crate) fn aggregate(s: StrategyScores, resamples: usize, seed: u64) -> StrategyResult {
     let rows: Vec<&SceneScores> = s.scenes.iter().collect();
     let m = means(&rows);
     let ci = bootstrap(&s.scenes, resamples, seed);
@@ -213,6 +224,9 @@ pub(crate) fn build_report(
             .into_iter()
             .map(|s| aggregate(s, cfg.resamples, cfg.seed))
             .collect(),
+        curve: Vec::new(),
+        scaled: None,
+        picture: None,
     })
 }
 
@@ -277,6 +291,48 @@ pub fn markdown(r: &ClosedLoopReport) -> String {
     );
     if let (Some(a), Some(rate)) = (r.threshold, r.random_rate) {
         md += &format!("\nGovernor α = {a:.4}; its closed-loop slow rate {rate:.3} is the random router's rate.\n");
+    }
+    md + &curve_md(r)
+}
+
+fn alpha(a: Option<f64>) -> String {
+    a.map_or("+∞ (π_b only)".into(), |a| format!("{a:.4}"))
+}
+
+/// The score-vs-activation table and the latency-scaled pick.
+fn curve_md(r: &ClosedLoopReport) -> String {
+    let mut md = String::new();
+    if !r.curve.is_empty() {
+        md += "\n## Score vs activation (the governor at other thresholds)\n\n| α | target rate | activation | NC | EP | PDMS |\n|---|---|---|---|---|---|\n";
+        for c in &r.curve {
+            let s = &c.result;
+            md += &format!(
+                "| {:.4} | {:.2} | {} | {} | {} | {} |\n",
+                c.threshold,
+                c.target_rate,
+                opt(s.activation, 3),
+                cell(&s.scores[0]),
+                cell(&s.scores[3]),
+                cell(&s.scores[5])
+            );
+        }
+    }
+    if let Some(p) = &r.scaled {
+        md += &format!(
+            "\n## Latency-scaled governor: α re-picked on calibration scenes {}..{}\n\nHighest mean PDMS there, ties within {} to the lower activation.\n\n| α | calibration PDMS | calibration activation | chosen |\n|---|---|---|---|\n",
+            p.calib_first,
+            p.calib_first + p.calib_scenes,
+            crate::sweep::TIE_PDMS
+        );
+        for (i, c) in p.candidates.iter().enumerate() {
+            md += &format!(
+                "| {} | {:.3} | {:.3} | {} |\n",
+                alpha(c.threshold),
+                c.calib_pdms,
+                c.calib_activation,
+                if i == p.chosen { "✓" } else { "" }
+            );
+        }
     }
     md
 }

@@ -3,6 +3,7 @@
 //! governor hybrid at its calibrated α, and random routing at the governor's closed-loop
 //! slow rate.
 
+use std::ops::Range;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -14,6 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::engine::{decision_clock, run_expert, run_policy, LatencyModel, LoopConfig, SceneRun};
+use crate::extras::{extras, Extras};
 use crate::metrics::{deviation, score_scene, SceneScores};
 use crate::planner::{ExpertReplay, FastPolicy, Hybrid, Planner, RandomRoute};
 use crate::report::{build_report, ClosedLoopReport, ReplayCheck, StrategyScores};
@@ -29,6 +31,10 @@ pub enum StrategyKey {
     SlowOnly,
     Random,
     Governor,
+    /// The governor at another α (a point of the score-vs-activation curve).
+    GovernorAt,
+    /// The governor at its α re-picked in closed loop under the run's latency (`sweep`).
+    GovernorScaled,
 }
 
 impl StrategyKey {
@@ -40,6 +46,8 @@ impl StrategyKey {
             Self::SlowOnly => "π_s only",
             Self::Random => "random at the governor's rate",
             Self::Governor => "governor (calibrated α)",
+            Self::GovernorAt => "governor at α",
+            Self::GovernorScaled => "governor (α re-picked for this latency)",
         }
     }
 }
@@ -54,6 +62,16 @@ pub struct ClosedLoopConfig {
     pub looping: LoopConfig,
     /// Scene-bootstrap resamples for the 95 % intervals (0: none).
     pub resamples: usize,
+    /// Target activation rates of the score-vs-activation curve's extra thresholds (empty:
+    /// no curve beyond π_b only, the governor and π_s only).
+    #[serde(default)]
+    pub curve_rates: Vec<f64>,
+    /// Calibration scenes of the latency-scaled governor (0: not run); `sweep` module docs.
+    #[serde(default)]
+    pub calib_scenes: usize,
+    /// Re-drive one scene under π_b only and the governor with top-down snapshots.
+    #[serde(default)]
+    pub picture: bool,
 }
 
 /// The policies the model strategies run: without a hybrid (no governor), only π_b.
@@ -62,9 +80,9 @@ pub struct Policies {
     pub hybrid: Option<Arc<HybridPolicy>>,
 }
 
-/// Maps scenes `0..n` through `f`, in parallel where `parallel` (results in scene order).
-fn map_scenes<T: Send>(
-    n: usize,
+/// Maps `scenes` through `f`, in parallel where `parallel` (results in scene order).
+pub(crate) fn map_scenes<T: Send>(
+    scenes: Range<usize>,
     parallel: bool,
     task: &dyn ProgressTask,
     f: impl Fn(usize) -> Result<T, ClosedLoopError> + Sync + Send,
@@ -75,22 +93,22 @@ fn map_scenes<T: Send>(
         r
     };
     if parallel {
-        (0..n).into_par_iter().map(g).collect()
+        scenes.into_par_iter().map(g).collect()
     } else {
-        (0..n).map(g).collect()
+        scenes.map(g).collect()
     }
 }
 
-struct Ctx<'a> {
-    cfg: &'a ClosedLoopConfig,
-    experts: &'a [SceneRun],
-    task: &'a dyn ProgressTask,
-    win: (f64, f64),
+pub(crate) struct Ctx<'a> {
+    pub cfg: &'a ClosedLoopConfig,
+    pub experts: &'a [SceneRun],
+    pub task: &'a dyn ProgressTask,
+    pub win: (f64, f64),
 }
 
 impl Ctx<'_> {
     /// Runs `key` on every scene (`planner` per scene) and scores it.
-    fn strategy<P: Planner>(
+    pub fn strategy<P: Planner>(
         &self,
         key: StrategyKey,
         parallel: bool,
@@ -98,7 +116,7 @@ impl Ctx<'_> {
     ) -> Result<(StrategyScores, Vec<SceneRun>), ClosedLoopError> {
         let c = self.cfg;
         let start = Instant::now();
-        let runs = map_scenes(c.scenes, parallel, self.task, |i| {
+        let runs = map_scenes(0..c.scenes, parallel, self.task, |i| {
             run_policy(&c.sim, c.region, i, c.seed, &planner(i)?, &c.looping)
         })?;
         let wall_s = start.elapsed().as_secs_f64();
@@ -113,7 +131,7 @@ impl Ctx<'_> {
         ))
     }
 
-    fn score(&self, runs: &[SceneRun]) -> Vec<SceneScores> {
+    pub fn score(&self, runs: &[SceneRun]) -> Vec<SceneScores> {
         runs.iter()
             .zip(self.experts)
             .map(|(r, e)| score_scene(r, e, self.win, self.cfg.sim.log_hz))
@@ -138,6 +156,11 @@ fn validate(cfg: &ClosedLoopConfig) -> Result<(), ClosedLoopError> {
             "--scenes must be at least 1".into(),
         ));
     }
+    if let Some(r) = cfg.curve_rates.iter().find(|r| !(0.0..=1.0).contains(*r)) {
+        return Err(ClosedLoopError::Config(format!(
+            "curve rates must lie in [0, 1], got {r}"
+        )));
+    }
     Ok(())
 }
 
@@ -148,12 +171,11 @@ pub fn run_closed_loop(
     progress: &dyn Progress,
 ) -> Result<ClosedLoopReport, ClosedLoopError> {
     validate(cfg)?;
-    let models = policies.map_or(0, |p| if p.hybrid.is_some() { 4 } else { 1 });
-    let task = progress.task("closed loop", (cfg.scenes * (2 + models)) as u64);
+    let task = progress.task("closed loop", planned_runs(cfg, policies));
     let (first, _) = decision_clock(&cfg.sim);
     let h = cfg.sim.horizons.clone();
     let start = Instant::now();
-    let experts = map_scenes(cfg.scenes, true, &*task, |i| {
+    let experts = map_scenes(0..cfg.scenes, true, &*task, |i| {
         run_expert(&cfg.sim, cfg.region, i, cfg.seed, h.future_s())
     })?;
     let expert_wall = start.elapsed().as_secs_f64();
@@ -177,27 +199,65 @@ pub fn run_closed_loop(
     })?;
     out.push(replay);
     let check = replay_check(&runs, &experts, ctx.win);
-    let mut rate = None;
+    let mut extra = Extras::default();
     if let Some(p) = policies {
-        rate = model_strategies(&ctx, p, &mut out)?;
+        let runs = model_strategies(&ctx, p, &mut out)?;
+        if let (Some(h), Some(m)) = (&p.hybrid, runs) {
+            extra = extras(&ctx, h, &m, &mut out)?;
+        }
     }
     let threshold = policies
         .and_then(|p| p.hybrid.as_ref())
         .map(|h| h.router().threshold());
-    build_report(cfg, out, check, threshold, rate)
+    let rate = extra.random_rate;
+    let mut report = build_report(cfg, out, check, threshold, rate)?;
+    extra.into_report(&mut report, cfg);
+    Ok(report)
 }
 
-/// π_b, and with a hybrid π_s, the governor and random routing at its rate; returns that
-/// rate.
+/// Scene runs the progress bar counts: on the evaluated scenes the expert, its replay, the
+/// four model strategies and the curve; on the calibration scenes the expert, the
+/// governor, π_b and the curve; two re-driven scenes for the picture.
+fn planned_runs(cfg: &ClosedLoopConfig, policies: Option<&Policies>) -> u64 {
+    let k = cfg.curve_rates.len();
+    let hybrid = policies.is_some_and(|p| p.hybrid.is_some());
+    let models = match (policies, hybrid) {
+        (None, _) => 0,
+        (Some(_), false) => 1,
+        (Some(_), true) => 4 + k,
+    };
+    let calib = if hybrid {
+        cfg.calib_scenes * (3 + k)
+    } else {
+        0
+    };
+    let picture = if cfg.picture { 2 } else { 0 };
+    (cfg.scenes * (2 + models) + calib + picture) as u64
+}
+
+/// The runs of π_b only and the governor, which the curve, the latency-scaled pick and the
+/// picture build on.
+pub(crate) struct ModelRuns {
+    pub base: Vec<SceneRun>,
+    pub governor: Vec<SceneRun>,
+    pub rate: f64,
+}
+
+/// Whether scenes may run in parallel: measured latencies are only honest one decision at
+/// a time.
+pub(crate) fn parallel(cfg: &ClosedLoopConfig) -> bool {
+    matches!(cfg.looping.latency, LatencyModel::PerTier { .. })
+}
+
+/// π_b, and with a hybrid π_s, the governor and random routing at its rate.
 fn model_strategies(
     ctx: &Ctx<'_>,
     p: &Policies,
     out: &mut Vec<StrategyScores>,
-) -> Result<Option<f64>, ClosedLoopError> {
-    // Measured latencies are only honest one decision at a time.
-    let parallel = matches!(ctx.cfg.looping.latency, LatencyModel::PerTier { .. });
+) -> Result<Option<ModelRuns>, ClosedLoopError> {
+    let parallel = parallel(ctx.cfg);
     let base = p.base.clone();
-    let (s, _) = ctx.strategy(StrategyKey::BaseOnly, parallel, |_| {
+    let (s, base_runs) = ctx.strategy(StrategyKey::BaseOnly, parallel, |_| {
         Ok(FastPolicy(base.clone()))
     })?;
     out.push(s);
@@ -214,7 +274,8 @@ fn model_strategies(
     };
     let (s, _) = ctx.strategy(StrategyKey::SlowOnly, parallel, with_mode(RouteMode::Slow))?;
     out.push(s);
-    let (gov, _) = ctx.strategy(StrategyKey::Governor, parallel, with_mode(RouteMode::Auto))?;
+    let (gov, gov_runs) =
+        ctx.strategy(StrategyKey::Governor, parallel, with_mode(RouteMode::Auto))?;
     let (slow, all) = gov
         .scenes
         .iter()
@@ -234,5 +295,9 @@ fn model_strategies(
         })
     })?;
     out.push(s);
-    Ok(Some(rate))
+    Ok(Some(ModelRuns {
+        base: base_runs,
+        governor: gov_runs,
+        rate,
+    }))
 }

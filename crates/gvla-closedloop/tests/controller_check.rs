@@ -29,6 +29,9 @@ fn config(region: Region, scenes: usize) -> ClosedLoopConfig {
             ..LoopConfig::default()
         },
         resamples: 200,
+        curve_rates: Vec::new(),
+        calib_scenes: 0,
+        picture: false,
     }
 }
 

@@ -31,6 +31,9 @@ fn config(scenes: usize, looping: LoopConfig) -> ClosedLoopConfig {
         seed: 3,
         looping,
         resamples: 50,
+        curve_rates: Vec::new(),
+        calib_scenes: 0,
+        picture: false,
     }
 }
 
@@ -84,6 +87,44 @@ fn closed_loop_is_deterministic_per_seed_and_runs_every_strategy() {
     // Another seed, other scenes.
     let c = run_closed_loop(&ClosedLoopConfig { seed: 4, ..cfg }, Some(&p), &NoProgress).unwrap();
     assert_ne!(without_wall_times(&a), without_wall_times(&c));
+}
+
+#[test]
+fn the_curve_the_latency_scaled_pick_and_the_picture_run_on_their_own_scenes() {
+    let p = policies();
+    let cfg = ClosedLoopConfig {
+        curve_rates: vec![0.0, 1.0],
+        calib_scenes: 2,
+        picture: true,
+        ..config(2, per_tier(100.0, 400.0, 1.0))
+    };
+    let r = run_closed_loop(&cfg, Some(&p), &NoProgress).unwrap();
+    // Rate 0 routes nothing slow, rate 1 everything but the lowest score's ties.
+    assert_eq!(r.curve.len(), 2);
+    assert_eq!(r.curve[0].result.activation, Some(0.0));
+    let pick = r.scaled.as_ref().unwrap();
+    assert_eq!((pick.calib_first, pick.calib_scenes), (2, 2));
+    // π_b only, the calibrated α and the two curve thresholds.
+    assert_eq!(pick.candidates.len(), 4);
+    let scaled = r
+        .strategies
+        .iter()
+        .find(|s| s.key == StrategyKey::GovernorScaled)
+        .unwrap();
+    assert_eq!(scaled.per_scene.len(), 2);
+    // The picture re-drives an evaluated scene with the recorded latencies: same scores.
+    let pic = r.picture.as_ref().unwrap();
+    assert!(pic.scene < 2 && pic.layout.is_some());
+    for run in &pic.runs {
+        assert!(!run.run.frames.is_empty());
+        let row = r.strategies.iter().find(|s| s.key == run.key).unwrap();
+        assert_eq!(row.per_scene[pic.scene], run.scores, "{:?}", run.key);
+    }
+    let md = gvla_closedloop::markdown(&r);
+    assert!(
+        md.contains("Score vs activation") && md.contains("re-picked"),
+        "{md}"
+    );
 }
 
 /// Decision 0: the expert's path (fast tier); decision 1: stop where you are (slow tier).
