@@ -56,9 +56,42 @@ pub struct Args {
     /// Generator configuration (JSON, any subset of fields), as for `gvla sim`.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Target activation rates of the score-vs-activation curve's extra governor
+    /// thresholds (read off the governor's closed-loop scores), comma-separated; `none`
+    /// for no extra thresholds.
+    #[arg(long, default_value = "0.1,0.3,0.6", value_parser = parse_rates)]
+    pub curve_rates: Rates,
+    /// Calibration scenes (after the evaluated ones) on which the latency-scaled
+    /// governor's α is re-picked; 0: no latency-scaled governor.
+    #[arg(long, default_value_t = 0)]
+    pub calib_scenes: usize,
+    /// Skip the replay picture and the curve.
+    #[arg(long)]
+    pub no_pictures: bool,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// Comma-separated rates (clap stores the whole list as one value).
+#[derive(Debug, Clone)]
+pub struct Rates(pub Vec<f64>);
+
+fn parse_rates(s: &str) -> Result<Rates, String> {
+    if s == "none" || s.is_empty() {
+        return Ok(Rates(Vec::new()));
+    }
+    s.split(',')
+        .map(|x| {
+            let r: f64 = x.trim().parse().map_err(|e| format!("{x:?}: {e}"))?;
+            if (0.0..=1.0).contains(&r) {
+                Ok(r)
+            } else {
+                Err(format!("rate {r} is not in [0, 1]"))
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map(Rates)
 }
 
 fn open_policy(spec: &str, what: &str, horizons: &Horizons) -> anyhow::Result<Arc<dyn Policy>> {
@@ -113,12 +146,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ..LoopConfig::default()
         },
         resamples: args.resamples,
+        curve_rates: args.curve_rates.0.clone(),
+        calib_scenes: args.calib_scenes,
+        picture: !args.no_pictures,
         sim,
     };
     let policies = policies(&args, &cfg.sim.horizons)?;
     let progress = crate::progress::progress(args.quiet);
     let report = run_closed_loop(&cfg, Some(&policies), &*progress)?;
     write_report(&report, &args.out)?;
+    let pictures = if args.no_pictures {
+        Vec::new()
+    } else {
+        crate::closed_loop_plots::write_pictures(&report, &args.out)?
+    };
     print!("{}", markdown(&report));
     eprintln!(
         "wrote {} and {} in {}",
@@ -126,5 +167,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         REPORT_JSON,
         args.out.display()
     );
+    for p in pictures {
+        eprintln!("wrote {}", p.display());
+    }
     Ok(())
 }

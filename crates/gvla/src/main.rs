@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod closed_loop_plots;
 mod cmd_closed_loop;
 mod cmd_data;
 mod cmd_demo;
