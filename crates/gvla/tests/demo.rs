@@ -60,6 +60,10 @@ fn quick_preset_writes_a_complete_report() {
         "curated/long_tail.jsonl",
         "governor/governor.json",
         "governor/governor.safetensors",
+        "closed_loop/closed_loop.md",
+        "closed_loop/closed_loop.json",
+        "closed_loop/closed_loop_replay.png",
+        "closed_loop/closed_loop_curve.svg",
     ] {
         let p = out.join(f);
         assert!(
@@ -132,10 +136,19 @@ fn quick_preset_writes_a_complete_report() {
     for e in examples {
         assert!(out.join(e["image"].as_str().unwrap()).is_file());
     }
+    // The last stage: the closed-loop table, once, in the report.
+    let cl = json(&out.join("closed_loop/closed_loop.json"));
+    assert_eq!(cl["region"], "de");
+    assert_eq!(cl["scenes"].as_u64(), Some(20));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert_eq!(report.matches("## Closed loop").count(), 1, "{report}");
+    assert!(report.contains("| governor (calibrated α) |"));
     // A rerun resumes from the cache and rewrites nothing.
     let before = std::fs::read(out.join("eval/table.csv")).unwrap();
     gvla(&["demo", "--preset", "quick", "--out", out_s, "--no-progress"]);
     assert_eq!(before, std::fs::read(out.join("eval/table.csv")).unwrap());
+    let again = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert_eq!(again.matches("## Closed loop").count(), 1);
 }
 
 /// Table I without its latency columns (measured wall time varies run to run) and without
@@ -168,7 +181,8 @@ fn same_seed_same_table() {
         "reasoner": { "train": { "epochs": 1, "batch_size": 16, "warmup_steps": 5, "val_max": 32 } },
         "governor": { "epochs": 5, "hidden": 32 },
         "score": { "calibration_calls": 2 },
-        "examples": 1
+        "examples": 1,
+        "closed_loop": { "scenes": 2, "curve_rates": [], "resamples": 20, "pictures": false }
     });
     std::fs::write(&cfg, tiny.to_string()).unwrap();
     let mut tables = Vec::new();

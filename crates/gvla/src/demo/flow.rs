@@ -20,6 +20,11 @@ use gvla_policy::{
 };
 use std::path::PathBuf;
 
+/// The seed of the `de` scenes (open loop and closed loop drive the same scenes).
+pub fn de_seed(cfg: &DemoConfig) -> u64 {
+    cfg.seed.wrapping_add(1_000_003)
+}
+
 /// What every stage reads: the configuration, the artifact layout and the scoring options.
 pub struct Ctx<'a> {
     pub cfg: &'a DemoConfig,
@@ -49,7 +54,7 @@ impl Ctx<'_> {
             &(&cfg.sim, cfg.us_scenes, cfg.seed),
             sim(Region::Us, cfg.us_scenes, cfg.seed),
         )?;
-        let de_seed = cfg.seed.wrapping_add(1_000_003);
+        let de_seed = de_seed(cfg);
         let de = st.run(
             "simulate-de",
             &(&cfg.sim, cfg.de_scenes, de_seed),

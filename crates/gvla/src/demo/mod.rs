@@ -2,6 +2,7 @@
 //! other, through the same library calls as the individual subcommands. Every stage caches
 //! its artifacts under `--out` (see `stages.rs`), so a rerun resumes.
 
+mod closed_loop;
 mod crossfit;
 mod examples;
 mod flow;

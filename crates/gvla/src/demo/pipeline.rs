@@ -3,7 +3,7 @@
 use super::flow::Ctx;
 use super::preset::DemoConfig;
 use super::stages::Stages;
-use super::{examples, report, summary};
+use super::{closed_loop, examples, report, summary};
 use anyhow::{Context as _, Result};
 use gvla_core::{Horizons, LongTail};
 use gvla_data::write_atomic;
@@ -16,7 +16,7 @@ use gvla_policy::{label_cot, score_decisions, Policy, ScoreMode, ScoreOptions};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-const STAGES: usize = 13;
+const STAGES: usize = 14;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -153,6 +153,9 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         Ok(doc.terminal())
     })?;
     println!("{}", rep.summary);
+    // Last: nothing above depends on it, so it never changes Table I or an earlier stage.
+    let deps = (cal.fingerprint.as_str(), reasoner.fingerprint.as_str());
+    closed_loop::last_stage(&cx, &mut st, deps)?;
     println!("report: {}", l.root.join("report.md").display());
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! Demo presets: `full` (the README's run, ≤ 20 min on 2 cores) and `quick` (CI, ≤ 4 min).
 //! The whole config is saved as `demo_config.json` beside the artifacts it produced.
 
+use super::closed_loop::ClosedLoopPreset;
 use gvla_data::SimConfig;
 use gvla_eval::EvalConfig;
 use gvla_governor::GovernorConfig;
@@ -33,6 +34,8 @@ pub struct DemoConfig {
     /// Folds of the cross-fitted (out-of-fold) base errors the governor's labels come from
     /// (`crossfit.rs`); 0 or 1: the deployed base's in-sample errors (the paper's recipe).
     pub governor_label_folds: usize,
+    /// The closed-loop stage (after the report; no earlier stage depends on it).
+    pub closed_loop: ClosedLoopPreset,
 }
 
 impl Default for DemoConfig {
@@ -59,6 +62,7 @@ impl DemoConfig {
             score: ScoreOptions::default(),
             examples: 4,
             governor_label_folds: 2,
+            closed_loop: ClosedLoopPreset::default(),
         }
     }
 
@@ -79,6 +83,7 @@ impl DemoConfig {
                 ..ScoreOptions::default()
             },
             examples: 2,
+            closed_loop: ClosedLoopPreset::quick(),
             ..Self::full()
         }
     }
