@@ -8,9 +8,9 @@ use gvla_core::Horizons;
 use std::path::Path;
 
 /// Opens a policy by spec: `constant-velocity` (or `cv`), a mean-trajectory `.json`
-/// file, or a micro VLA checkpoint directory (a latent student where it holds `latent.json`). `horizons` are those of the data the policy
-/// will plan on (a dataset's `meta.json`); only the constant-velocity baseline needs them,
-/// the other two carry their own.
+/// file, or a micro VLA checkpoint directory (the latent student π_z where it holds
+/// `latent.json`). `horizons` are those of the data the policy will plan on (a dataset's
+/// `meta.json`); only the constant-velocity baseline needs them, the others carry their own.
 pub fn load_policy(spec: &str, horizons: &Horizons) -> Result<Box<dyn Policy>, PolicyError> {
     match spec {
         "constant-velocity" | "cv" => Ok(Box::new(ConstantVelocity::new(horizons.clone()))),

@@ -1,7 +1,8 @@
 //! The latent tier on the command line (issue 11): `gvla train latent` (distil the student
 //! π_z from a textual reasoner), `gvla score --mode latent` (the scored table's latent
-//! columns, merged into a table with the base columns) and `gvla train bench-latent`
-//! (Table 6 on our data: latency and ADE of every tier, measured in one run).
+//! columns, merged into a table with the base columns), `gvla train bench-latent`
+//! (Table 6 on our data: latency and ADE of every tier, measured in one run) and
+//! `gvla explain` (the verbalised reasoning of latent decisions).
 
 use crate::cmd_score;
 use crate::cmd_train::{load_split, train_cfg, Common};
@@ -133,7 +134,7 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         .map(|d| decision_context(d, &h))
         .collect::<Result<Vec<_>, _>>()?;
     let lat = gvla_policy::bench_tiers(&teacher, &student, &ctxs, &Default::default())?;
-    let examples = explanations(&teacher, &student, &val, &ctxs, 3);
+    let examples = explanations(Some(&teacher), &student, &val, &ctxs, 3);
     let out = serde_json::json!({
         "teacher": teacher.info().name, "student": student.info().name,
         "latents": student.latent_config().latents, "ade": ade, "latency": lat,
@@ -143,10 +144,10 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The teacher's chain of thought beside the verbalised latent reasoning, for the first
-/// `n` decisions (an error is shown as its message: the report is for people).
+/// The teacher's chain of thought (where given) beside the verbalised latent reasoning,
+/// for the first `n` decisions (an error is shown as its message: the report is for people).
 fn explanations(
-    teacher: &MicroVla,
+    teacher: Option<&MicroVla>,
     student: &LatentVla,
     val: &[Decision],
     ctxs: &[gvla_core::Context],
@@ -157,15 +158,56 @@ fn explanations(
         .zip(ctxs)
         .take(n)
         .map(|(d, c)| {
-            let textual = teacher
-                .plan(c, Mode::Slow, &opts)
-                .map(|p| p.reasoning.unwrap_or_default());
-            let verbalised = student.explain(c);
+            let textual = teacher.map(|t| {
+                t.plan(c, Mode::Slow, &opts)
+                    .map(|p| p.reasoning.unwrap_or_default())
+                    .unwrap_or_else(|e| e.to_string())
+            });
+            let latent = student.plan(c, Mode::Slow, &opts);
             serde_json::json!({
                 "decision": d.id,
-                "teacher": textual.unwrap_or_else(|e| e.to_string()),
-                "verbalised": verbalised.unwrap_or_else(|e| e.to_string()),
+                "latent_ade": latent.ok().and_then(|p| gvla_core::ade(&p.waypoints, &d.future)),
+                "teacher": textual,
+                "verbalised": student.explain(c).unwrap_or_else(|e| e.to_string()),
             })
         })
         .collect()
+}
+
+/// Options of `gvla explain`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ExplainArgs {
+    /// The latent student checkpoint (with a verbalizer).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// Decision dataset directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// A textual reasoner whose chain of thought is printed beside each explanation.
+    #[arg(long)]
+    pub teacher: Option<PathBuf>,
+    /// Decisions to explain (from the start of the validation scenes).
+    #[arg(long, default_value_t = 5)]
+    pub max: usize,
+    #[arg(long, default_value_t = 0.1)]
+    pub val_frac: f64,
+    #[arg(long, default_value_t = 0)]
+    pub split_seed: u64,
+}
+
+/// `gvla explain`: the verbalised reasoning of latent decisions on validation scenes.
+pub fn explain(a: &ExplainArgs) -> anyhow::Result<()> {
+    let Dataset { meta, decisions } = gvla_data::load_decisions(&a.data)
+        .with_context(|| format!("loading {}", a.data.display()))?;
+    let (_, mut val) = split_by_scene(decisions, a.val_frac, a.split_seed);
+    val.truncate(a.max);
+    let student = LatentVla::load(&a.policy)?;
+    let teacher = a.teacher.as_deref().map(MicroVla::load).transpose()?;
+    let ctxs = val
+        .iter()
+        .map(|d| decision_context(d, &meta.horizons))
+        .collect::<Result<Vec<_>, _>>()?;
+    let out = explanations(teacher.as_ref(), &student, &val, &ctxs, a.max);
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(())
 }

@@ -52,6 +52,8 @@ enum Command {
     Serve(cmd_serve::Args),
     /// Drive the policy in the simulator in closed loop and score every strategy.
     ClosedLoop(cmd_closed_loop::Args),
+    /// The verbalised reasoning of latent decisions (the student's verbalizer V_ψ).
+    Explain(cmd_latent::ExplainArgs),
     /// Run the whole GovernorVLA loop on the embedded default.
     Demo(cmd_demo::Args),
 }
@@ -75,5 +77,6 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(a) => cmd_serve::run(a),
         Command::ClosedLoop(a) => cmd_closed_loop::run(a),
         Command::Demo(a) => cmd_demo::run(a),
+        Command::Explain(a) => cmd_latent::explain(&a),
     }
 }

@@ -196,3 +196,47 @@ pub(crate) fn plans(items: &[&Prepared], residual: &Tensor) -> Result<Vec<Option
         })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn latents_take_word_slots_and_the_readout_the_teachers_answer_positions() {
+        let m = ModelConfig::default();
+        let l = LatentConfig::default();
+        let p = m.prefix_len() as u32;
+        let h = m.action_positions as u32;
+        let (lat, read) = layout(&m, &l);
+        // The j-th latent sits where the teacher's j-th reasoning word does.
+        assert_eq!(lat, (1..=6).map(|j| p + h + j).collect::<Vec<_>>());
+        // `ACT` at P (as after a chain of thought), query k at the k-th waypoint token's.
+        assert_eq!(read[0], p);
+        assert_eq!(read[1..], (p + 1..=p + 24).collect::<Vec<_>>()[..]);
+        assert!(l.validate(&m).is_ok());
+        // The legacy sequential layout of old checkpoints.
+        let legacy = ModelConfig {
+            action_positions: 0,
+            ..m.clone()
+        };
+        let (lat, read) = layout(&legacy, &l);
+        assert_eq!((lat[0], read[0], read[1]), (p + 1, p + 7, p + 8));
+        // Positions beyond max_seq, a wrong scale length or M = 0 are refused.
+        for bad in [
+            LatentConfig {
+                latents: 200,
+                ..l.clone()
+            },
+            LatentConfig {
+                readout_scale: vec![[1.0, 1.0]; 3],
+                ..l.clone()
+            },
+            LatentConfig {
+                latents: 0,
+                ..l.clone()
+            },
+        ] {
+            assert!(bad.validate(&m).is_err());
+        }
+    }
+}
