@@ -47,6 +47,17 @@ pub struct StageTimings {
     pub total_ms: f64,
 }
 
+impl StageTimings {
+    /// A prefill followed by a decode on one thread: the total is their sum.
+    pub fn sequential(prefill_ms: f64, decode_ms: f64) -> Self {
+        Self {
+            prefill_ms,
+            decode_ms,
+            total_ms: prefill_ms + decode_ms,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TokenCounts {
     pub prompt: usize,

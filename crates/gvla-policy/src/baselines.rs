@@ -65,11 +65,7 @@ impl Prefilled for ClosedFormPrefilled<'_> {
             waypoints,
             reasoning: None,
             embedding: self.embedding.clone(),
-            timings: StageTimings {
-                prefill_ms: self.prefill_ms,
-                decode_ms,
-                total_ms: self.prefill_ms + decode_ms,
-            },
+            timings: StageTimings::sequential(self.prefill_ms, decode_ms),
         })
     }
 

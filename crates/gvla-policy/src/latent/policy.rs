@@ -289,11 +289,7 @@ impl Prefilled for LatentPrefilled<'_> {
             .ok_or(PolicyError::Model("empty latent decode".into()))?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
         let prefill_ms = self.inner.prefill_ms + instr_ms;
-        let timings = StageTimings {
-            prefill_ms,
-            decode_ms,
-            total_ms: prefill_ms + decode_ms,
-        };
+        let timings = StageTimings::sequential(prefill_ms, decode_ms);
         s.to_plan(plan, self.inner.embedding.clone(), timings)
     }
 }
@@ -318,11 +314,7 @@ impl Policy for LatentVla {
         }
         let item = self.vla.prepare(ctx);
         let g = self.latent_batch(&[&item], opts)?;
-        let timings = StageTimings {
-            prefill_ms: g.prefill_ms,
-            decode_ms: g.decode_ms,
-            total_ms: g.prefill_ms + g.decode_ms,
-        };
+        let timings = StageTimings::sequential(g.prefill_ms, g.decode_ms);
         let (plan, emb) = g
             .plans
             .into_iter()

@@ -371,11 +371,7 @@ impl Prefilled for MicroPrefilled<'_> {
             opts,
         )?;
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        let timings = StageTimings {
-            prefill_ms: self.prefill_ms,
-            decode_ms,
-            total_ms: self.prefill_ms + decode_ms,
-        };
+        let timings = StageTimings::sequential(self.prefill_ms, decode_ms);
         let row = rows
             .first()
             .ok_or(PolicyError::Model("empty decode".into()))?;
@@ -415,11 +411,7 @@ impl Prefilled for MicroPrefilled<'_> {
         )?;
         let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
         let prefill_ms = self.prefill_ms + instr_ms;
-        let timings = StageTimings {
-            prefill_ms,
-            decode_ms,
-            total_ms: prefill_ms + decode_ms,
-        };
+        let timings = StageTimings::sequential(prefill_ms, decode_ms);
         let row = rows
             .first()
             .ok_or(PolicyError::Model("empty decode".into()))?;
@@ -449,11 +441,7 @@ impl Policy for MicroVla {
     ) -> Result<PlanOutput, PolicyError> {
         let item = self.prepare(ctx);
         let g = self.generate(&[&item], mode, opts)?;
-        let timings = StageTimings {
-            prefill_ms: g.prefill_ms,
-            decode_ms: g.decode_ms,
-            total_ms: g.prefill_ms + g.decode_ms,
-        };
+        let timings = StageTimings::sequential(g.prefill_ms, g.decode_ms);
         let (row, emb) = g
             .rows
             .first()
