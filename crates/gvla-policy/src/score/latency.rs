@@ -48,3 +48,24 @@ pub fn calibrate(
         calls: pre.len(),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::LatencyModel;
+
+    /// A resumed run re-reads its calibration from the manifest's JSON; serde_json's
+    /// default float parser is off by one ulp on about one value in eight (this one
+    /// among them), which made resumed rows differ from the uninterrupted run. The
+    /// workspace enables `float_roundtrip`; this pins it.
+    #[test]
+    fn calibration_survives_its_json_round_trip_bit_for_bit() {
+        let m = LatencyModel {
+            prefill_ms: f64::from_bits(0x40c4_6388_ec88_3b57),
+            per_token_ms: 10439.069718388533 / 7.0,
+            calls: 3,
+        };
+        let back: LatencyModel = serde_json::from_str(&serde_json::to_string(&m).unwrap()).unwrap();
+        assert_eq!(back.prefill_ms.to_bits(), m.prefill_ms.to_bits());
+        assert_eq!(back.per_token_ms.to_bits(), m.per_token_ms.to_bits());
+    }
+}
