@@ -158,3 +158,42 @@ fn shards_of_an_older_format_are_refused() {
         "{msg}"
     );
 }
+
+/// Batch 1 records each call's own wall time: π_b decodes 24 tokens on every decision, so
+/// its modelled latency is one constant ("± 0.0"), its measured one is not; a slow attempt
+/// that does not parse also carries its measured time, never the model's.
+#[test]
+fn batch_one_rows_carry_measured_latencies_also_where_slow_does_not_parse() {
+    let data = synthetic(6, 33, 16);
+    let p = vla(&data, 3);
+    let model = |batch| {
+        let o = ScoreOptions { batch, ..opts() };
+        score_decisions(&p, None, &data, &Horizons::default(), &o, None, &NoProgress).unwrap()
+    };
+    let distinct = |v: Vec<f64>| {
+        let mut v: Vec<u64> = v.into_iter().map(f64::to_bits).collect();
+        v.sort_unstable();
+        v.dedup();
+        v.len()
+    };
+    let (batched, _) = model(4);
+    assert_eq!(
+        distinct(batched.iter().map(|r| r.base_latency_ms).collect()),
+        1
+    );
+    let (single, s) = model(1);
+    assert!(distinct(single.iter().map(|r| r.base_latency_ms).collect()) > 1);
+    let lat = s.slow_latency.unwrap();
+    let failed: Vec<_> = single
+        .iter()
+        .filter(|r| r.slow_parsed == Some(false))
+        .collect();
+    for r in &failed {
+        let modelled =
+            lat.prefill_ms + lat.per_token_ms * opts().decode.max_reasoning_tokens as f64;
+        let slow = r.slow_latency_ms.unwrap();
+        assert!(slow > r.base_latency_ms, "{}", r.decision_id);
+        assert_ne!(slow.to_bits(), (modelled + r.base_latency_ms).to_bits());
+    }
+    assert!(!failed.is_empty(), "an untrained reasoner's output parses");
+}

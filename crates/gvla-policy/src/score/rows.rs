@@ -55,10 +55,14 @@ pub(crate) fn score_chunk(
         ScoreMode::Slow => None,
         _ => Some(base.plan_batch(&ctxs, Mode::Fast, &opts.decode)?),
     };
+    // Batch 1: the slow call's wall time is the attempt's measured latency, also where
+    // its output does not parse (the error carries no timings).
+    let slow_started = std::time::Instant::now();
     let slow_rows = match opts.mode {
         ScoreMode::Fast => None,
         _ => Some(slow.plan_batch(&ctxs, Mode::Slow, &opts.decode)?),
     };
+    let slow_wall_ms = slow_started.elapsed().as_secs_f64() * 1e3;
     let mut unparseable = 0;
     let mut out = Vec::with_capacity(chunk.len());
     let mut fast_iter = fast.map(|v| v.into_iter());
@@ -99,11 +103,13 @@ pub(crate) fn score_chunk(
                     unparseable += 1;
                     // Without base columns (slow-only run) `merge_slow` applies the fallback.
                     row.slow_ade = f.as_ref().map(|_| base_ade);
-                    row.slow_latency_ms = Some(
-                        lat.prefill_ms
-                            + lat.per_token_ms * opts.decode.max_reasoning_tokens as f64
-                            + if f.is_some() { base_latency } else { 0.0 },
-                    );
+                    let attempt = if single {
+                        slow_wall_ms
+                    } else {
+                        lat.prefill_ms + lat.per_token_ms * opts.decode.max_reasoning_tokens as f64
+                    };
+                    row.slow_latency_ms =
+                        Some(attempt + if f.is_some() { base_latency } else { 0.0 });
                     row.slow_waypoints = row.base_waypoints.clone();
                     row.reasoning = Some(text.clone());
                     row.slow_parsed = Some(false);

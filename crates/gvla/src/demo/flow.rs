@@ -164,7 +164,12 @@ impl Ctx<'_> {
             .collect();
         st.run_with_outputs(
             "score-us-val-and-de",
-            &(&reasoner.fingerprint, &de.fingerprint, self.both_opts),
+            &(
+                &reasoner.fingerprint,
+                &de.fingerprint,
+                self.both_opts,
+                self.cfg.de_score_batch,
+            ),
             &eval_shards,
             || {
                 let fast = MicroVla::load(&l.model("base"))?;
@@ -174,9 +179,21 @@ impl Ctx<'_> {
                 let (_, val) = us_split(self.cfg, l)?;
                 let de_ds = load(&l.data("de"))?;
                 let mut summaries = Vec::new();
-                for (name, ds, h) in [
-                    ("us_val", &val, &us.summary.horizons),
-                    ("de", &de_ds.decisions, de_ds.horizons()),
+                let batch = |b: usize, o: &ScoreOptions| ScoreOptions {
+                    batch: b,
+                    ..o.clone()
+                };
+                let de_b = self.cfg.de_score_batch;
+                let (de_both, de_fast) = (batch(de_b, self.both_opts), batch(de_b, self.fast_opts));
+                for (name, ds, h, both, fast_o) in [
+                    (
+                        "us_val",
+                        &val,
+                        &us.summary.horizons,
+                        self.both_opts,
+                        self.fast_opts,
+                    ),
+                    ("de", &de_ds.decisions, de_ds.horizons(), &de_both, &de_fast),
                 ] {
                     summaries.push(score_into(
                         l,
@@ -185,7 +202,7 @@ impl Ctx<'_> {
                         Some(&slow),
                         ds,
                         h,
-                        self.both_opts,
+                        both,
                         self.progress,
                     )?);
                     score_into(
@@ -195,7 +212,7 @@ impl Ctx<'_> {
                         None,
                         ds,
                         h,
-                        self.fast_opts,
+                        fast_o,
                         self.progress,
                     )?;
                     score_into(
@@ -205,7 +222,7 @@ impl Ctx<'_> {
                         None,
                         ds,
                         h,
-                        self.fast_opts,
+                        fast_o,
                         self.progress,
                     )?;
                 }

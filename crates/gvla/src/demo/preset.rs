@@ -29,6 +29,9 @@ pub struct DemoConfig {
     pub governor: GovernorConfig,
     pub eval: EvalConfig,
     pub score: ScoreOptions,
+    /// Scoring batch of the withheld region (`de`), whose rows Table I reports. 1 (the
+    /// default): every latency there is a measured single call, never the batch model.
+    pub de_score_batch: usize,
     /// Example decisions drawn in the report.
     pub examples: usize,
     /// Folds of the cross-fitted (out-of-fold) base errors the governor's labels come from
@@ -60,6 +63,7 @@ impl DemoConfig {
             governor: GovernorConfig::default(),
             eval: EvalConfig::default(),
             score: ScoreOptions::default(),
+            de_score_batch: 1,
             examples: 4,
             governor_label_folds: 2,
             closed_loop: ClosedLoopPreset::default(),
