@@ -12,6 +12,7 @@ mod mlp;
 mod roc;
 mod router;
 mod synthetic;
+mod tiers;
 mod train;
 mod train_data;
 mod vars;
@@ -34,4 +35,8 @@ pub use router::{
     ROUTER_WEIGHTS,
 };
 pub use synthetic::{synthetic_scored, SyntheticConfig};
+pub use tiers::{
+    calibrate_tier_budget, calibrate_tier_rates, Tier, TierCalibration, TierMethod, TierRow,
+    TierShares, TierThresholds,
+};
 pub use train::{train_governor, untrained_governor};
