@@ -131,6 +131,11 @@ impl<'a> ModeScores<'a> {
         };
         Ok(Self { us_val, de_cal })
     }
+
+    /// The governor's scores on the `us` validation table, where given.
+    pub fn us_val_scores(&self) -> Option<&[f64]> {
+        self.us_val.as_ref().map(|(s, _)| s.as_slice())
+    }
 }
 
 /// The α of the governor row `key`; `None` where the data does not allow that mode (its

@@ -20,6 +20,7 @@ use crate::calibration::{check_disjoint, governor_calibration, CalibrationData, 
 use crate::cost::router_cost_ms;
 use crate::report::{EvalReport, ScatterPoint, TableSize};
 use crate::strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics};
+use crate::tiers::{latent_only, three_tier, ThreeTierInputs};
 use crate::{EvalConfig, EvalError};
 
 fn check_dims(tables: &[(&'static str, &[ScoredDecision])], d: usize) -> Result<(), EvalError> {
@@ -330,8 +331,40 @@ fn strategy_row(
             scored_row(key, &gov.test_scores, cal, input, gov.cost_ms, inp)?
         }
         StrategyKey::Oracle => strategy_metrics(key, test, y, y, direct)?,
+        StrategyKey::LatentOnly => return latent_only(test, y),
+        // Needs the two-tier governor row: `three_tier_row`.
+        StrategyKey::ThreeTier => return Ok(None),
     };
     Ok(Some(row))
+}
+
+/// The three-tier row (module `tiers`), matched to the first governor row in `done`;
+/// `None` without `us` validation scenes or latent columns.
+fn three_tier_row(
+    inp: &Inputs,
+    gov: &GovernorRows,
+    data: &CalibrationData,
+    done: &[StrategyMetrics],
+) -> Result<Option<StrategyMetrics>, EvalError> {
+    let (Some(val), Some(val_scores)) = (data.us_val, gov.modes.us_val_scores()) else {
+        return Ok(None);
+    };
+    let two_tier = done
+        .iter()
+        .find(|r| r.key.is_governor())
+        .and_then(|r| r.router.as_ref());
+    let Some(two_tier) = two_tier else {
+        return Ok(None);
+    };
+    three_tier(&ThreeTierInputs {
+        val,
+        val_scores,
+        two_tier_alpha: two_tier.threshold,
+        test: inp.test,
+        test_scores: &gov.test_scores,
+        long_tail: &inp.y_test,
+        rule: inp.router_rule(gov.cost_ms),
+    })
 }
 
 fn warn_parse_rate(rate: Option<f64>, cfg: &EvalConfig) {
@@ -383,7 +416,11 @@ pub fn evaluate(
     let gov = GovernorRows::new(governor, &inp, calibration, eps)?;
     let (mut rows, mut maha_stats) = (Vec::new(), None);
     for key in StrategyKey::ALL {
-        rows.extend(strategy_row(key, &inp, &gov, &mut maha_stats)?);
+        let row = match key {
+            StrategyKey::ThreeTier => three_tier_row(&inp, &gov, calibration, &rows)?,
+            _ => strategy_row(key, &inp, &gov, &mut maha_stats)?,
+        };
+        rows.extend(row);
     }
     let alpha = rows
         .iter()

@@ -10,6 +10,7 @@ mod plots;
 mod report;
 mod strategy;
 mod table;
+mod tiers;
 
 pub use bootstrap::BootstrapInfo;
 pub use calibration::{calibrate_latency_budget, check_disjoint, CalibrationData};
@@ -17,7 +18,9 @@ pub use config::{EvalConfig, RoutedLatency};
 pub use cost::router_cost_ms;
 pub use error::EvalError;
 pub use evaluate::evaluate;
-pub use report::{EvalReport, ScatterPoint, TableSize};
+pub use report::{EvalReport, ScatterPoint, TableSize, TIERS_FILE};
 pub use strategy::{
-    strategy_metrics, Interval, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics,
+    strategy_metrics, tier_metrics, Interval, LatencyRule, RouterMetrics, StrategyKey,
+    StrategyMetrics,
 };
+pub use tiers::{calibrate_matched, has_latent, tier_rows};

@@ -6,12 +6,15 @@ use std::path::Path;
 use std::collections::HashSet;
 
 use gvla_data::ScoredDecision;
-use gvla_governor::{CalibrationMethod, MahalanobisStats};
+use gvla_governor::{CalibrationMethod, MahalanobisStats, TierMethod};
 use serde::{Deserialize, Serialize};
 
 use crate::bootstrap::BootstrapInfo;
 use crate::strategy::{LatencyRule, StrategyMetrics};
 use crate::{EvalConfig, EvalError, RoutedLatency};
+
+/// The three-tier thresholds `EvalReport::write` saves (a `gvla_governor::TierCalibration`).
+pub const TIERS_FILE: &str = "tiers.json";
 
 /// One point of the Fig. 2 scatter.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -119,8 +122,13 @@ impl EvalReport {
             "Latency per decision: π_b only = base_latency_ms; π_s only = slow_latency_ms; Random and Oracle \
              (route known before any model runs) = slow_latency_ms if routed, else base_latency_ms; Mahalanobis, \
              AESOP, Governor rows (router on every decision, median single-decision cost c measured in this run{}): \
-             not routed = base_latency_ms + c, routed = {routed}. Mean ± population std over the test decisions.",
-            if costs.is_empty() { String::new() } else { format!(": {}", costs.join(", ")) }
+             not routed = base_latency_ms + c, routed = {routed}.{} Mean ± population std over the test decisions.",
+            if costs.is_empty() { String::new() } else { format!(": {}", costs.join(", ")) },
+            if self.strategies.iter().any(|s| s.tier_shares.is_some()) {
+                " π_z only = latent_latency_ms; a three-tier decision on the latent tier is counted like a routed one with latent_latency_ms in place of slow_latency_ms."
+            } else {
+                ""
+            }
         )
     }
 
@@ -182,6 +190,7 @@ impl EvalReport {
             "- Governor calibration tables: `us` validation scenes: {}; `de` calibration split: {} (scene-disjoint from the {} test scenes).",
             size(&self.us_val), size(&self.de_cal), self.test_scenes
         );
+        s.push_str(&self.tier_notes());
         s.push_str("\nThresholds (route where score > α):\n\n");
         for m in &self.strategies {
             if let Some(r) = &m.router {
@@ -196,6 +205,50 @@ impl EvalReport {
             }
         }
         s
+    }
+
+    /// The three-tier row's thresholds, how they were calibrated, and its latency against
+    /// the two-tier governor's on the test set (empty without that row).
+    fn tier_notes(&self) -> String {
+        let Some((m, c)) = self
+            .strategies
+            .iter()
+            .find_map(|m| m.tier_calibration.as_ref().map(|c| (m, c)))
+        else {
+            return String::new();
+        };
+        let two = self.strategies.iter().find(|r| r.key.is_governor());
+        let vs = two.map_or(String::new(), |t| {
+            format!(
+                "; on the test set {:.2} ms against the two-tier row's {:.2} ms (population ADE {:.3} vs {:.3} m)",
+                m.latency_mean_ms, t.latency_mean_ms, m.ade_mean, t.ade_mean
+            )
+        });
+        let sh = m.tier_shares.unwrap_or_default();
+        format!(
+            "- {}: fast where s ≤ α_z = {:.6}, latent where α_z < s ≤ α_s = {:.6}, textual above; \
+             calibrated on {} to the lowest mean ADE within {}: there {:.2} ms, ADE {:.3} m, shares \
+             fast/latent/textual {:.1}/{:.1}/{:.1}%; test shares {:.1}/{:.1}/{:.1}%{vs}.\n",
+            m.name,
+            c.thresholds.latent,
+            c.thresholds.textual,
+            c.calibration_set,
+            match c.method {
+                TierMethod::Budget { max_latency_ms } => format!("{max_latency_ms:.2} ms mean latency"),
+                TierMethod::Rates { latent_rate, textual_rate } => {
+                    format!("target rates latent {latent_rate}, textual {textual_rate}")
+                }
+                TierMethod::Manual => "manual thresholds".into(),
+            },
+            c.mean_latency_ms,
+            c.mean_ade,
+            c.shares.fast * 100.0,
+            c.shares.latent * 100.0,
+            c.shares.textual * 100.0,
+            sh.fast * 100.0,
+            sh.latent * 100.0,
+            sh.textual * 100.0,
+        )
     }
 
     /// The full `table.md`: context, Table I, notes, thresholds and the latency accounting.
@@ -223,8 +276,9 @@ impl EvalReport {
         s
     }
 
-    /// Writes table.md, table.csv, config.json, roc, fig2_scatter and ade_cdf (.svg and .png) and,
-    /// last, metrics.json into `dir`; every file atomically.
+    /// Writes table.md, table.csv, config.json, roc, fig2_scatter and ade_cdf (.svg and .png),
+    /// `tiers.json` (the three-tier row's thresholds, which `gvla serve --tiers` reads) where
+    /// that row exists and, last, metrics.json into `dir`; every file atomically.
     pub fn write(&self, dir: &Path) -> Result<(), EvalError> {
         let io = |source| EvalError::Io {
             path: dir.to_path_buf(),
@@ -235,6 +289,13 @@ impl EvalReport {
         atomic_write(&dir.join("table.csv"), self.table_csv().as_bytes())?;
         atomic_write(&dir.join("config.json"), &json(&self.config, dir)?)?;
         crate::plots::write_all(self, dir)?;
+        if let Some(c) = self
+            .strategies
+            .iter()
+            .find_map(|m| m.tier_calibration.as_ref())
+        {
+            atomic_write(&dir.join(TIERS_FILE), &json(c, dir)?)?;
+        }
         atomic_write(&dir.join("metrics.json"), &json(self, dir)?)
     }
 }

@@ -2,7 +2,7 @@
 
 use gvla_core::{mean, median, percentile};
 use gvla_data::ScoredDecision;
-use gvla_governor::{Calibration, Roc};
+use gvla_governor::{Calibration, Roc, Tier, TierCalibration, TierShares};
 use serde::{Deserialize, Serialize};
 
 use crate::{EvalError, RoutedLatency};
@@ -25,6 +25,8 @@ pub enum LatencyRule {
 pub enum StrategyKey {
     BaseOnly,
     SlowOnly,
+    /// The latent student π_z on every decision (only where the test table has its columns).
+    LatentOnly,
     Random,
     Mahalanobis,
     Aesop,
@@ -40,14 +42,18 @@ pub enum StrategyKey {
     GovernorDeConformal,
     /// (d) lowest mean ADE within the latency budget on the `de` calibration split.
     GovernorBudget,
+    /// Three-tier routing (fast / latent / textual) on the governor's score, its two
+    /// thresholds at the two-tier governor's mean latency on the `us` validation scenes.
+    ThreeTier,
     Oracle,
 }
 
 impl StrategyKey {
     /// Every strategy, in Table I order (`evaluate` computes the rows in this order).
-    pub const ALL: [StrategyKey; 12] = [
+    pub const ALL: [StrategyKey; 14] = [
         Self::BaseOnly,
         Self::SlowOnly,
+        Self::LatentOnly,
         Self::Random,
         Self::Mahalanobis,
         Self::Aesop,
@@ -57,6 +63,7 @@ impl StrategyKey {
         Self::GovernorDeFpr,
         Self::GovernorDeConformal,
         Self::GovernorBudget,
+        Self::ThreeTier,
         Self::Oracle,
     ];
 
@@ -65,6 +72,7 @@ impl StrategyKey {
         match self {
             Self::BaseOnly => "π_b only",
             Self::SlowOnly => "π_s only",
+            Self::LatentOnly => "π_z only (latent)",
             Self::Random => "Random",
             Self::Mahalanobis => "Mahalanobis",
             Self::Aesop => "AESOP",
@@ -74,6 +82,7 @@ impl StrategyKey {
             Self::GovernorDeFpr => "Governor (c: FPR on labelled de)",
             Self::GovernorDeConformal => "Governor (c: conformal on labelled de)",
             Self::GovernorBudget => "Governor (d: latency budget)",
+            Self::ThreeTier => "Three-tier governor (fast / latent / textual)",
             Self::Oracle => "Oracle",
         }
     }
@@ -127,8 +136,9 @@ pub struct StrategyMetrics {
     pub key: StrategyKey,
     pub name: String,
     pub n: usize,
+    /// Decisions not served by the fast policy (slow, or latent).
     pub n_routed: usize,
-    /// Fraction of decisions routed to the slow policy.
+    /// Fraction of decisions not served by the fast policy.
     pub activation: f64,
     pub ade_mean: f64,
     pub ade_median: f64,
@@ -151,6 +161,12 @@ pub struct StrategyMetrics {
     /// population mean ADE (0 = π_b only, 1 = oracle), with its bootstrap interval.
     pub gap_captured: Option<f64>,
     pub gap_captured_ci: Option<Interval>,
+    /// Share of the test decisions on each tier (rows that use the latent tier only).
+    #[serde(default)]
+    pub tier_shares: Option<TierShares>,
+    /// The three-tier row's thresholds and what they achieved on the calibration set.
+    #[serde(default)]
+    pub tier_calibration: Option<TierCalibration>,
     /// Each test decision's ADE under this strategy (plots only; not serialised).
     #[serde(skip)]
     pub per_decision_ade: Vec<f64>,
@@ -173,7 +189,8 @@ fn slow(
     })
 }
 
-/// Per-decision (ADE, latency ms) of a route; `table` names the table in errors.
+/// Per-decision (ADE, latency ms) of a route (routed = the textual tier); `table` names
+/// the table in errors.
 pub(crate) fn outcome(
     table: &'static str,
     r: &ScoredDecision,
@@ -182,15 +199,38 @@ pub(crate) fn outcome(
     routed: bool,
     rule: LatencyRule,
 ) -> Result<(f64, f64), EvalError> {
-    if !routed {
-        let extra = match rule {
-            LatencyRule::Direct => 0.0,
-            LatencyRule::Router { cost_ms, .. } => cost_ms,
-        };
-        return Ok((r.base_ade, r.base_latency_ms + extra));
-    }
-    let ade = slow(table, r, row, name, "slow_ade", r.slow_ade)?;
-    let s = slow(table, r, row, name, "slow_latency_ms", r.slow_latency_ms)?;
+    let tier = if routed { Tier::Textual } else { Tier::Fast };
+    tier_outcome(table, r, row, name, tier, rule)
+}
+
+/// Per-decision (ADE, latency ms) of serving `r` on `tier`: a latent decision is counted
+/// like a textual one, on the latent columns (`latent_ade`, `latent_latency_ms`).
+pub(crate) fn tier_outcome(
+    table: &'static str,
+    r: &ScoredDecision,
+    row: usize,
+    name: &str,
+    tier: Tier,
+    rule: LatencyRule,
+) -> Result<(f64, f64), EvalError> {
+    let need = |column, v| slow(table, r, row, name, column, v);
+    let (ade, s) = match tier {
+        Tier::Fast => {
+            let extra = match rule {
+                LatencyRule::Direct => 0.0,
+                LatencyRule::Router { cost_ms, .. } => cost_ms,
+            };
+            return Ok((r.base_ade, r.base_latency_ms + extra));
+        }
+        Tier::Textual => (
+            need("slow_ade", r.slow_ade)?,
+            need("slow_latency_ms", r.slow_latency_ms)?,
+        ),
+        Tier::Latent => (
+            need("latent_ade", r.latent_ade)?,
+            need("latent_latency_ms", r.latent_latency_ms)?,
+        ),
+    };
     let lat = match rule {
         LatencyRule::Direct => s,
         LatencyRule::Router {
@@ -215,6 +255,24 @@ pub fn strategy_metrics(
     long_tail: &[bool],
     rule: LatencyRule,
 ) -> Result<StrategyMetrics, EvalError> {
+    let tiers: Vec<Tier> = routes
+        .iter()
+        .map(|&r| if r { Tier::Textual } else { Tier::Fast })
+        .collect();
+    let mut m = tier_metrics(key, test, &tiers, long_tail, rule)?;
+    m.tier_shares = None;
+    Ok(m)
+}
+
+/// [`strategy_metrics`] with each test decision served on `tiers[i]` (fast, latent or
+/// textual); `tier_shares` is set, `n_routed` counts every decision not on the fast tier.
+pub fn tier_metrics(
+    key: StrategyKey,
+    test: &[ScoredDecision],
+    tiers: &[Tier],
+    long_tail: &[bool],
+    rule: LatencyRule,
+) -> Result<StrategyMetrics, EvalError> {
     if test.is_empty() {
         return Err(EvalError::Empty { what: "test" });
     }
@@ -223,14 +281,14 @@ pub fn strategy_metrics(
     let mut lat = Vec::with_capacity(test.len());
     let mut tail = Vec::new();
     for (i, r) in test.iter().enumerate() {
-        let (a, l) = outcome("test", r, i, name, routes[i], rule)?;
+        let (a, l) = tier_outcome("test", r, i, name, tiers[i], rule)?;
         ade.push(a);
         lat.push(l);
         if long_tail[i] {
             tail.push(a);
         }
     }
-    let n_routed = routes.iter().filter(|&&b| b).count();
+    let n_routed = tiers.iter().filter(|&&t| t != Tier::Fast).count();
     let lat_mean = mean(&lat).unwrap_or(f64::NAN);
     let var = lat.iter().map(|l| (l - lat_mean).powi(2)).sum::<f64>() / lat.len() as f64;
     Ok(StrategyMetrics {
@@ -254,6 +312,8 @@ pub fn strategy_metrics(
         ade90_mean_rel_ci: None,
         gap_captured: None,
         gap_captured_ci: None,
+        tier_shares: Some(TierShares::of(tiers)),
+        tier_calibration: None,
         per_decision_ade: ade,
     })
 }
@@ -267,9 +327,9 @@ mod tests {
         let keys: std::collections::HashSet<StrategyKey> = StrategyKey::ALL.into_iter().collect();
         let names: std::collections::HashSet<&str> =
             StrategyKey::ALL.iter().map(|k| k.name()).collect();
-        assert_eq!((keys.len(), names.len()), (12, 12));
+        assert_eq!((keys.len(), names.len()), (14, 14));
         assert_eq!(StrategyKey::ALL[0], StrategyKey::BaseOnly);
-        assert_eq!(StrategyKey::ALL[11], StrategyKey::Oracle);
+        assert_eq!(StrategyKey::ALL[13], StrategyKey::Oracle);
         let governor: Vec<bool> = StrategyKey::ALL.iter().map(|k| k.is_governor()).collect();
         assert_eq!(governor.iter().filter(|&&g| g).count(), 6);
     }

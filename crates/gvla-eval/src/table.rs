@@ -75,8 +75,15 @@ fn markdown_row(m: &StrategyMetrics, b: Option<&StrategyMetrics>) -> String {
         ),
         None => ("–".into(), "–".into(), "–".into()),
     };
+    let tiers = m.tier_shares.map_or(String::new(), |t| {
+        format!(
+            " (latent {:.1}, textual {:.1})",
+            t.latent * 100.0,
+            t.textual * 100.0
+        )
+    });
     format!(
-        "| {} | {:.3}{rel} | {:.3}{} | {:.3}{} | {:.3}{rel90} | {:.3}{} | {:.1} ± {:.1}{} | {:.2} | {} | {auc} | {ap} | {op} |",
+        "| {} | {:.3}{rel} | {:.3}{} | {:.3}{} | {:.3}{rel90} | {:.3}{} | {:.1} ± {:.1}{} | {:.2}{tiers} | {} | {auc} | {ap} | {op} |",
         m.name,
         m.ade_mean,
         m.ade_median,

@@ -1,12 +1,17 @@
-//! The whole evaluation on a synthetic shifted region (see gvla_governor::synthetic_scored).
+//! The whole evaluation on a synthetic shifted region (see gvla_governor::synthetic_scored),
+//! and the latent tier's rows (π_z only, three-tier) where the tables carry latent columns.
 
 // Test helpers outside #[test] functions panic on failure by design.
 #![allow(clippy::unwrap_used)]
 
 use gvla_core::NoProgress;
 use gvla_data::ScoredDecision;
-use gvla_eval::{evaluate, CalibrationData, EvalConfig, EvalError, StrategyKey};
-use gvla_governor::{synthetic_scored, train_governor, GovernorConfig, SyntheticConfig};
+use gvla_eval::{
+    evaluate, tier_rows, CalibrationData, EvalConfig, EvalError, LatencyRule, StrategyKey,
+};
+use gvla_governor::{
+    synthetic_scored, train_governor, GovernorConfig, Router, SyntheticConfig, Tier, TierMethod,
+};
 
 #[test]
 fn every_strategy_in_one_run_and_the_report_files() {
@@ -201,4 +206,109 @@ fn every_calibration_mode_is_a_row() {
     };
     let e = evaluate(&train, &test, &gov, &bad, &cfg).unwrap_err();
     assert!(matches!(e, EvalError::Overlap { shared: 1, .. }), "{e}");
+}
+
+/// A latent tier between the two: better than π_b on hard decisions, cheaper than π_s.
+fn with_latent(rows: &[ScoredDecision]) -> Vec<ScoredDecision> {
+    rows.iter()
+        .map(|r| ScoredDecision {
+            latent_ade: Some(0.75 * r.base_ade + 0.7),
+            latent_latency_ms: Some(r.base_latency_ms + 300.0),
+            latent_parsed: Some(true),
+            ..r.clone()
+        })
+        .collect()
+}
+
+#[test]
+fn latent_rows_appear_only_with_latent_columns_and_leave_the_others_unchanged() {
+    let (us, de) = synthetic_scored(&SyntheticConfig {
+        d: 16,
+        n_train: 3000,
+        n_test: 1500,
+        seed: 5,
+        ..Default::default()
+    });
+    let (us_val, train) = split_scenes(&us);
+    let (gov, _) = train_governor(&train, &GovernorConfig::default(), &NoProgress).unwrap();
+    let cfg = EvalConfig {
+        measure_router_cost: false,
+        bootstrap: 50,
+        ..Default::default()
+    };
+    let plain = CalibrationData {
+        us_val: Some(&us_val),
+        de_cal: None,
+    };
+    let old = evaluate(&train, &de, &gov, &plain, &cfg).unwrap();
+    let old_keys: Vec<StrategyKey> = old.strategies.iter().map(|s| s.key).collect();
+    assert!(!old_keys.contains(&StrategyKey::LatentOnly));
+    assert!(!old_keys.contains(&StrategyKey::ThreeTier));
+    assert!(old.strategies.iter().all(|s| s.tier_shares.is_none()));
+
+    let (val_z, test_z) = (with_latent(&us_val), with_latent(&de));
+    let data = CalibrationData {
+        us_val: Some(&val_z),
+        de_cal: None,
+    };
+    let new = evaluate(&train, &test_z, &gov, &data, &cfg).unwrap();
+    // Every old row is unchanged, bootstrap intervals included.
+    for o in &old.strategies {
+        let n = new.strategies.iter().find(|s| s.key == o.key).unwrap();
+        assert_eq!(n, o, "{:?}", o.key);
+    }
+    let row = |k| new.strategies.iter().find(|s| s.key == k).unwrap();
+    let z = row(StrategyKey::LatentOnly);
+    let mean_z = test_z.iter().map(|r| r.latent_ade.unwrap()).sum::<f64>() / de.len() as f64;
+    assert!((z.ade_mean - mean_z).abs() < 1e-9 && z.ade_mean_rel_ci.is_some());
+    assert_eq!(z.tier_shares.unwrap().latent, 1.0);
+
+    // Three-tier: within the two-tier governor's mean latency on the validation scenes, and
+    // no worse there (the two-tier thresholds are one of its candidates).
+    let t = row(StrategyKey::ThreeTier);
+    let two = row(StrategyKey::GovernorUsValFpr);
+    let alpha = two.router.as_ref().unwrap().threshold;
+    let cal = t.tier_calibration.as_ref().unwrap();
+    let scores = gov.score_rows(&val_z).unwrap();
+    let rule = two.latency_rule;
+    let rows = tier_rows(&val_z, &scores, rule).unwrap();
+    let (mut ade, mut lat) = (0.0, 0.0);
+    for r in &rows {
+        let tier = if r.score > alpha {
+            Tier::Textual
+        } else {
+            Tier::Fast
+        };
+        ade += r.outcomes[tier as usize].0;
+        lat += r.outcomes[tier as usize].1;
+    }
+    let n = rows.len() as f64;
+    let TierMethod::Budget { max_latency_ms } = cal.method else {
+        panic!("{:?}", cal.method)
+    };
+    assert!((max_latency_ms - lat / n).abs() < 1e-9, "{cal:?}");
+    assert!(cal.mean_latency_ms <= max_latency_ms * (1.0 + 1e-12));
+    assert!(
+        cal.mean_ade <= ade / n + 1e-12,
+        "{} vs {}",
+        cal.mean_ade,
+        ade / n
+    );
+    assert!(matches!(rule, LatencyRule::Router { .. }));
+    assert!(
+        new.notes_markdown().contains("α_z"),
+        "{}",
+        new.notes_markdown()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    new.write(dir.path()).unwrap();
+    let saved: gvla_governor::TierCalibration =
+        serde_json::from_slice(&std::fs::read(dir.path().join(gvla_eval::TIERS_FILE)).unwrap())
+            .unwrap();
+    assert_eq!(&saved, cal);
+
+    // Latent columns on the test table only: π_z only, but no three-tier row.
+    let partial = evaluate(&train, &test_z, &gov, &plain, &cfg).unwrap();
+    let keys: Vec<StrategyKey> = partial.strategies.iter().map(|s| s.key).collect();
+    assert!(keys.contains(&StrategyKey::LatentOnly) && !keys.contains(&StrategyKey::ThreeTier));
 }
