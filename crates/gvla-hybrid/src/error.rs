@@ -16,6 +16,10 @@ pub enum HybridError {
     RouterInput { router: String, input: RouterInput },
     #[error("policy {0:?} does not support slow mode on shared weights and no reasoner was given")]
     NoSlowPath(String),
+    #[error("mode `latent` needs a latent tier (a latent student and tier thresholds)")]
+    NoLatentTier,
+    #[error("latent student {0:?} does not support its latent (slow) mode")]
+    LatentCannotReason(String),
     #[error("reasoner {0:?} does not support slow mode")]
     ReasonerCannotReason(String),
 }

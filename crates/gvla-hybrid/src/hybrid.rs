@@ -1,10 +1,12 @@
 //! `HybridPolicy`: one prefill of the fast context, the governor's score on its terminal
-//! embedding, and the route of eq. 8, with the fast plan as the anytime fallback.
+//! embedding, and the route of eq. 8 — or, with a latent tier, three-tier routing (fast /
+//! latent / textual by `gvla_governor::TierThresholds`) — with the fast plan as the anytime
+//! fallback of the slow and the latent tier alike.
 
 use crate::output::{Fallback, FallbackReason, HybridOutput, HybridTimings, RouteMode, SlowPath};
 use crate::HybridError;
 use gvla_core::Context;
-use gvla_governor::{Router, RouterInput};
+use gvla_governor::{Router, RouterInput, Tier, TierThresholds};
 use gvla_policy::{DecodeOptions, Mode, PlanOutput, Policy, PolicyError, Prefilled};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -39,11 +41,27 @@ pub struct HybridPolicyBuilder {
     base: Arc<dyn Policy>,
     router: Arc<dyn Router>,
     reasoner: Option<Arc<dyn Policy>>,
+    latent: Option<LatentTier>,
     config: HybridConfig,
     slow_delay: Option<Duration>,
 }
 
+/// The latent tier: the student π_z (its `Mode::Slow` is the latent decision) and the
+/// three-tier thresholds on the router's score that `auto` routes by.
+#[derive(Clone)]
+pub struct LatentTier {
+    pub student: Arc<dyn Policy>,
+    pub tiers: TierThresholds,
+}
+
 impl HybridPolicyBuilder {
+    /// Adds the latent tier: `mode: latent` calls `student`, and `auto` routes three ways
+    /// by `tiers` (fast / latent / textual) instead of eq. 8.
+    pub fn latent(mut self, student: Arc<dyn Policy>, tiers: TierThresholds) -> Self {
+        self.latent = Some(LatentTier { student, tiers });
+        self
+    }
+
     /// A separate reasoner (theta_s != theta_b); without one, the base's shared-weight
     /// slow decode with KV reuse is used.
     pub fn reasoner(mut self, reasoner: Arc<dyn Policy>) -> Self {
@@ -80,10 +98,17 @@ impl HybridPolicyBuilder {
             None if self.base.info().supports_slow => SlowPath::SharedKv,
             None => return Err(HybridError::NoSlowPath(self.base.info().name)),
         };
+        if let Some(l) = &self.latent {
+            l.tiers.check()?;
+            if !l.student.info().supports_slow {
+                return Err(HybridError::LatentCannotReason(l.student.info().name));
+            }
+        }
         Ok(HybridPolicy {
             base: self.base,
             router: self.router,
             reasoner: self.reasoner,
+            latent: self.latent,
             config: self.config,
             slow_path,
             slow_delay: self.slow_delay,
@@ -96,6 +121,7 @@ pub struct HybridPolicy {
     base: Arc<dyn Policy>,
     router: Arc<dyn Router>,
     reasoner: Option<Arc<dyn Policy>>,
+    latent: Option<LatentTier>,
     config: HybridConfig,
     slow_path: SlowPath,
     slow_delay: Option<Duration>,
@@ -114,6 +140,7 @@ impl HybridPolicy {
             base,
             router,
             reasoner: None,
+            latent: None,
             config: HybridConfig::default(),
             slow_delay: None,
         }
@@ -129,6 +156,11 @@ impl HybridPolicy {
 
     pub fn router(&self) -> &Arc<dyn Router> {
         &self.router
+    }
+
+    /// The latent tier, where one was given.
+    pub fn latent(&self) -> Option<&LatentTier> {
+        self.latent.as_ref()
     }
 
     pub fn slow_path(&self) -> SlowPath {
@@ -162,36 +194,32 @@ impl HybridPolicy {
         let governor_ms = ms(t.elapsed());
         let threshold = self.router.threshold();
 
-        let route = match mode {
-            RouteMode::Fast => Mode::Fast,
-            RouteMode::Slow => Mode::Slow,
-            // eq. 8: fast where r_phi <= alpha. The governor's f32 score and α widen to f64
-            // exactly, so this is its f32 comparison.
-            RouteMode::Auto if score > threshold => Mode::Slow,
-            RouteMode::Auto => Mode::Fast,
+        let tier = self.tier_of(mode, score, threshold)?;
+        let route = if tier == Tier::Fast {
+            Mode::Fast
+        } else {
+            Mode::Slow
         };
         let mut timings = HybridTimings {
             prefill_ms,
             governor_ms,
             ..HybridTimings::default()
         };
-        let (plan, fallback, slow_path) = match route {
-            Mode::Fast => {
+        let (plan, fallback) = match tier {
+            Tier::Fast => {
                 let (plan, fast_ms) = self.decode_fast(prefilled.as_mut())?;
                 timings.decode_fast_ms = Some(fast_ms);
-                (plan, None, None)
+                (plan, None)
             }
-            Mode::Slow => {
-                let (plan, fallback) =
-                    self.run_slow(ctx, prefilled.as_mut(), deadline, &mut timings)?;
-                (plan, fallback, Some(self.slow_path))
-            }
+            _ => self.run_slow(ctx, prefilled.as_mut(), tier, deadline, &mut timings)?,
         };
+        let slow_path = (tier == Tier::Textual).then_some(self.slow_path);
         timings.total_ms = ms(t0.elapsed());
         Ok(HybridOutput {
             waypoints: plan.waypoints,
             mode_requested: mode,
             route,
+            tier,
             mode_used: plan.mode,
             // Reported in f32 (the governor's own precision; the API's number type).
             score: score as f32,
@@ -202,6 +230,21 @@ impl HybridPolicy {
             deadline_missed: deadline.is_some_and(|d| Instant::now() > d),
             tokens: plan.tokens,
             timings,
+        })
+    }
+
+    /// The tier of a decision: forced by `mode`, or for `auto` eq. 8 (fast where
+    /// r_phi ≤ α; the governor's f32 score and α widen to f64 exactly, so this is its f32
+    /// comparison) or, with a latent tier, its three-tier thresholds.
+    fn tier_of(&self, mode: RouteMode, score: f64, threshold: f64) -> Result<Tier, HybridError> {
+        Ok(match (mode, &self.latent) {
+            (RouteMode::Fast, _) => Tier::Fast,
+            (RouteMode::Slow, _) => Tier::Textual,
+            (RouteMode::Latent, Some(_)) => Tier::Latent,
+            (RouteMode::Latent, None) => return Err(HybridError::NoLatentTier),
+            (RouteMode::Auto, Some(l)) => l.tiers.tier(score),
+            (RouteMode::Auto, None) if score > threshold => Tier::Textual,
+            (RouteMode::Auto, None) => Tier::Fast,
         })
     }
 
@@ -216,13 +259,15 @@ impl HybridPolicy {
         Ok((plan, ms(t.elapsed())))
     }
 
-    /// The slow route: optionally the fast plan first, then the slow path under the
-    /// deadline; on deadline, unparseable text or a slow-model error, the fast plan (the
-    /// fallback rule of `gvla_core::slow_or_fallback`, applied to plans).
+    /// The slow route (`tier`: textual or latent): optionally the fast plan first, then the
+    /// slow or latent call under the deadline; on deadline, unparseable output or a model
+    /// error, the fast plan (the fallback rule of `gvla_core::slow_or_fallback`, applied to
+    /// plans).
     fn run_slow(
         &self,
         ctx: &Context,
         prefilled: &mut dyn Prefilled,
+        tier: Tier,
         deadline: Option<Instant>,
         timings: &mut HybridTimings,
     ) -> Result<(PlanOutput, Option<Fallback>), HybridError> {
@@ -239,8 +284,13 @@ impl HybridPolicy {
         }
 
         let t = Instant::now();
-        let slow = self.slow_call(ctx, prefilled, deadline);
-        timings.decode_slow_ms = Some(ms(t.elapsed()));
+        let slow = self.slow_call(ctx, prefilled, tier, deadline);
+        let spent = Some(ms(t.elapsed()));
+        if tier == Tier::Latent {
+            timings.decode_latent_ms = spent;
+        } else {
+            timings.decode_slow_ms = spent;
+        }
         let error = match slow {
             Ok(plan) => return Ok((plan, None)),
             Err(e) => e,
@@ -254,7 +304,7 @@ impl HybridPolicy {
         let fast = match fast {
             Some(plan) => plan,
             None => {
-                let (plan, fast_ms) = self.late_fast_plan(ctx, prefilled)?;
+                let (plan, fast_ms) = self.late_fast_plan(ctx, prefilled, tier)?;
                 timings.decode_fast_ms = Some(fast_ms);
                 plan
             }
@@ -266,8 +316,8 @@ impl HybridPolicy {
         Ok((fast, Some(fallback)))
     }
 
-    /// The fast plan after a failed slow attempt. With a reasoner the base's prefill is
-    /// untouched and is reused. With shared weights the slow attempt has written l_s and
+    /// The fast plan after a failed slow attempt. With a reasoner or the latent student the
+    /// base's prefill is untouched and is reused. With shared weights the slow attempt has written l_s and
     /// its tokens into the same cache; the `Prefilled` contract does not promise that a
     /// fast decode is still exact after that (the micro VLA keeps l_s at the instruction
     /// position), so the context is prefilled afresh: one extra prefill, only on this path,
@@ -276,8 +326,9 @@ impl HybridPolicy {
         &self,
         ctx: &Context,
         prefilled: &mut dyn Prefilled,
+        tier: Tier,
     ) -> Result<FastPlan, HybridError> {
-        if self.slow_path == SlowPath::Reasoner {
+        if self.slow_path == SlowPath::Reasoner || tier == Tier::Latent {
             return self.decode_fast(prefilled);
         }
         let t = Instant::now();
@@ -290,6 +341,7 @@ impl HybridPolicy {
         &self,
         ctx: &Context,
         prefilled: &mut dyn Prefilled,
+        tier: Tier,
         deadline: Option<Instant>,
     ) -> Result<PlanOutput, PolicyError> {
         if let Some(delay) = self.slow_delay {
@@ -313,6 +365,9 @@ impl HybridPolicy {
             deadline,
             ..self.config.decode.clone()
         };
+        if let (Tier::Latent, Some(l)) = (tier, &self.latent) {
+            return l.student.plan(ctx, Mode::Slow, &opts);
+        }
         match (&self.reasoner, self.slow_path) {
             (Some(reasoner), SlowPath::Reasoner) => reasoner.plan(ctx, Mode::Slow, &opts),
             _ => prefilled.decode_slow(&opts),

@@ -14,7 +14,7 @@ mod output;
 
 pub use bench::{bench_routing, with_fast_plan, BenchReport};
 pub use error::HybridError;
-pub use hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy, HybridPolicyBuilder};
+pub use hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy, HybridPolicyBuilder, LatentTier};
 pub use output::{
     mode_str, Fallback, FallbackReason, HybridOutput, HybridTimings, RouteMode, SlowPath,
 };

@@ -1,11 +1,13 @@
 //! What one hybrid decision returns, with its honest per-stage latency accounting.
 
 use gvla_core::Waypoint;
+use gvla_governor::Tier;
 use gvla_policy::{Mode, TokenCounts};
 use serde::{Deserialize, Serialize};
 
-/// The mode a caller asks for: `auto` routes by the governor (eq. 8); `fast` and `slow`
-/// force a mode (evaluation, debugging).
+/// The mode a caller asks for: `auto` routes by the governor (eq. 8, or three-tier routing
+/// where the hybrid has a latent tier); `fast`, `slow` (textual) and `latent` force a tier
+/// (evaluation, debugging).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RouteMode {
@@ -13,6 +15,8 @@ pub enum RouteMode {
     Auto,
     Fast,
     Slow,
+    /// The latent student π_z (issue 11); only where the hybrid has a latent tier.
+    Latent,
 }
 
 impl RouteMode {
@@ -21,15 +25,17 @@ impl RouteMode {
             RouteMode::Auto => "auto",
             RouteMode::Fast => "fast",
             RouteMode::Slow => "slow",
+            RouteMode::Latent => "latent",
         }
     }
 
-    /// Parses the wire names `auto`, `fast`, `slow`.
+    /// Parses the wire names `auto`, `fast`, `slow`, `latent`.
     pub fn parse(s: &str) -> Option<Self> {
         match s {
             "auto" => Some(RouteMode::Auto),
             "fast" => Some(RouteMode::Fast),
             "slow" => Some(RouteMode::Slow),
+            "latent" => Some(RouteMode::Latent),
             _ => None,
         }
     }
@@ -63,11 +69,11 @@ impl SlowPath {
     }
 }
 
-/// Why a slow decision came back with the fast plan instead.
+/// Why a slow (or latent) decision came back with the fast plan instead.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FallbackReason {
-    /// The slow path could not finish before the deadline.
+    /// The slow (or latent) path could not finish before the deadline.
     DeadlineExceeded,
     /// The slow model's text did not parse into waypoints.
     Unparseable,
@@ -110,6 +116,10 @@ pub struct HybridTimings {
     /// The slow path: decode with KV reuse, or the reasoner's complete call (incl. its
     /// own prefill), or the time spent before giving up at the deadline.
     pub decode_slow_ms: Option<f64>,
+    /// The latent tier: the student's complete latent call (its own prefill, M latent
+    /// steps, one parallel readout), or the time spent before giving up at the deadline.
+    #[serde(default)]
+    pub decode_latent_ms: Option<f64>,
     /// From entering `HybridPolicy::plan` to its return.
     pub total_ms: f64,
 }
@@ -120,8 +130,11 @@ pub struct HybridOutput {
     /// H future waypoints u_{t+k|t}, body frame of x_t.
     pub waypoints: Vec<Waypoint>,
     pub mode_requested: RouteMode,
-    /// The mode the route chose (governor or forced).
+    /// The mode the route chose (governor or forced): `Slow` for the textual and the latent
+    /// tier alike; `tier` tells them apart.
     pub route: Mode,
+    /// The tier the route chose (fast, latent or textual).
+    pub tier: Tier,
     /// The mode whose plan is returned (differs from `route` after a fallback).
     pub mode_used: Mode,
     /// r_phi on this decision's terminal embedding (computed in every mode).

@@ -1,15 +1,17 @@
 //! The hybrid runtime on real (tiny, quickly trained) models: routing follows eq. 8, the
 //! KV-reuse slow path answers exactly what a fresh slow call answers, and the fast plan
-//! is the anytime fallback.
+//! is the anytime fallback — of the latent tier too (mode `latent`, three-tier `auto`).
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
 
-use gvla_governor::{Calibration, GovernorError, Mahalanobis, Router, RouterInput, RouterKind};
+use gvla_governor::{
+    Calibration, GovernorError, Mahalanobis, Router, RouterInput, RouterKind, Tier, TierThresholds,
+};
 use gvla_hybrid::{
     FallbackReason, FastPlanPolicy, HybridConfig, HybridError, HybridPolicy, RouteMode, SlowPath,
 };
 use gvla_policy::{ConstantVelocity, DecodeOptions, Mode, Policy, PolicyError};
-use gvla_testkit::fixture;
+use gvla_testkit::{fixture, latent_student};
 use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -156,6 +158,23 @@ fn auto_routes_slow_exactly_where_the_score_exceeds_the_threshold() {
     );
 }
 
+/// `mode` on `ctx` with a 40 ms deadline: the output, the direct fast plan, the time taken.
+fn at_deadline(
+    h: &HybridPolicy,
+    ctx: &gvla_core::Context,
+    mode: RouteMode,
+) -> (gvla_hybrid::HybridOutput, gvla_policy::PlanOutput, Duration) {
+    let fast = fixture()
+        .shared
+        .plan(ctx, Mode::Fast, &DecodeOptions::default())
+        .unwrap();
+    let t = Instant::now();
+    let out = h
+        .plan(ctx, mode, Some(t + Duration::from_millis(40)))
+        .unwrap();
+    (out, fast, t.elapsed())
+}
+
 #[test]
 fn deadline_returns_the_fast_plan_at_the_deadline() {
     let f = fixture();
@@ -165,15 +184,7 @@ fn deadline_returns_the_fast_plan_at_the_deadline() {
         .build()
         .unwrap();
     let ctx = &f.contexts[3];
-    let fast = f
-        .shared
-        .plan(ctx, Mode::Fast, &DecodeOptions::default())
-        .unwrap();
-    let t = Instant::now();
-    let out = h
-        .plan(ctx, RouteMode::Slow, Some(t + Duration::from_millis(40)))
-        .unwrap();
-    let took = t.elapsed();
+    let (out, fast, took) = at_deadline(&h, ctx, RouteMode::Slow);
     assert_eq!(
         out.fallback.as_ref().unwrap().reason,
         FallbackReason::DeadlineExceeded
@@ -323,4 +334,106 @@ fn a_router_of_another_input_is_refused_at_construction() {
         .unwrap();
     assert!(matches!(err, HybridError::RouterInput { .. }), "{err}");
     assert!(err.to_string().contains("scene_embedding"), "{err}");
+}
+
+/// The hybrid with the fixture's latent student and `tiers`.
+fn three_tier(tiers: TierThresholds, delay: Option<Duration>) -> HybridPolicy {
+    let f = fixture();
+    let mut b = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .latent(latent_student().student.clone(), tiers);
+    if let Some(d) = delay {
+        b = b.inject_slow_delay(d);
+    }
+    b.build().unwrap()
+}
+
+/// Governor scores of `ctxs` (on the base prefill's embedding, as the runtime scores).
+fn scores(ctxs: &[gvla_core::Context]) -> Vec<f64> {
+    let f = fixture();
+    ctxs.iter()
+        .map(|c| {
+            let fast = f.shared.plan(c, Mode::Fast, &DecodeOptions::default());
+            f64::from(f.governor.score(&fast.unwrap().embedding).unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn latent_mode_equals_a_direct_latent_call() {
+    let f = fixture();
+    let z = latent_student();
+    let h = three_tier(TierThresholds::new(0.0, 1.0).unwrap(), None);
+    for ctx in &f.contexts[200..206] {
+        let out = h.plan(ctx, RouteMode::Latent, None).unwrap();
+        let direct = z.student.plan(ctx, Mode::Slow, &DecodeOptions::default());
+        assert_eq!((out.tier, out.route), (Tier::Latent, Mode::Slow));
+        assert!(out.slow_path.is_none() && out.timings.decode_slow_ms.is_none());
+        assert!(out.timings.decode_latent_ms.is_some());
+        match direct {
+            Ok(d) => {
+                assert!(out.fallback.is_none(), "{:?}", out.fallback);
+                assert_eq!(out.waypoints, d.waypoints);
+            }
+            Err(e) => assert!(out.fallback.is_some(), "{e}"),
+        }
+    }
+    // Without a latent tier, `latent` is refused; with inverted thresholds, the build is.
+    let plain = shared(HybridConfig::default());
+    let e = plain
+        .plan(&f.contexts[0], RouteMode::Latent, None)
+        .unwrap_err();
+    assert!(matches!(e, HybridError::NoLatentTier), "{e}");
+    let bad = TierThresholds {
+        latent: 0.9,
+        textual: 0.1,
+    };
+    let b = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .latent(latent_student().student.clone(), bad);
+    assert!(b.build().is_err());
+    assert_eq!(RouteMode::parse("latent"), Some(RouteMode::Latent));
+}
+
+#[test]
+fn auto_routes_three_ways_by_the_tier_thresholds() {
+    let f = fixture();
+    let ctxs = &f.contexts[..18];
+    let mut s = scores(ctxs);
+    let by_ctx = s.clone();
+    s.sort_by(f64::total_cmp);
+    // Thresholds at the 1/3 and 2/3 points of these scores: every tier is used.
+    let tiers = TierThresholds::new(s[5], s[11]).unwrap();
+    let h = three_tier(tiers, None);
+    let mut seen = std::collections::HashSet::new();
+    for (ctx, &score) in ctxs.iter().zip(&by_ctx) {
+        let out = h.plan(ctx, RouteMode::Auto, None).unwrap();
+        assert_eq!(out.tier, tiers.tier(score), "score {score}");
+        assert_eq!(out.route == Mode::Fast, out.tier == Tier::Fast);
+        assert_eq!(out.slow_path.is_some(), out.tier == Tier::Textual);
+        seen.insert(out.tier);
+    }
+    assert_eq!(seen.len(), 3, "{seen:?}");
+}
+
+#[test]
+fn a_latent_call_past_the_deadline_returns_the_fast_plan() {
+    let f = fixture();
+    let delay = Duration::from_millis(1000);
+    let h = three_tier(TierThresholds::new(0.0, 1.0).unwrap(), Some(delay));
+    let ctx = &f.contexts[3];
+    let (out, fast, took) = at_deadline(&h, ctx, RouteMode::Latent);
+    assert!(
+        took < delay,
+        "anytime: back at the deadline, not after {took:?}"
+    );
+    let fb = out.fallback.as_ref().unwrap();
+    assert_eq!(fb.reason, FallbackReason::DeadlineExceeded);
+    assert_eq!((out.tier, out.mode_used), (Tier::Latent, Mode::Fast));
+    assert_eq!(out.waypoints, fast.waypoints);
+    // A deadline already past when the latent call would start: the fast plan too.
+    let h = three_tier(TierThresholds::new(0.0, 1.0).unwrap(), None);
+    let out = h
+        .plan(ctx, RouteMode::Latent, Some(Instant::now()))
+        .unwrap();
+    assert_eq!(out.mode_used, Mode::Fast);
+    assert_eq!(out.waypoints, fast.waypoints);
 }

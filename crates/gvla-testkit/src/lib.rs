@@ -4,6 +4,8 @@
 //! (`gvla_policy::train_base` / `train_reasoner`, "tiny" presets); and a governor trained
 //! with `gvla_governor::train_governor` on the reasoner's own embeddings and ADEs,
 //! calibrated to route about half of the decisions slow so both routes are exercised.
+//! [`latent_student`] adds a latent student π_z distilled from that reasoner ("tiny"
+//! preset), built on first use only, for the tests of the latent tier.
 //!
 //! Dev-only (`publish = false`): a dev-dependency of the crates whose tests use it.
 
@@ -14,8 +16,9 @@ use gvla_core::{ade, Context, Horizons, NoProgress};
 use gvla_data::{Decision, ScoredDecision};
 use gvla_governor::{train_governor, CalibrationTarget, Governor, GovernorConfig, GovernorError};
 use gvla_policy::{
-    decision_context, train_base, train_reasoner, DecodeOptions, MicroVla, Mode, Policy,
-    PolicyError, ReasonerConfig, TemplateLabeller, TrainConfig,
+    decision_context, train_base, train_latent, train_reasoner, DecodeOptions, LatentTrainConfig,
+    LatentTrainReport, LatentVla, MicroVla, Mode, Policy, PolicyError, ReasonerConfig,
+    TemplateLabeller, TrainConfig,
 };
 
 /// Why the fixture could not be built.
@@ -157,5 +160,54 @@ pub fn fixture() -> &'static Fixture {
     match F.get_or_init(|| build().map_err(|e| e.to_string())) {
         Ok(f) => f,
         Err(e) => panic!("the test fixture could not be built: {e}"),
+    }
+}
+
+/// A latent student π_z distilled from the fixture's reasoner (`gvla_policy::train_latent`,
+/// "tiny" preset, on the fixture's training decisions).
+pub struct LatentFixture {
+    /// Keeps the checkpoint directory alive for the test binary.
+    pub _dir: tempfile::TempDir,
+    pub dir: PathBuf,
+    pub student: Arc<LatentVla>,
+}
+
+/// Distils a latent student from the fixture's reasoner into `out` (training decisions
+/// 0..200, validation the rest).
+pub fn train_student(
+    cfg: &LatentTrainConfig,
+    out: &std::path::Path,
+) -> Result<LatentTrainReport, FixtureError> {
+    let f = fixture();
+    let (train, val) = f.decisions.split_at(200);
+    let rep = train_latent(
+        cfg,
+        &f.reasoner_dir,
+        train,
+        val,
+        &TemplateLabeller,
+        out,
+        &NoProgress,
+    )?;
+    Ok(rep)
+}
+
+fn build_latent() -> Result<LatentFixture, FixtureError> {
+    let dir = tempfile::tempdir()?;
+    let out = dir.path().join("latent");
+    train_student(&LatentTrainConfig::tiny(), &out)?;
+    Ok(LatentFixture {
+        student: Arc::new(LatentVla::load(&out)?),
+        _dir: dir,
+        dir: out,
+    })
+}
+
+/// The latent student, built once per test binary on first use (after [`fixture`]).
+pub fn latent_student() -> &'static LatentFixture {
+    static L: OnceLock<Result<LatentFixture, String>> = OnceLock::new();
+    match L.get_or_init(|| build_latent().map_err(|e| e.to_string())) {
+        Ok(l) => l,
+        Err(e) => panic!("the latent test fixture could not be built: {e}"),
     }
 }

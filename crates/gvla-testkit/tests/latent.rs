@@ -20,18 +20,7 @@ fn cfg(latents: usize) -> LatentTrainConfig {
 }
 
 fn train_into(dir: &Path, latents: usize) -> gvla_policy::LatentTrainReport {
-    let f = fixture();
-    let (train, val) = f.decisions.split_at(200);
-    train_latent(
-        &cfg(latents),
-        &f.reasoner_dir,
-        train,
-        val,
-        &TemplateLabeller,
-        dir,
-        &NoProgress,
-    )
-    .unwrap()
+    gvla_testkit::train_student(&cfg(latents), dir).unwrap()
 }
 
 /// One student for the tests of this binary (M = 3).
