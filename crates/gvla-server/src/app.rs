@@ -5,7 +5,7 @@
 use crate::error::{error_response, ApiError};
 use crate::guard;
 use crate::metrics::Metrics;
-use crate::request::{build_context, parse_plan_request};
+use crate::request::{build_context, parse_plan_request, FieldError};
 use crate::response::{ErrorDetail, HealthBody, PlanResponse};
 use crate::ServerConfig;
 use axum::body::Body;
@@ -13,7 +13,7 @@ use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use gvla_hybrid::HybridPolicy;
+use gvla_hybrid::{HybridError, HybridPolicy};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
@@ -96,6 +96,8 @@ async fn healthz(State(st): State<Arc<AppState>>) -> Response {
         status: "ok",
         policy: h.base().info().name,
         reasoner: h.reasoner().map(|r| r.info().name),
+        latent: h.latent().map(|l| l.student.info().name),
+        tier_thresholds: h.latent().map(|l| l.tiers),
         router: h.router().name(),
         router_kind: h.router().kind(),
         governor: h.router().name(),
@@ -263,6 +265,13 @@ fn decide(
         Ok(out) => {
             st.metrics.decision(&out, queue_ms);
             (mode, Ok(PlanResponse::new(out, queue_ms, decode_image_ms)))
+        }
+        Err(HybridError::NoLatentTier) => {
+            let e = FieldError {
+                field: "mode".into(),
+                message: "mode \"latent\" needs a latent tier; this server has none (gvla serve --latent)".into(),
+            };
+            (mode, Err(ApiError::BadRequest(e)))
         }
         Err(e) => {
             tracing::warn!(error = %e, "decision failed");

@@ -131,10 +131,13 @@ fn parse_mode(obj: &Map<String, Value>) -> Result<RouteMode, FieldError> {
         Some(Value::String(s)) => RouteMode::parse(s).ok_or_else(|| {
             field_err(
                 "mode",
-                format!("unknown mode {s:?} (expected auto, fast or slow)"),
+                format!("unknown mode {s:?} (expected auto, fast, slow or latent)"),
             )
         }),
-        Some(_) => Err(field_err("mode", "expected \"auto\", \"fast\" or \"slow\"")),
+        Some(_) => Err(field_err(
+            "mode",
+            "expected \"auto\", \"fast\", \"slow\" or \"latent\"",
+        )),
     }
 }
 

@@ -1,6 +1,6 @@
 //! JSON bodies the server returns (documented in `openapi.json`).
 
-use gvla_governor::RouterKind;
+use gvla_governor::{RouterKind, TierThresholds};
 use gvla_hybrid::{mode_str, HybridOutput};
 use serde::Serialize;
 
@@ -17,6 +17,7 @@ pub struct TimingsBody {
     pub governor_ms: f64,
     pub decode_fast_ms: Option<f64>,
     pub decode_slow_ms: Option<f64>,
+    pub decode_latent_ms: Option<f64>,
     /// Queue + the hybrid decision (image decoding excluded, it is `decode_image_ms`).
     pub total_ms: f64,
     pub decode_image_ms: f64,
@@ -35,6 +36,7 @@ pub struct PlanResponse {
     pub waypoints: Vec<[f64; 3]>,
     pub mode_requested: &'static str,
     pub route: &'static str,
+    pub tier: &'static str,
     pub mode_used: &'static str,
     pub score: f32,
     pub threshold: f32,
@@ -57,6 +59,7 @@ impl PlanResponse {
                 .collect(),
             mode_requested: out.mode_requested.as_str(),
             route: mode_str(out.route),
+            tier: out.tier.as_str(),
             mode_used: mode_str(out.mode_used),
             score: out.score,
             threshold: out.threshold,
@@ -78,6 +81,7 @@ impl PlanResponse {
                 governor_ms: t.governor_ms,
                 decode_fast_ms: t.decode_fast_ms,
                 decode_slow_ms: t.decode_slow_ms,
+                decode_latent_ms: t.decode_latent_ms,
                 total_ms: queue_ms + t.total_ms,
                 decode_image_ms,
             },
@@ -104,6 +108,9 @@ pub struct HealthBody {
     pub status: &'static str,
     pub policy: String,
     pub reasoner: Option<String>,
+    /// The latent tier's student and the three-tier thresholds `auto` routes by.
+    pub latent: Option<String>,
+    pub tier_thresholds: Option<TierThresholds>,
     /// The router's name (`Router::name`) and kind (governor, mahalanobis, aesop).
     pub router: String,
     pub router_kind: RouterKind,

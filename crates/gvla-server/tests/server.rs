@@ -405,7 +405,10 @@ async fn openapi_document_matches_the_server() {
     documented.sort_unstable();
     accepted.sort_unstable();
     assert_eq!(documented, accepted);
-    assert_eq!(props["mode"]["enum"], json!(["auto", "fast", "slow"]));
+    assert_eq!(
+        props["mode"]["enum"],
+        json!(["auto", "fast", "slow", "latent"])
+    );
     let served: Value = c
         .get(format!("{url}/openapi.json"))
         .send()
@@ -423,4 +426,63 @@ async fn openapi_document_matches_the_server() {
     assert!(schema::check(&doc, "PlanResponse", &v).is_err());
     handle.shutdown();
     handle.wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn latent_mode_and_three_tier_auto_over_http() {
+    let doc = schema::doc();
+    let c = reqwest::Client::new();
+    // Without a latent tier, `latent` is a 400 naming the field.
+    let (handle, url) = start(ServerConfig::default(), None).await;
+    let (s, v) = post(&c, &url, &request(2, "latent")).await;
+    assert_eq!(
+        (s, v["error"]["field"].as_str()),
+        (400, Some("mode")),
+        "{v}"
+    );
+    schema::check(&doc, "ErrorResponse", &v).unwrap();
+    handle.shutdown();
+
+    let f = fixture();
+    let z = gvla_testkit::latent_student();
+    let tiers = gvla_governor::TierThresholds::new(-1.0, 2.0).unwrap();
+    let hybrid = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
+        .latent(z.student.clone(), tiers)
+        .build()
+        .unwrap();
+    let handle = Server::builder(Arc::new(hybrid))
+        .bind("127.0.0.1:0")
+        .await
+        .unwrap();
+    let url = format!("http://{}", handle.local_addr());
+    let (s, v) = post(&c, &url, &request(2, "latent")).await;
+    assert_eq!(s, 200, "{v}");
+    schema::check(&doc, "PlanResponse", &v).unwrap();
+    assert_eq!(
+        (v["tier"].as_str(), v["route"].as_str()),
+        (Some("latent"), Some("slow"))
+    );
+    let direct = z
+        .student
+        .plan(&f.contexts[2], Mode::Slow, &DecodeOptions::default());
+    if let Ok(d) = direct {
+        let w: Vec<[f64; 3]> = d.waypoints.iter().map(|w| [w.dx, w.dy, w.dtheta]).collect();
+        assert_close(&waypoints(&v), &w);
+        assert!(v["timings"]["decode_latent_ms"].as_f64().is_some());
+    }
+    // auto with thresholds (−1, 2] around every probability: the latent tier.
+    let (s, v) = post(&c, &url, &request(3, "auto")).await;
+    assert_eq!((s, v["tier"].as_str()), (200, Some("latent")), "{v}");
+    let h: Value = c
+        .get(format!("{url}/healthz"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    schema::check(&doc, "Health", &h).unwrap();
+    assert_eq!(h["tier_thresholds"]["textual"], 2.0);
+    assert!(h["latent"].is_string());
+    handle.shutdown();
 }

@@ -5,7 +5,7 @@
 use anyhow::{bail, Context as _};
 use gvla_core::{Context, Horizons};
 use gvla_data::Decision;
-use gvla_governor::load_router;
+use gvla_governor::{load_router, TierCalibration};
 use gvla_hybrid::{
     bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
 };
@@ -29,6 +29,14 @@ pub struct Args {
     /// governor.json + governor.safetensors) or a saved detector (router.json + weights).
     #[arg(long, alias = "router")]
     pub governor: PathBuf,
+    /// A latent student checkpoint (`gvla train latent` output): adds the latent tier —
+    /// `"mode": "latent"`, and `auto` routes fast / latent / textual by --tiers.
+    #[arg(long, requires = "tiers")]
+    pub latent: Option<PathBuf>,
+    /// Three-tier thresholds on the router's score: the `tiers.json` that `gvla eval`
+    /// writes (its three-tier row, calibrated on the `us` validation scenes). Needs --latent.
+    #[arg(long, requires = "latent")]
+    pub tiers: Option<PathBuf>,
     /// Address to listen on (host:port).
     #[arg(long, default_value = "127.0.0.1:8080")]
     pub addr: String,
@@ -85,7 +93,7 @@ pub struct Args {
     #[arg(long)]
     pub write_requests: Option<PathBuf>,
     /// Mode of the requests written by --write-requests.
-    #[arg(long, default_value = "auto", value_parser = ["auto", "fast", "slow"])]
+    #[arg(long, default_value = "auto", value_parser = ["auto", "fast", "slow", "latent"])]
     pub requests_mode: String,
     /// TEST INSTRUMENTATION: delay every slow path by this many ms (stops at the request's
     /// deadline). For exercising fallbacks, overload and draining; never in production.
@@ -109,6 +117,18 @@ fn open_policy(spec: &str, what: &str) -> anyhow::Result<Arc<dyn Policy>> {
     Ok(Arc::from(p))
 }
 
+/// The three-tier thresholds saved by `gvla eval` (`tiers.json`).
+fn read_tiers(path: &Path) -> anyhow::Result<TierCalibration> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading --tiers {}", path.display()))?;
+    let c: TierCalibration = serde_json::from_slice(&bytes)
+        .with_context(|| format!("parsing --tiers {}", path.display()))?;
+    c.thresholds
+        .check()
+        .with_context(|| format!("--tiers {}", path.display()))?;
+    Ok(c)
+}
+
 fn build(args: &Args, config: HybridConfig) -> anyhow::Result<HybridPolicy> {
     let base = open_policy(&args.policy, "--policy")?;
     let router = load_router(&args.governor)
@@ -125,6 +145,11 @@ fn build(args: &Args, config: HybridConfig) -> anyhow::Result<HybridPolicy> {
     let mut b = HybridPolicy::builder(base, Arc::from(router)).config(config);
     if let Some(r) = &args.reasoner {
         b = b.reasoner(open_policy(r, "--reasoner")?);
+    }
+    if let (Some(z), Some(t)) = (&args.latent, &args.tiers) {
+        let tiers = read_tiers(t)?;
+        let student = open_policy(&z.display().to_string(), "--latent")?;
+        b = b.latent(student, tiers.thresholds);
     }
     if let Some(ms) = args.test_slow_delay_ms {
         tracing::warn!(ms, "TEST INSTRUMENTATION: every slow path is delayed");
