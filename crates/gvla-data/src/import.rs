@@ -15,11 +15,11 @@
 
 mod frames;
 
-pub use frames::MAX_FRAME_BYTES;
+pub use frames::{MAX_FRAME_BYTES, MAX_TABLE_BYTES};
 
 use crate::decision::{decode_image, encode_png};
 use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo, SCHEMA_VERSION};
-use frames::{csv_err, Frame};
+use frames::{csv_err, read_scene_file, Frame};
 use gvla_core::{sample_decisions, Horizons, Maneuver, Pose, PoseLog, SceneFacts};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -59,9 +59,17 @@ struct SceneMeta {
     tags: Option<serde_json::Value>,
 }
 
-/// Reads a CSV with exactly the given header; returns (line number, fields) per data row.
+/// Reads a scene's CSV with exactly the given header (contained, capped:
+/// `frames::read_scene_file`); returns (line number, fields) per data row.
 fn read_csv(path: &Path, header: &[&str]) -> Result<Vec<(usize, Vec<String>)>, DataError> {
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+    let (dir, name) = (
+        path.parent().unwrap_or(Path::new(".")),
+        path.file_name()
+            .map(|n| n.to_string_lossy())
+            .unwrap_or_default(),
+    );
+    let text = read_scene_file(dir, &name)?
+        .ok_or_else(|| DataError::schema(path, format!("{name}: not found in the scene folder")))?;
     let mut lines = text
         .lines()
         .enumerate()
@@ -208,14 +216,12 @@ fn import_scene(
     cfg: &ImportConfig,
 ) -> Result<(String, Option<serde_json::Value>, Vec<Decision>), DataError> {
     let meta_path = dir.join("meta.json");
-    let meta: SceneMeta = if meta_path.exists() {
-        let text = std::fs::read_to_string(&meta_path).map_err(|e| DataError::io(&meta_path, e))?;
-        serde_json::from_str(&text).map_err(|e| DataError::Json {
+    let meta: SceneMeta = match read_scene_file(dir, "meta.json")? {
+        Some(text) => serde_json::from_str(&text).map_err(|e| DataError::Json {
             path: meta_path.clone(),
             source: e,
-        })?
-    } else {
-        SceneMeta::default()
+        })?,
+        None => SceneMeta::default(),
     };
     let region = meta.region.unwrap_or_else(|| cfg.default_region.clone());
     let log = read_poses(&dir.join("poses.csv"))?;
@@ -269,12 +275,24 @@ pub fn import_logs(from: &Path, out: &Path, cfg: &ImportConfig) -> Result<Datase
     {
         return Err(DataError::Config("image size must be in 1..=1024".into()));
     }
-    let mut scenes: Vec<(String, PathBuf)> = std::fs::read_dir(from)
+    let mut scenes: Vec<(String, PathBuf)> = Vec::new();
+    for e in std::fs::read_dir(from)
         .map_err(|e| DataError::io(from, e))?
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_dir())
-        .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
-        .collect();
+        .flatten()
+    {
+        let kind = e.file_type().map_err(|err| DataError::io(e.path(), err))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        // Not followed, not even stat'ed: it may point outside the input tree.
+        if kind.is_symlink() {
+            return Err(DataError::schema(
+                e.path(),
+                format!("`{name}`: symbolic links are not followed (copy the scene folder in)"),
+            ));
+        }
+        if kind.is_dir() {
+            scenes.push((name, e.path()));
+        }
+    }
     scenes.sort();
     if scenes.is_empty() {
         return Err(DataError::schema(

@@ -19,7 +19,7 @@ pub use atomic::{remove_stale_temps, write_atomic, write_atomic_with};
 pub use dataset::{load_decisions, write_dataset, Dataset};
 pub use decision::{decode_image, decode_image_within, encode_png, Decision};
 pub use error::DataError;
-pub use import::{import_logs, ImportConfig, MAX_FRAME_BYTES};
+pub use import::{import_logs, ImportConfig, MAX_FRAME_BYTES, MAX_TABLE_BYTES};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
     read_scored, read_scored_shard, slow_parse_rate, validate_scored, write_scored,

@@ -77,7 +77,9 @@ impl TableFormat {
             path: path.into(),
             source,
         };
+        let file_len = file.metadata().map_err(|e| DataError::io(path, e))?.len();
         let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
+        check_layout(path, builder.metadata(), file_len)?;
         let kv = builder.metadata().file_metadata().key_value_metadata();
         self.check_version(path, kv)?;
         let schema = builder.schema().clone();
@@ -182,6 +184,39 @@ pub(crate) fn unflatten_waypoints(
         .chunks_exact(3)
         .map(|c| Waypoint::new(c[0], c[1], c[2]))
         .collect())
+}
+
+/// Every column chunk of a footer must lie inside the file: the parquet reader asserts
+/// this (a panic on a damaged footer, found by `tests/fuzz_parquet.rs`), so it is checked
+/// first and a damaged file is a typed error.
+fn check_layout(
+    path: &Path,
+    meta: &parquet::file::metadata::ParquetMetaData,
+    file_len: u64,
+) -> Result<(), DataError> {
+    for (g, rg) in meta.row_groups().iter().enumerate() {
+        for (c, col) in rg.columns().iter().enumerate() {
+            let start = col
+                .dictionary_page_offset()
+                .unwrap_or(col.data_page_offset());
+            let len = col.compressed_size();
+            let inside = start >= 0
+                && len >= 0
+                && (start as u64)
+                    .checked_add(len as u64)
+                    .is_some_and(|end| end <= file_len);
+            if !inside {
+                return Err(DataError::schema(
+                    path,
+                    format!(
+                        "damaged Parquet footer: row group {g}, column {c} spans bytes \
+                         {start}..{start}+{len} of a {file_len}-byte file"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -39,24 +39,24 @@ fn scored_row(i: usize, d: usize) -> ScoredDecision {
     ScoredDecision {
         decision_id: format!("d{i}"),
         scene_id: format!("s{}", i / 2),
-        region: if i % 2 == 0 { "us" } else { "de" }.into(),
+        region: if i.is_multiple_of(2) { "us" } else { "de" }.into(),
         base_ade: 0.5 + i as f64,
-        slow_ade: some(i % 3 != 0, 0.25 * i as f64),
+        slow_ade: some(!i.is_multiple_of(3), 0.25 * i as f64),
         base_latency_ms: 100.0 + i as f64,
-        slow_latency_ms: some(i % 3 != 0, 900.0),
+        slow_latency_ms: some(!i.is_multiple_of(3), 900.0),
         embedding: (0..d).map(|j| (i * d + j) as f32 * 0.01).collect(),
-        scene_embedding: (i % 2 == 0).then(|| vec![i as f32, 1.0]),
-        base_prefill_ms: some(i % 4 == 0, 40.0),
+        scene_embedding: i.is_multiple_of(2).then(|| vec![i as f32, 1.0]),
+        base_prefill_ms: some(i.is_multiple_of(4), 40.0),
         base_waypoints: (i == 1).then(|| vec![Waypoint::new(1.0, 2.0, 0.1); 24]),
         slow_waypoints: None,
         reasoning: (i == 2).then(|| "a pedestrian steps out; yield".into()),
         event: (i == 2).then(|| "pedestrian".into()),
-        slow_parsed: (i % 3 != 0).then_some(i % 5 != 0),
-        latent_ade: some(i % 2 == 0, 0.125 * i as f64),
-        latent_latency_ms: some(i % 2 == 0, 12.5),
+        slow_parsed: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(5)),
+        latent_ade: some(i.is_multiple_of(2), 0.125 * i as f64),
+        latent_latency_ms: some(i.is_multiple_of(2), 12.5),
         latent_waypoints: None,
         latent_reasoning: None,
-        latent_parsed: (i % 2 == 0).then_some(true),
+        latent_parsed: i.is_multiple_of(2).then_some(true),
     }
 }
 
@@ -149,4 +149,27 @@ fn the_valid_decisions_file_round_trips() {
     let ds = load_decisions(dir.path()).unwrap();
     assert_eq!(ds.decisions.len(), ds.meta.decisions);
     assert!(!ds.decisions.is_empty());
+}
+
+/// Regression (found by `damaged_scored_parquet_is_ok_or_a_typed_error` at 20 000 cases):
+/// three zero bytes inserted and one bit flipped gave a footer whose column chunk starts at
+/// a negative offset, and the parquet reader panicked ("column start and length should not
+/// be negative"). It is now a typed error naming the damaged footer.
+#[test]
+fn a_footer_with_a_negative_column_offset_is_a_typed_error() {
+    let muts = [
+        fuzz::Mutation::Insert {
+            at: 5814956892594048544,
+            bytes: vec![0, 0, 0],
+        },
+        fuzz::Mutation::FlipBit {
+            at: 5576224649022221748,
+            bit: 0,
+        },
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("scored.parquet");
+    std::fs::write(&p, fuzz::apply(&SCORED.1, &muts)).unwrap();
+    let err = read_scored_shard(&p).unwrap_err();
+    assert!(err.to_string().contains("scored.parquet"), "{err}");
 }

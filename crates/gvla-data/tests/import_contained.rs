@@ -151,3 +151,37 @@ fn meta_json_must_describe_the_table() {
         assert!(err.contains(expect), "{field}: {err}");
     }
 }
+
+#[test]
+fn scene_tables_and_scene_folders_follow_the_frame_rules() {
+    let outside = tempfile::tempdir().unwrap();
+    write_scene(outside.path(), 9.0);
+    std::fs::write(outside.path().join("meta.json"), r#"{"region": "de"}"#).unwrap();
+    for file in ["poses.csv", "frames.csv", "meta.json"] {
+        let from = tempfile::tempdir().unwrap();
+        let scene = from.path().join("s");
+        write_scene(&scene, 9.0);
+        // The scene's own table linked to one outside the input tree.
+        let _ = std::fs::remove_file(scene.join(file));
+        std::os::unix::fs::symlink(outside.path().join(file), scene.join(file)).unwrap();
+        let err = failing_import(from.path());
+        assert!(
+            err.contains(file) && err.contains("symbolic links"),
+            "{file}: {err}"
+        );
+        assert!(!err.contains(&*outside.path().to_string_lossy()), "{err}");
+        // A directory where the table should be is not a regular file.
+        std::fs::remove_file(scene.join(file)).unwrap();
+        std::fs::create_dir(scene.join(file)).unwrap();
+        let err = failing_import(from.path());
+        assert!(err.contains("not a regular file"), "{file}: {err}");
+    }
+    // A scene folder that is a link is not followed.
+    let from = tempfile::tempdir().unwrap();
+    std::os::unix::fs::symlink(outside.path(), from.path().join("linked")).unwrap();
+    let err = failing_import(from.path());
+    assert!(
+        err.contains("linked") && err.contains("symbolic links"),
+        "{err}"
+    );
+}
