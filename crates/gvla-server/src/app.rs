@@ -135,6 +135,7 @@ async fn plan(State(st): State<Arc<AppState>>, headers: HeaderMap, body: Body) -
                 ApiError::TooLarge { .. } => st.metrics.rejection("body_too_large"),
                 ApiError::Timeout { .. } => st.metrics.rejection("timeout"),
                 ApiError::BodyTimeout { .. } => st.metrics.rejection("body_timeout"),
+                ApiError::BodyTooSlow { .. } => st.metrics.rejection("body_too_slow"),
                 ApiError::Unauthorized => st.metrics.rejection("unauthorized"),
                 _ => {}
             }
@@ -199,8 +200,8 @@ async fn plan_inner(
     }
 }
 
-/// Reads the body within `body_timeout_ms` (and the request's hard deadline), holding one
-/// of `max_uploads` permits meanwhile.
+/// Reads the body under the slow-client limits (`body.rs`), holding one of `max_uploads`
+/// permits meanwhile.
 async fn read_body(
     st: &AppState,
     body: Body,
@@ -209,33 +210,16 @@ async fn read_body(
     let Ok(_upload) = st.uploads.clone().try_acquire_owned() else {
         return Err(ApiError::Overloaded);
     };
-    let body_ms = st.config.body_timeout_ms;
-    let cap = st.config.max_body_bytes;
-    let body_deadline = tokio::time::Instant::now() + Duration::from_millis(body_ms);
-    let until = body_deadline.min(hard);
-    match tokio::time::timeout_at(until, axum::body::to_bytes(body, cap)).await {
-        Err(_) if until == hard && hard < body_deadline => Err(ApiError::Timeout {
-            limit_ms: st.config.request_timeout_ms,
-        }),
-        Err(_) => Err(ApiError::BodyTimeout { limit_ms: body_ms }),
-        Ok(Err(e)) if is_length_limit(&e) => Err(ApiError::TooLarge { limit: cap }),
-        Ok(Err(e)) => Err(ApiError::BadRequest(crate::request::FieldError {
-            field: "body".into(),
-            message: format!("cannot read body: {e}"),
-        })),
-        Ok(Ok(b)) => Ok(b),
-    }
-}
-
-fn is_length_limit(e: &axum::Error) -> bool {
-    let mut source: Option<&(dyn std::error::Error + 'static)> = Some(e);
-    while let Some(s) = source {
-        if s.to_string().contains("length limit exceeded") {
-            return true;
-        }
-        source = s.source();
-    }
-    false
+    let c = &st.config;
+    let limits = crate::body::BodyLimits {
+        cap: c.max_body_bytes,
+        min_rate: c.body_min_rate,
+        body_deadline: tokio::time::Instant::now() + Duration::from_millis(c.body_timeout_ms),
+        hard,
+        body_timeout_ms: c.body_timeout_ms,
+        request_timeout_ms: c.request_timeout_ms,
+    };
+    crate::body::read_limited(body, &limits).await
 }
 
 /// The blocking part: parse, decode the image, run the hybrid policy.

@@ -26,6 +26,9 @@ pub struct ServerConfig {
     /// rate of ~0.8 MiB/s); else 408. Bodies are read *before* an admission slot is
     /// taken, so a slow upload never holds a slot that a ready request could use.
     pub body_timeout_ms: u64,
+    /// After the first second (`BODY_RATE_GRACE`), a body must keep arriving at no less than
+    /// this many bytes/s on average, else 408 `body_too_slow` (0 = no minimum rate).
+    pub body_min_rate: u64,
     /// Bodies being read at once; beyond it, 503 (bounds the memory slow uploads hold).
     pub max_uploads: usize,
     /// Open connections; further clients wait in the listen backlog.
@@ -47,6 +50,7 @@ impl Default for ServerConfig {
             horizons: Horizons::default(),
             header_timeout_ms: 5_000,
             body_timeout_ms: 10_000,
+            body_min_rate: 4096,
             max_uploads: 64,
             max_connections: 256,
             auth_token: None,

@@ -36,6 +36,10 @@ pub(crate) enum ApiError {
     BodyTimeout {
         limit_ms: u64,
     },
+    /// The body arrived below `body_min_rate` bytes/s after the grace second (trickled).
+    BodyTooSlow {
+        min_rate: u64,
+    },
     /// `Content-Type` is set and is not JSON.
     UnsupportedMediaType {
         found: String,
@@ -52,7 +56,9 @@ impl ApiError {
             ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Overloaded => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Timeout { .. } => StatusCode::GATEWAY_TIMEOUT,
-            ApiError::BodyTimeout { .. } => StatusCode::REQUEST_TIMEOUT,
+            ApiError::BodyTimeout { .. } | ApiError::BodyTooSlow { .. } => {
+                StatusCode::REQUEST_TIMEOUT
+            }
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
@@ -80,6 +86,11 @@ impl ApiError {
             ApiError::BodyTimeout { limit_ms } => (
                 "body_timeout",
                 format!("request body did not arrive within {limit_ms} ms"),
+                Some("body".to_string()),
+            ),
+            ApiError::BodyTooSlow { min_rate } => (
+                "body_too_slow",
+                format!("request body arrived below the minimum rate of {min_rate} bytes/s"),
                 Some("body".to_string()),
             ),
             ApiError::UnsupportedMediaType { found } => (

@@ -5,6 +5,7 @@
 //! beyond `max_concurrency + max_queue` is answered 503 at once.
 
 mod app;
+mod body;
 mod config;
 mod conn;
 mod error;
@@ -15,6 +16,7 @@ mod response;
 mod server;
 
 pub use app::OPENAPI_JSON;
+pub use body::BODY_RATE_GRACE;
 pub use config::ServerConfig;
 pub use error::ServerError;
 pub use request::{

@@ -212,6 +212,7 @@ fn render_refusals(o: &mut String, s: &State) {
         "body_too_large",
         "timeout",
         "body_timeout",
+        "body_too_slow",
         "unauthorized",
     ] {
         let n = s.rejections.get(reason).copied().unwrap_or(0);

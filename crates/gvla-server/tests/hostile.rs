@@ -164,6 +164,12 @@ fn trickle_headers(addr: std::net::SocketAddr, gap: Duration, within: Duration) 
 /// Sends complete headers announcing `len` body bytes, then a byte every `gap`; returns
 /// the status code the server answered with.
 fn stall_body(addr: std::net::SocketAddr, len: usize, gap: Duration) -> Option<u16> {
+    let text = stall_body_answer(addr, len, gap)?;
+    text.split(' ').nth(1).and_then(|c| c.parse().ok())
+}
+
+/// As [`stall_body`], returning the start of the server's answer.
+fn stall_body_answer(addr: std::net::SocketAddr, len: usize, gap: Duration) -> Option<String> {
     let mut s = std::net::TcpStream::connect(addr).unwrap();
     let head = format!(
         "POST /v1/plan HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {len}\r\n\r\n"
@@ -174,9 +180,15 @@ fn stall_body(addr: std::net::SocketAddr, len: usize, gap: Duration) -> Option<u
         if s.write_all(b" ").is_err() {
             break;
         }
-        if let Some(n) = hung_up(&mut s, gap, &mut buf) {
-            let text = String::from_utf8_lossy(&buf[..n]).to_string();
-            return text.split(' ').nth(1).and_then(|c| c.parse().ok());
+        if let Some(mut n) = hung_up(&mut s, gap, &mut buf) {
+            // The rest of the answer (its JSON body), if it came in a later segment.
+            while n > 0 && n < buf.len() {
+                match hung_up(&mut s, Duration::from_millis(200), &mut buf[n..]) {
+                    Some(m) if m > 0 => n += m,
+                    _ => break,
+                }
+            }
+            return Some(String::from_utf8_lossy(&buf[..n]).to_string());
         }
     }
     None
@@ -190,6 +202,8 @@ async fn slow_clients_cost_normal_requests_no_503() {
         max_queue: 1,
         header_timeout_ms: 1_000,
         body_timeout_ms: 1_500,
+        // The timeout, not the minimum rate, cuts these uploads here.
+        body_min_rate: 0,
         ..ServerConfig::default()
     };
     let (handle, url) = start(config).await;
@@ -241,6 +255,134 @@ async fn slow_clients_cost_normal_requests_no_503() {
     for h in loris {
         assert!(h.await.unwrap(), "trickled headers were not timed out");
     }
+    handle.shutdown();
+    handle.wait().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_below_the_minimum_rate_is_cut_with_408_outside_admission() {
+    // One admission slot; the body timeout is far away, so only the rate can cut the upload.
+    let config = ServerConfig {
+        max_concurrency: 1,
+        max_queue: 0,
+        body_timeout_ms: 60_000,
+        body_min_rate: 200,
+        ..ServerConfig::default()
+    };
+    let (handle, url) = start(config).await;
+    let addr = handle.local_addr();
+    // ~10 bytes/s, far below 200 bytes/s.
+    let slow = tokio::task::spawn_blocking(move || {
+        stall_body_answer(addr, 10_000, Duration::from_millis(100))
+    });
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // While the trickle is being read, the only slot is free for a ready request.
+    let r = reqwest::Client::new()
+        .post(format!("{url}/v1/plan"))
+        .json(&request(0))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let answer = slow
+        .await
+        .unwrap()
+        .expect("the server answered the trickler");
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("body_too_slow"), "{answer}");
+    let metrics = reqwest::get(format!("{url}/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("gvla_rejections_total{reason=\"body_too_slow\"} 1"),
+        "{metrics}"
+    );
+    handle.shutdown();
+    handle.wait().await.unwrap();
+}
+
+/// Latencies (ms) of sequential normal requests for `secs`, and their status codes.
+async fn normal_load(url: &str, secs: u64) -> (Vec<f64>, Vec<u16>) {
+    let c = reqwest::Client::new();
+    let (mut ms, mut codes) = (Vec::new(), Vec::new());
+    let t0 = Instant::now();
+    let mut i = 0;
+    while t0.elapsed() < Duration::from_secs(secs) {
+        let t = Instant::now();
+        let r = c
+            .post(format!("{url}/v1/plan"))
+            .json(&request(i % 8))
+            .send()
+            .await
+            .unwrap();
+        codes.push(r.status().as_u16());
+        let _ = r.bytes().await;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+        i += 1;
+    }
+    (ms, codes)
+}
+
+/// The soak's numbers for BENCHMARKS.md ("Reliability"): p50/p99 of normal requests alone
+/// and beside 8 stalled uploads + 8 header tricklers (default limits), and the 503s.
+/// A measurement, not a check: run it by hand with
+/// `cargo test --release -p gvla-server --test hostile soak_p99 -- --ignored --nocapture`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "a measurement; run by hand for BENCHMARKS.md"]
+async fn soak_p99_with_and_without_slow_clients() {
+    let secs = std::env::var("GVLA_SOAK_SECS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10);
+    let config = ServerConfig {
+        max_concurrency: 1,
+        max_queue: 1,
+        ..ServerConfig::default()
+    };
+    let (handle, url) = start(config).await;
+    let addr = handle.local_addr();
+    let pct = |v: &[f64], p: f64| gvla_core::percentile(v, p).unwrap_or(f64::NAN);
+    let (alone, codes_alone) = normal_load(&url, secs).await;
+    let gap = Duration::from_millis(150);
+    let until = Instant::now() + Duration::from_secs(secs + 1);
+    let mut slow = Vec::new();
+    for k in 0..16usize {
+        slow.push(tokio::task::spawn_blocking(move || {
+            // Each slow client reconnects until the soak ends.
+            while Instant::now() < until {
+                if k.is_multiple_of(2) {
+                    let _ = stall_body(addr, 10_000, gap);
+                } else {
+                    let _ = trickle_headers(addr, gap, Duration::from_secs(30));
+                }
+            }
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let (beside, codes_beside) = normal_load(&url, secs).await;
+    for h in slow {
+        h.await.unwrap();
+    }
+    let n503 = |c: &[u16]| c.iter().filter(|&&s| s == 503).count();
+    eprintln!(
+        "soak {secs} s each: alone n={} p50 {:.1} ms p99 {:.1} ms 503s {}; beside 8 stalled \
+         uploads + 8 header tricklers n={} p50 {:.1} ms p99 {:.1} ms 503s {}; non-200 {:?}",
+        alone.len(),
+        pct(&alone, 50.0),
+        pct(&alone, 99.0),
+        n503(&codes_alone),
+        beside.len(),
+        pct(&beside, 50.0),
+        pct(&beside, 99.0),
+        n503(&codes_beside),
+        codes_beside
+            .iter()
+            .filter(|&&s| s != 200)
+            .collect::<Vec<_>>(),
+    );
     handle.shutdown();
     handle.wait().await.unwrap();
 }

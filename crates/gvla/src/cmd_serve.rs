@@ -54,6 +54,10 @@ pub struct Args {
     /// the request takes an admission slot.
     #[arg(long, default_value_t = 10_000)]
     pub body_timeout_ms: u64,
+    /// After its first second a body must arrive at no less than this many bytes/s on
+    /// average (408 after); 0 = no minimum rate.
+    #[arg(long, default_value_t = 4096)]
+    pub body_min_rate: u64,
     /// A file holding a bearer token: `/v1/plan` and `/metrics` then need
     /// `Authorization: Bearer <token>`. Strongly advised with a non-loopback --addr.
     #[arg(long)]
@@ -155,6 +159,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         shutdown_grace_ms: args.shutdown_grace_ms,
         header_timeout_ms: args.header_timeout_ms,
         body_timeout_ms: args.body_timeout_ms,
+        body_min_rate: args.body_min_rate,
         auth_token: read_token(args.auth_token_file.as_deref())?,
         ..ServerConfig::default()
     };
