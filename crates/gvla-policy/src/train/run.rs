@@ -9,7 +9,7 @@ use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::Tokenizer;
 use crate::train::adam::AdamW;
-use crate::train::checkpoint::{finalise, resume, save_checkpoint};
+use crate::train::checkpoint::{finalise, resume, save_checkpoint, Inputs};
 use crate::train::config::{EpochReport, TrainConfig, TrainReport};
 use crate::train::examples::{make_batch, Example};
 use crate::train::validate::{validate_epoch, Selection};
@@ -48,8 +48,13 @@ pub(crate) fn run_job(
 ) -> Result<TrainReport, PolicyError> {
     let cfg = job.cfg;
     let ck_dir = out.join("checkpoint");
+    // Temp files of a killed run's writes (model files, checkpoint files) go first.
+    for dir in [out, ck_dir.as_path()] {
+        gvla_data::remove_stale_temps(dir).map_err(|e| crate::io::data_err(dir, e))?;
+    }
     let mut opt = AdamW::new(&job.params, cfg.weight_decay).map_err(model_err)?;
-    let start_epoch = resume(&mut job, &mut opt, &ck_dir)?;
+    let inputs = Inputs::of(&job)?;
+    let start_epoch = resume(&mut job, &mut opt, &ck_dir, &inputs)?;
     let steps_per_epoch = job.examples.len().div_ceil(cfg.batch_size.max(1));
     let total_steps = steps_per_epoch * cfg.epochs;
     for epoch in start_epoch..cfg.epochs {
@@ -73,7 +78,7 @@ pub(crate) fn run_job(
         log_epoch(&job, &rep);
         job.report.epochs.push(rep);
         job.report.total_s += t0.elapsed().as_secs_f64();
-        save_checkpoint(&job, &opt, &ck_dir, epoch)?;
+        save_checkpoint(&job, &opt, &ck_dir, epoch, &inputs)?;
     }
     finalise(job, out, &ck_dir)
 }

@@ -8,4 +8,6 @@ pub(crate) mod micro_vla;
 pub(crate) use micro_vla::MicroVla;
 
 #[cfg(test)]
+mod fuzz_tests;
+#[cfg(test)]
 mod tests;

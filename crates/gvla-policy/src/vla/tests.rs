@@ -20,7 +20,7 @@ use crate::vla::micro_vla::{MicroVla, PolicyMeta};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
 
-fn tiny_vla(seed: u64) -> (MicroVla, Vec<gvla_data::Decision>, Params) {
+pub(super) fn tiny_vla(seed: u64) -> (MicroVla, Vec<gvla_data::Decision>, Params) {
     let data = synthetic(24, 3, 16);
     let cfg0 = TrainConfig::tiny();
     let book = Codebook::fit(
