@@ -57,6 +57,7 @@ pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> an
         gvla_data::read_scored(merge).with_context(|| format!("reading {}", merge.display()))?;
     let mut opts = ScoreOptions {
         batch: args.batch,
+        shard_size: args.shard_size,
         ..ScoreOptions::default()
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;

@@ -70,6 +70,10 @@ pub struct Args {
     /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
+    /// Decisions per resumable shard (`<out>.parts/shard-*.parquet`): a killed run loses at
+    /// most one shard of work.
+    #[arg(long, default_value_t = 1024, value_parser = crate::bounds::size(1, 1 << 24))]
+    pub shard_size: usize,
     /// Discard the finished shards of an earlier, interrupted run (`<out>.parts/`) and
     /// start over; without it they are resumed if their inputs match, else refused.
     #[arg(long)]
@@ -112,6 +116,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut opts = ScoreOptions {
         mode,
         batch: args.batch,
+        shard_size: args.shard_size,
         ..ScoreOptions::default()
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;

@@ -155,3 +155,146 @@ fn score_refuses_foreign_shards_until_fresh() {
         "stale temp file kept"
     );
 }
+
+/// A dataset folder whose `meta.json` is valid and whose table is not Parquet.
+fn corrupt_dataset(dir: &Path) {
+    let o = gvla(&["sim", "--scenes", "1", "--out", "good", "--quiet"], dir);
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::create_dir_all(dir.join("corrupt")).unwrap();
+    std::fs::copy(dir.join("good/meta.json"), dir.join("corrupt/meta.json")).unwrap();
+    let table = std::fs::read(dir.join("good/decisions.parquet")).unwrap();
+    std::fs::write(
+        dir.join("corrupt/decisions.parquet"),
+        &table[..table.len() / 2],
+    )
+    .unwrap();
+    std::fs::write(dir.join("bad.json"), b"{\"scene_s\": ").unwrap();
+    std::fs::write(dir.join("unknown.json"), b"{\"no_such_field\": 1}").unwrap();
+    std::fs::write(dir.join("scored.parquet"), b"PAR1 not really PAR1").unwrap();
+}
+
+#[test]
+fn no_bad_invocation_panics_or_exits_101() {
+    let dir = tempfile::tempdir().unwrap();
+    corrupt_dataset(dir.path());
+    let table: &[&[&str]] = &[
+        &["--bogus"],
+        &["no-such-command"],
+        &["sim", "--scenes", "abc", "--out", "o"],
+        &[
+            "sim",
+            "--scenes",
+            "1",
+            "--out",
+            "/proc/no/such/dir",
+            "--quiet",
+        ],
+        &["sim", "--config", "missing.json", "--out", "o"],
+        &["sim", "--config", "bad.json", "--out", "o"],
+        &["sim", "--config", "unknown.json", "--out", "o"],
+        &["data", "stats", "missing"],
+        &["data", "stats", "corrupt"],
+        &["data", "show", "corrupt"],
+        &["data", "import", "--from", "missing", "--out", "o"],
+        &["data", "import", "--from", "corrupt", "--out", "o"],
+        &[
+            "train", "base", "--data", "missing", "--out", "m", "--preset", "tiny",
+        ],
+        &[
+            "train", "base", "--data", "corrupt", "--out", "m", "--preset", "tiny",
+        ],
+        &[
+            "train", "base", "--data", "good", "--out", "m", "--config", "bad.json",
+        ],
+        &[
+            "train", "reasoner", "--data", "good", "--out", "r", "--base", "missing",
+        ],
+        &["train", "mean", "--data", "corrupt", "--out", "mean.json"],
+        &[
+            "score",
+            "--policy",
+            "constant-velocity",
+            "--data",
+            "corrupt",
+            "--out",
+            "s.parquet",
+        ],
+        &[
+            "score",
+            "--policy",
+            "missing",
+            "--data",
+            "good",
+            "--out",
+            "s.parquet",
+        ],
+        &[
+            "score",
+            "--policy",
+            "bad.json",
+            "--data",
+            "good",
+            "--out",
+            "s.parquet",
+        ],
+        &[
+            "governor",
+            "train",
+            "--scored",
+            "scored.parquet",
+            "--out",
+            "g",
+        ],
+        &[
+            "governor",
+            "train",
+            "--scored",
+            "missing.parquet",
+            "--out",
+            "g",
+        ],
+        &[
+            "governor",
+            "calibrate",
+            "--governor",
+            "missing",
+            "--scored",
+            "scored.parquet",
+        ],
+        &[
+            "eval",
+            "--train",
+            "scored.parquet",
+            "--test",
+            "scored.parquet",
+            "--out",
+            "e",
+        ],
+        &["serve", "--policy", "missing", "--governor", "missing"],
+        &[
+            "serve",
+            "--policy",
+            "good",
+            "--governor",
+            "good",
+            "--addr",
+            "not-an-address",
+        ],
+        &[
+            "closed-loop",
+            "--policy",
+            "missing",
+            "--governor",
+            "missing",
+            "--out",
+            "c",
+        ],
+        &["explain", "--policy", "missing", "--data", "corrupt"],
+        &["demo", "--config", "bad.json", "--out", "d"],
+    ];
+    for args in table {
+        let o = gvla(args, dir.path());
+        no_panic(&o);
+        assert!(!o.status.success(), "{args:?} succeeded: {}", text(&o));
+    }
+}
