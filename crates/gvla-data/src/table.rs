@@ -92,6 +92,7 @@ impl TableFormat {
             Batches {
                 path: path.into(),
                 reader,
+                broken: false,
             },
         ))
     }
@@ -126,18 +127,41 @@ impl TableFormat {
 pub(crate) struct Batches {
     path: std::path::PathBuf,
     reader: ParquetRecordBatchReader,
+    /// Set once the decoder panicked: its state is then unknown, so nothing more is read.
+    broken: bool,
 }
 
 impl Iterator for Batches {
     type Item = Result<RecordBatch, DataError>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        self.reader.next().map(|b| {
-            b.map_err(|source| DataError::Arrow {
-                path: self.path.clone(),
-                source,
-            })
-        })
+        if self.broken {
+            return None;
+        }
+        // The parquet crate (60.2) asserts on some damaged pages instead of returning an
+        // error (fuzz crash 2 in BENCHMARKS.md: "Decoder for dict should have been set");
+        // a damaged file must be a typed error naming it, never a panic of the caller.
+        let next = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.reader.next()));
+        match next {
+            Ok(b) => b.map(|b| {
+                b.map_err(|source| DataError::Arrow {
+                    path: self.path.clone(),
+                    source,
+                })
+            }),
+            Err(panic) => {
+                self.broken = true;
+                let what = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "decoder panicked".into());
+                Some(Err(DataError::schema(
+                    &self.path,
+                    format!("damaged Parquet data page: {what}"),
+                )))
+            }
+        }
     }
 }
 

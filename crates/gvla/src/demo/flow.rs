@@ -15,7 +15,7 @@ use gvla_governor::{
     TrainReport as GovernorReport,
 };
 use gvla_policy::{
-    train_base, train_reasoner, ConstantVelocity, LongTailReport, MeanTrajectory, MicroVla,
+    train_base, train_reasoner, ConstantVelocity, LongTailReport, MeanTrajectory, MicroVla, Policy,
     ScoreOptions, ScoreSummary, TemplateLabeller, TrainReport,
 };
 use std::path::PathBuf;
@@ -205,26 +205,11 @@ impl Ctx<'_> {
                         both,
                         self.progress,
                     )?);
-                    score_into(
-                        l,
-                        &format!("{name}_cv"),
-                        &cv,
-                        None,
-                        ds,
-                        h,
-                        fast_o,
-                        self.progress,
-                    )?;
-                    score_into(
-                        l,
-                        &format!("{name}_mean_traj"),
-                        &mt,
-                        None,
-                        ds,
-                        h,
-                        fast_o,
-                        self.progress,
-                    )?;
+                    let baselines: [(&str, &dyn Policy); 2] = [("cv", &cv), ("mean_traj", &mt)];
+                    for (suffix, p) in baselines {
+                        let out = format!("{name}_{suffix}");
+                        score_into(l, &out, p, None, ds, h, fast_o, self.progress)?;
+                    }
                 }
                 Ok(summaries)
             },
