@@ -84,7 +84,9 @@ pub struct Sample {
     pub t: f64,
     pub pose: Pose,
     pub v: f64,
+    /// Frenet position along the road and left of its right edge, m.
     pub s: f64,
+    pub d: f64,
     /// Time to collision ahead (`SceneDriver::time_to_collision`).
     pub ttc: Option<f64>,
     pub off_road_m: f64,
@@ -165,6 +167,7 @@ impl SceneRun {
             pose: e.pose,
             v: e.v,
             s: e.s,
+            d: e.d,
             ttc: drv.time_to_collision(),
             off_road_m: drv.off_road_m(),
         });
