@@ -13,7 +13,7 @@
 //! | `facts_json` | utf8 | [`gvla_core::SceneFacts`] as JSON |
 
 use crate::atomic::write_atomic_with;
-use crate::table::{append_waypoints, unflatten_waypoints, MissingVersion, TableFormat};
+use crate::table::{append_waypoints, unflatten_waypoints, Codec, MissingVersion, TableFormat};
 use crate::{DataError, DatasetMeta, Decision, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 use arrow_array::builder::{BinaryBuilder, Float64Builder, ListBuilder, StringBuilder};
 use arrow_array::{
@@ -27,7 +27,9 @@ use std::sync::Arc;
 /// `decisions.parquet`: the key was always written, so a file without it is foreign.
 const FORMAT: TableFormat = TableFormat {
     version: SCHEMA_VERSION,
+    rows_per_batch: 1024,
     rows_per_group: 1024,
+    codec: Codec::Snappy,
     missing_version: MissingVersion::Refuse,
 };
 
@@ -203,9 +205,9 @@ fn check_against_meta(
 fn write_table(path: &Path, decisions: &[Decision]) -> Result<(), DataError> {
     let schema = Arc::new(schema());
     let batches = decisions
-        .chunks(FORMAT.rows_per_group)
+        .chunks(FORMAT.rows_per_batch)
         .map(|chunk| to_batch(path, &schema, chunk));
-    FORMAT.write(path, schema.clone(), batches)
+    FORMAT.write(path, schema.clone(), batches, &[])
 }
 
 fn to_batch(

@@ -2,7 +2,7 @@
 //! (one folder per scene) is documented in `docs/data.md`:
 //!
 //! ```text
-//! FROM/<scene>/poses.csv   t,x,y,heading   (s, m, m, rad; world frame; ≥ 4 Hz; t increasing)
+//! FROM/<scene>/poses.csv   t,x,y,heading   (s, m, m, rad; world frame; t increasing)
 //! FROM/<scene>/frames.csv  t,path          (PNG/JPEG, path relative to the scene folder)
 //! FROM/<scene>/meta.json   {"region": "de", "tags": {...}}   (optional)
 //! ```
@@ -25,8 +25,11 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// Largest gap allowed between two pose samples (4 Hz with some jitter), s.
+/// Least gap limit between two pose samples (4 Hz with some jitter), s; see
+/// [`ImportConfig::pose_gap_limit`].
 const MAX_POSE_GAP_S: f64 = 0.3;
+/// The default gap limit's slack over the sampling period t_s (jitter of a log at 1/t_s).
+const POSE_GAP_SLACK: f64 = 1.2;
 /// Largest distance between a decision time and the frame used for it, s.
 const MAX_FRAME_OFFSET_S: f64 = 0.5;
 
@@ -39,6 +42,17 @@ pub struct ImportConfig {
     pub image_height: u32,
     /// Region for scenes whose `meta.json` declares none.
     pub default_region: String,
+    /// Largest gap allowed between two pose samples, s; `None`: max(0.3 s, 1.2 · t_s), so a
+    /// 2 Hz log (NAVSIM / OpenScene) imports at t_s = 0.5 s.
+    pub max_pose_gap_s: Option<f64>,
+}
+
+impl ImportConfig {
+    /// The gap limit in force (`max_pose_gap_s`, else max(0.3 s, 1.2 · t_s)).
+    pub fn pose_gap_limit(&self) -> f64 {
+        self.max_pose_gap_s
+            .unwrap_or((POSE_GAP_SLACK * self.horizons.dt_s).max(MAX_POSE_GAP_S))
+    }
 }
 
 impl Default for ImportConfig {
@@ -48,6 +62,7 @@ impl Default for ImportConfig {
             image_width: 96,
             image_height: 96,
             default_region: "imported".into(),
+            max_pose_gap_s: None,
         }
     }
 }
@@ -59,36 +74,48 @@ struct SceneMeta {
     tags: Option<serde_json::Value>,
 }
 
-/// Reads a CSV with exactly the given header; returns (line number, fields) per data row.
+/// Reads a CSV (RFC 4180 quoting, via the `csv` crate; fields trimmed, blank lines
+/// skipped) with exactly the given header; returns (line number, fields) per data row.
 fn read_csv(path: &Path, header: &[&str]) -> Result<Vec<(usize, Vec<String>)>, DataError> {
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, head) = lines.next().ok_or_else(|| csv_err(path, 1, "empty file"))?;
-    let got: Vec<String> = head
-        .split(',')
-        .map(|s| s.trim().to_ascii_lowercase())
-        .collect();
+    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .from_reader(std::io::BufReader::new(file));
+    let mut records = reader.records();
+    let line_of = |r: &csv::StringRecord| r.position().map_or(0, |p| p.line() as usize);
+    let bad = |e: csv::Error| {
+        let line = e.position().map_or(0, |p| p.line() as usize);
+        csv_err(path, line, format!("not readable CSV: {e}"))
+    };
+    let head = records
+        .next()
+        .ok_or_else(|| csv_err(path, 1, "empty file"))?
+        .map_err(bad)?;
+    let got: Vec<String> = head.iter().map(str::to_ascii_lowercase).collect();
     if got != header {
         return Err(csv_err(
             path,
-            1,
-            format!("header must be `{}`, got `{head}`", header.join(",")),
+            line_of(&head),
+            format!(
+                "header must be `{}`, got `{}`",
+                header.join(","),
+                head.iter().collect::<Vec<_>>().join(",")
+            ),
         ));
     }
-    lines
-        .map(|(i, l)| {
-            let f: Vec<String> = l.split(',').map(|s| s.trim().to_string()).collect();
-            if f.len() != header.len() {
+    records
+        .map(|r| {
+            let r = r.map_err(bad)?;
+            if r.len() != header.len() {
                 return Err(csv_err(
                     path,
-                    i + 1,
-                    format!("expected {} fields, got {}", header.len(), f.len()),
+                    line_of(&r),
+                    format!("expected {} fields, got {}", header.len(), r.len()),
                 ));
             }
-            Ok((i + 1, f))
+            Ok((line_of(&r), r.iter().map(str::to_string).collect()))
         })
         .collect()
 }
@@ -111,7 +138,7 @@ fn number(path: &Path, line: usize, column: &str, s: &str) -> Result<f64, DataEr
     Ok(v)
 }
 
-fn read_poses(path: &Path) -> Result<PoseLog, DataError> {
+fn read_poses(path: &Path, max_gap_s: f64) -> Result<PoseLog, DataError> {
     let rows = read_csv(path, &["t", "x", "y", "heading"])?;
     let (mut ts, mut poses) = (
         Vec::with_capacity(rows.len()),
@@ -128,12 +155,13 @@ fn read_poses(path: &Path) -> Result<PoseLog, DataError> {
                     format!("t = {t} is not after the previous row's {p}"),
                 ));
             }
-            if t - p > MAX_POSE_GAP_S {
+            if t - p > max_gap_s {
                 return Err(csv_err(
                     path,
                     *line,
                     format!(
-                        "gap of {:.3} s since the previous row: the log must be at least 4 Hz",
+                        "gap of {:.3} s since the previous row exceeds the limit of {max_gap_s} \
+                         s (set t_s to the log's period, or the pose-gap limit)",
                         t - p
                     ),
                 ));
@@ -218,7 +246,7 @@ fn import_scene(
         SceneMeta::default()
     };
     let region = meta.region.unwrap_or_else(|| cfg.default_region.clone());
-    let log = read_poses(&dir.join("poses.csv"))?;
+    let log = read_poses(&dir.join("poses.csv"), cfg.pose_gap_limit())?;
     let frames_csv = dir.join("frames.csv");
     let frames = read_frames(&frames_csv, dir)?;
     let (t0, grid) = log.resample(cfg.horizons.dt_s)?;
@@ -268,6 +296,12 @@ pub fn import_logs(from: &Path, out: &Path, cfg: &ImportConfig) -> Result<Datase
         || cfg.image_height > 1024
     {
         return Err(DataError::Config("image size must be in 1..=1024".into()));
+    }
+    let gap = cfg.pose_gap_limit();
+    if !(gap.is_finite() && gap > 0.0 && gap <= 10.0) {
+        return Err(DataError::Config(format!(
+            "pose-gap limit {gap} s must be in (0, 10]"
+        )));
     }
     let mut scenes: Vec<(String, PathBuf)> = std::fs::read_dir(from)
         .map_err(|e| DataError::io(from, e))?

@@ -22,8 +22,10 @@ pub use error::DataError;
 pub use import::{import_logs, ImportConfig, MAX_FRAME_BYTES};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
-    read_scored, read_scored_shard, slow_parse_rate, validate_scored, write_scored,
-    write_scored_shard, ScoredDecision, ScoredError, SCORED_SCHEMA_VERSION,
+    read_scored, read_scored_meta, read_scored_shard, scored_table_files, slow_parse_rate,
+    validate_scored, write_scored, write_scored_shard, write_scored_with_meta, ScoredDecision,
+    ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
+    POLICY_FINGERPRINT_KEY, SCORED_SCHEMA_VERSION, SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
 };
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
@@ -31,6 +33,6 @@ pub use sim::{
     AuditReport, Contact, ContactKind, EgoCommand, EgoState, EventMix, MarkingStyle, RasterConfig,
     RegionProfile, RoadBox, RoadLayout, RoadProfile, SceneDriver, SceneOutput, SimConfig, TopDown,
 };
-pub use split::{is_val_scene, scene_fold, split_by_scene};
+pub use split::{is_val_scene, scene_fold, split_by_scene, ScenePart, PART_SEED};
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};
 pub use synthetic::synthetic_decisions;

@@ -1,7 +1,8 @@
 //! Scene-level splits and folds: the one rule every crate uses (policy training, scoring,
 //! the governor's cross-fitting and the demo's `de` calibration split), so no scene ever
 //! lands on both sides of a split. A scene's side is a seeded FNV-1a 64 hash of its id,
-//! stable across Rust versions and platforms.
+//! stable across Rust versions and platforms. The parts of a sharded scoring run
+//! ([`ScenePart`]) are folds of the same hash under their own seed.
 
 use crate::Decision;
 use gvla_core::fnv1a64;
@@ -17,6 +18,59 @@ pub fn is_val_scene(scene_id: &str, val_frac: f64, seed: u64) -> bool {
 /// The fold (0..`folds`) of a scene, by the same seeded hash as [`is_val_scene`].
 pub fn scene_fold(scene_id: &str, folds: usize, seed: u64) -> usize {
     (fnv1a64(scene_id.as_bytes(), seed) % folds.max(1) as u64) as usize
+}
+
+/// Seed of the scene hash that deals scenes to the parts of a sharded table (fixed, so
+/// every machine of a fleet deals the same slices).
+pub const PART_SEED: u64 = 0x7061_7274;
+
+/// Part `index` of `count` deterministic, scene-whole slices of a dataset (`k/n`, k in
+/// 0..n): a scene is in the part [`scene_fold`] deals it with [`PART_SEED`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScenePart {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl ScenePart {
+    /// Part `index` of `count`; refused unless `index < count`.
+    pub fn new(index: usize, count: usize) -> Result<Self, String> {
+        if index >= count {
+            return Err(format!(
+                "part {index} of {count}: k must be in 0..n (0-based), and n ≥ 1"
+            ));
+        }
+        Ok(Self { index, count })
+    }
+
+    /// Whether the scene belongs to this part.
+    pub fn contains(&self, scene_id: &str) -> bool {
+        scene_fold(scene_id, self.count, PART_SEED) == self.index
+    }
+
+    /// The part's file name in its table's folder: `part-KKKKK-of-NNNNN.parquet`.
+    pub fn file_name(&self) -> String {
+        format!("part-{:05}-of-{:05}.parquet", self.index, self.count)
+    }
+}
+
+impl std::fmt::Display for ScenePart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+impl std::str::FromStr for ScenePart {
+    type Err = String;
+
+    /// `k/n`, e.g. `0/4` (the first of four parts).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("`{s}`: expected k/n with 0 ≤ k < n, e.g. 0/4");
+        let (k, n) = s.split_once('/').ok_or_else(bad)?;
+        let k = k.trim().parse().map_err(|_| bad())?;
+        let n = n.trim().parse().map_err(|_| bad())?;
+        Self::new(k, n)
+    }
 }
 
 /// Splits decisions by scene into (train, validation); no scene contributes to both sides.
@@ -58,6 +112,23 @@ mod tests {
             assert!(tr.iter().all(|t| t.scene_id != v.scene_id));
         }
         assert_eq!(split_by_scene(d, 0.3, 7).0, tr);
+    }
+
+    #[test]
+    fn parts_parse_deal_every_scene_once_and_refuse_bad_specs() {
+        let parts: Vec<ScenePart> = (0..4).map(|k| format!("{k}/4").parse().unwrap()).collect();
+        for i in 0..100 {
+            let id = format!("us-{i:06}");
+            assert_eq!(parts.iter().filter(|p| p.contains(&id)).count(), 1);
+        }
+        assert!(parts
+            .iter()
+            .all(|p| (0..100).any(|i| p.contains(&format!("us-{i:06}")))));
+        assert_eq!(parts[2].to_string(), "2/4");
+        assert_eq!(parts[2].file_name(), "part-00002-of-00004.parquet");
+        for bad in ["4/4", "1/0", "x/2", "3"] {
+            assert!(bad.parse::<ScenePart>().is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! The Parquet core shared by the two tables (`decisions.parquet` and the scored-decisions
-//! table): one set of writer properties (snappy, bounded row groups, a schema-version key
-//! in the file metadata), one atomic writer, one reader that checks the version key, and
-//! one waypoint layout (a list<float64> of `[dx0, dy0, dθ0, dx1, …]`).
+//! table): one set of writer properties (the table's codec, bounded row groups, a
+//! schema-version key and the caller's keys in the file metadata), one atomic writer, one
+//! reader that checks the version key, and one waypoint layout (a list<float64> of
+//! `[dx0, dy0, dθ0, dx1, …]`).
 
 use crate::atomic::write_atomic_with;
 use crate::DataError;
@@ -11,7 +12,7 @@ use arrow_schema::SchemaRef;
 use gvla_core::Waypoint;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 use parquet::arrow::ArrowWriter;
-use parquet::basic::Compression;
+use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use std::path::Path;
@@ -28,29 +29,57 @@ pub(crate) enum MissingVersion {
     Assume(u32),
 }
 
-/// One table's on-disk identity: its schema version and row-group size.
+/// A table's page compression.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Codec {
+    Snappy,
+    /// zstd at its default level (3).
+    Zstd,
+}
+
+/// One table's on-disk identity: its schema version, codec, record-batch size (what a
+/// reader or writer holds in memory at once) and row-group size (a multiple of it).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct TableFormat {
     pub version: u32,
+    pub rows_per_batch: usize,
     pub rows_per_group: usize,
+    pub codec: Codec,
     pub missing_version: MissingVersion,
 }
 
 impl TableFormat {
-    fn properties(&self) -> WriterProperties {
+    fn properties(&self, extra: &[(String, String)]) -> WriterProperties {
+        let mut kv = vec![KeyValue::new(
+            VERSION_KEY.to_string(),
+            self.version.to_string(),
+        )];
+        kv.extend(
+            extra
+                .iter()
+                .map(|(k, v)| KeyValue::new(k.clone(), v.clone())),
+        );
+        let compression = match self.codec {
+            Codec::Snappy => Compression::SNAPPY,
+            Codec::Zstd => Compression::ZSTD(ZstdLevel::default()),
+        };
         WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
+            .set_compression(compression)
             .set_max_row_group_row_count(Some(self.rows_per_group))
-            .set_key_value_metadata(Some(vec![KeyValue::new(
-                VERSION_KEY.to_string(),
-                self.version.to_string(),
-            )]))
+            .set_key_value_metadata(Some(kv))
             .build()
     }
 
-    /// Writes `batches` (each at most `rows_per_group` rows) to `path` atomically; on any
-    /// error nothing appears at `path`.
-    pub fn write<I>(&self, path: &Path, schema: SchemaRef, batches: I) -> Result<(), DataError>
+    /// Writes `batches` (each at most `rows_per_batch` rows) to `path` atomically, with the
+    /// version key and the `extra` key-value pairs in the file metadata; on any error
+    /// nothing appears at `path`.
+    pub fn write<I>(
+        &self,
+        path: &Path,
+        schema: SchemaRef,
+        batches: I,
+        extra: &[(String, String)],
+    ) -> Result<(), DataError>
     where
         I: IntoIterator<Item = Result<RecordBatch, DataError>>,
     {
@@ -60,7 +89,7 @@ impl TableFormat {
         };
         write_atomic_with(path, |file| {
             let mut writer =
-                ArrowWriter::try_new(file, schema, Some(self.properties())).map_err(pq)?;
+                ArrowWriter::try_new(file, schema, Some(self.properties(extra))).map_err(pq)?;
             for batch in batches {
                 writer.write(&batch?).map_err(pq)?;
             }
@@ -70,7 +99,7 @@ impl TableFormat {
     }
 
     /// Opens `path`, checks its version key, and returns its Arrow schema and a reader of
-    /// batches of `rows_per_group` rows.
+    /// batches of `rows_per_batch` rows.
     pub fn open(&self, path: &Path) -> Result<(SchemaRef, Batches), DataError> {
         let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
         let pq = |source| DataError::Parquet {
@@ -82,7 +111,7 @@ impl TableFormat {
         self.check_version(path, kv)?;
         let schema = builder.schema().clone();
         let reader = builder
-            .with_batch_size(self.rows_per_group)
+            .with_batch_size(self.rows_per_batch)
             .build()
             .map_err(pq)?;
         Ok((
@@ -92,6 +121,24 @@ impl TableFormat {
                 reader,
             },
         ))
+    }
+
+    /// The file metadata's key-value pairs of `path` (its footer only), version checked.
+    pub fn key_values(&self, path: &Path) -> Result<Vec<(String, String)>, DataError> {
+        let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| {
+            DataError::Parquet {
+                path: path.into(),
+                source,
+            }
+        })?;
+        let kv = builder.metadata().file_metadata().key_value_metadata();
+        self.check_version(path, kv)?;
+        Ok(kv
+            .into_iter()
+            .flatten()
+            .filter_map(|k| Some((k.key.clone(), k.value.clone()?)))
+            .collect())
     }
 
     fn check_version(&self, path: &Path, kv: Option<&Vec<KeyValue>>) -> Result<(), DataError> {
@@ -194,7 +241,9 @@ mod tests {
     fn format(missing_version: MissingVersion) -> TableFormat {
         TableFormat {
             version: 1,
-            rows_per_group: 2,
+            rows_per_batch: 2,
+            rows_per_group: 4,
+            codec: Codec::Zstd,
             missing_version,
         }
     }
@@ -210,13 +259,21 @@ mod tests {
     }
 
     #[test]
-    fn waypoints_round_trip_with_version_key_and_snappy() {
+    fn waypoints_round_trip_with_version_key_extra_keys_and_zstd() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.parquet");
         let rows = vec![Some(vec![Waypoint::new(1.0, 2.0, 0.5); 3]), None];
         let batch = waypoint_batch(&rows);
         let f = format(MissingVersion::Refuse);
-        f.write(&path, batch.schema(), [Ok(batch)]).unwrap();
+        f.write(
+            &path,
+            batch.schema(),
+            [Ok(batch)],
+            &[("k".into(), "v".into())],
+        )
+        .unwrap();
+        let kv = f.key_values(&path).unwrap();
+        assert!(kv.contains(&("k".to_string(), "v".to_string())), "{kv:?}");
         let (_, batches) = f.open(&path).unwrap();
         let back: Vec<RecordBatch> = batches.collect::<Result<_, _>>().unwrap();
         let list = back[0]

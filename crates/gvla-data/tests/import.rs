@@ -37,6 +37,20 @@ fn write_scene(dir: &Path, hz: f64, secs: f64) {
     std::fs::write(dir.join("frames.csv"), frames).unwrap();
 }
 
+/// The future waypoints of `d` (period `dt` s) lie on the analytic circle, in its body frame.
+fn assert_future_on_the_circle(d: &gvla_data::Decision, dt: f64) {
+    let w = V / R;
+    for (k, u) in d.future.iter().enumerate() {
+        let tau = (k + 1) as f64 * dt;
+        let (ex, ey) = (R * (w * tau).sin(), R * (1.0 - (w * tau).cos()));
+        assert!(
+            (u.dx - ex).hypot(u.dy - ey) < 0.01,
+            "{} future {k}: {u:?}",
+            d.id
+        );
+    }
+}
+
 #[test]
 fn circle_logged_at_30hz_imports_to_analytic_waypoints() {
     let from = tempfile::tempdir().unwrap();
@@ -62,17 +76,8 @@ fn circle_logged_at_30hz_imports_to_analytic_waypoints() {
     assert_eq!(a.len(), 13);
     assert_eq!(b.len(), 5, "12 s: decisions at t = 2..6 s");
     assert!(a.iter().all(|d| d.region == "imported") && b.iter().all(|d| d.region == "de"));
-    let w = V / R;
     for d in &decisions {
-        for (k, u) in d.future.iter().enumerate() {
-            let tau = (k + 1) as f64 * 0.25;
-            let (ex, ey) = (R * (w * tau).sin(), R * (1.0 - (w * tau).cos()));
-            assert!(
-                (u.dx - ex).hypot(u.dy - ey) < 0.01,
-                "{} future {k}: {u:?}",
-                d.id
-            );
-        }
+        assert_future_on_the_circle(d, 0.25);
         assert!(
             (d.facts.ego_speed_mps - V).abs() < 0.05,
             "{}",
@@ -174,9 +179,63 @@ fn too_slow_log_and_bad_header_are_refused() {
     let scene = from.path().join("s");
     write_scene(&scene, 2.0, 20.0);
     let err = failing_import(from.path());
-    assert!(err.contains("4 Hz") && err.contains("line 3"), "{err}");
+    assert!(
+        err.contains("exceeds the limit of 0.3 s") && err.contains("line 3"),
+        "{err}"
+    );
     write_scene(&scene, 30.0, 20.0);
     replace_line(&scene.join("poses.csv"), 1, "time,x,y,yaw");
     let err = failing_import(from.path());
     assert!(err.contains("header") && err.contains("line 1"), "{err}");
+}
+
+#[test]
+fn a_2hz_log_imports_with_its_own_t_s() {
+    // NAVSIM / OpenScene: poses at 2 Hz, so t_s = 0.5 s (H_past = 5 over 2 s, H = 12 over
+    // 6 s); the default gap limit follows t_s (max(0.3, 1.2 · 0.5) = 0.6 s).
+    let from = tempfile::tempdir().unwrap();
+    write_scene(&from.path().join("s"), 2.0, 20.0);
+    let cfg = ImportConfig {
+        horizons: gvla_core::Horizons {
+            dt_s: 0.5,
+            future_steps: 12,
+            history_s: 2.0,
+            stride_s: 1.0,
+        },
+        ..ImportConfig::default()
+    };
+    assert_eq!(cfg.pose_gap_limit(), 0.6);
+    let out = tempfile::tempdir().unwrap();
+    let meta = import_logs(from.path(), out.path(), &cfg).unwrap();
+    assert_eq!(meta.horizons, cfg.horizons);
+    let ds = load_decisions(out.path()).unwrap();
+    assert_eq!(ds.decisions.len(), 13, "20 s: decisions at t = 2..14 s");
+    for d in &ds.decisions {
+        assert_eq!((d.history.len(), d.future.len()), (5, 12));
+        assert_future_on_the_circle(d, 0.5);
+    }
+    // An explicit limit below the log's period refuses it, naming the limit.
+    let tight = ImportConfig {
+        max_pose_gap_s: Some(0.4),
+        ..cfg
+    };
+    let err = import_logs(from.path(), &out.path().join("x"), &tight).unwrap_err();
+    assert!(err.to_string().contains("limit of 0.4 s"), "{err}");
+}
+
+#[test]
+fn quoted_csv_fields_are_read() {
+    // RFC 4180: a quoted path may hold a comma; quoted numbers read as numbers.
+    let from = tempfile::tempdir().unwrap();
+    let scene = from.path().join("q");
+    write_scene(&scene, 10.0, 10.0);
+    let frames = scene.join("frames.csv");
+    let text = std::fs::read_to_string(&frames).unwrap();
+    std::fs::rename(scene.join("img/0000.png"), scene.join("img/a,b.png")).unwrap();
+    let text = text.replacen("0.000,img/0000.png", "\"0.000\",\"img/a,b.png\"", 1);
+    assert!(text.contains("a,b"));
+    std::fs::write(&frames, text).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let meta = import_logs(from.path(), out.path(), &ImportConfig::default()).unwrap();
+    assert_eq!(meta.decisions, 3, "10 s: decisions at t = 2..4 s");
 }

@@ -40,13 +40,22 @@
 //! they are optional and additive, so a table written now still reads in a build that
 //! predates them (extra columns are ignored) and an older table reads here (they are `None`).
 
+mod convert;
+mod meta;
 mod read;
+mod source;
 mod write;
 
+pub use convert::DTYPE_KEY as BF16_DTYPE_KEY;
+pub use meta::{
+    read_scored_meta, ScoredMeta, DATASET_FINGERPRINT_KEY, PART_KEY, POLICY_FINGERPRINT_KEY,
+    SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
+};
 pub use read::{read_scored, read_scored_shard};
-pub use write::{write_scored, write_scored_shard};
+pub use source::table_files as scored_table_files;
+pub use write::{write_scored, write_scored_shard, write_scored_with_meta};
 
-use crate::table::{MissingVersion, TableFormat};
+use crate::table::{Codec, MissingVersion, TableFormat};
 use crate::DataError;
 use gvla_core::Waypoint;
 use serde::{Deserialize, Serialize};
@@ -168,11 +177,14 @@ pub(crate) const REQUIRED: [&str; 8] = [
 /// Version of the table's columns (the contract above).
 pub const SCORED_SCHEMA_VERSION: u32 = 1;
 
-/// Rows per record batch / row group bound writer memory at d = 2560 (~40 MB a batch).
+/// Rows per record batch bound reader and writer memory at d = 2560 (~40 MB a batch);
+/// row groups of 64 Ki rows (16 batches) keep the footer small and reads sequential; zstd.
 /// Tables written before the version key existed read as version 1.
 pub(crate) const FORMAT: TableFormat = TableFormat {
     version: SCORED_SCHEMA_VERSION,
-    rows_per_group: 4096,
+    rows_per_batch: 4096,
+    rows_per_group: 65_536,
+    codec: Codec::Zstd,
     missing_version: MissingVersion::Assume(1),
 };
 
@@ -259,5 +271,7 @@ fn check_embedding(
     Ok(())
 }
 
+#[cfg(test)]
+mod parts_tests;
 #[cfg(test)]
 mod tests;

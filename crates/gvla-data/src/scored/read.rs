@@ -8,15 +8,87 @@ use arrow_array::{Array, ArrayRef, RecordBatch};
 use arrow_schema::DataType;
 use gvla_core::Waypoint;
 
+use super::convert::normalize;
+use super::meta::{check_parts, read_scored_meta};
+use super::source::table_files;
 use super::{validate_scored, ScoredDecision, ScoredError, FORMAT, REQUIRED};
 use crate::table::unflatten_waypoints;
 use crate::DataError;
 
 /// Reads a scored-decisions table and checks it against the contract (module docs).
-pub fn read_scored(path: &Path) -> Result<Vec<ScoredDecision>, DataError> {
-    let rows = read_scored_shard(path)?;
-    validate_scored(path, &rows)?;
+/// `source` is one Parquet file, a folder of part files or a glob of them (`source`
+/// module); the parts are read in name order and each is checked on its own (errors name
+/// the part file and its row), then together: one embedding length, each decision once,
+/// and, where the files say they are parts of a sharded table, every part present.
+pub fn read_scored(source: &Path) -> Result<Vec<ScoredDecision>, DataError> {
+    let files = table_files(source)?;
+    let mut rows: Vec<ScoredDecision> = Vec::new();
+    let mut parts = Vec::with_capacity(files.len());
+    for f in &files {
+        let part = read_scored_shard(f)?;
+        validate_scored(f, &part)?;
+        if let (Some(first), Some(r)) = (rows.first(), part.first()) {
+            same_lengths(f, &files[0], first, r)?;
+        }
+        if files.len() > 1 {
+            parts.push((f.clone(), read_scored_meta(f)?.part));
+        }
+        rows.extend(part);
+    }
+    if files.len() > 1 {
+        check_parts(source, &parts)?;
+        unique_ids(source, &rows)?;
+    }
     Ok(rows)
+}
+
+/// The embedding lengths of a part's first row `r` against the table's first row.
+fn same_lengths(
+    f: &Path,
+    first_file: &Path,
+    first: &ScoredDecision,
+    r: &ScoredDecision,
+) -> Result<(), DataError> {
+    let len = |e: Option<&Vec<f32>>| e.map(Vec::len);
+    let pairs = [
+        (
+            "embedding",
+            Some(first.embedding.len()),
+            Some(r.embedding.len()),
+        ),
+        (
+            "scene_embedding",
+            len(first.scene_embedding.as_ref()),
+            len(r.scene_embedding.as_ref()),
+        ),
+    ];
+    for (column, a, b) in pairs {
+        if let (Some(a), Some(b)) = (a, b) {
+            if a != b {
+                return Err(DataError::schema(
+                    f,
+                    format!(
+                        "column `{column}` has length {b}, but {} has {a} (one length in \
+                         every part)",
+                        first_file.display()
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Refuses a multi-file table in which a decision appears twice.
+fn unique_ids(source: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
+    let mut seen = std::collections::HashSet::with_capacity(rows.len());
+    match rows.iter().find(|r| !seen.insert(r.decision_id.as_str())) {
+        Some(r) => Err(DataError::schema(
+            source,
+            format!("decision `{}` is in more than one part file", r.decision_id),
+        )),
+        None => Ok(()),
+    }
 }
 
 /// Reads a file of [`super::write_scored_shard`]: the table's columns and types, without
@@ -34,7 +106,7 @@ pub fn read_scored_shard(path: &Path) -> Result<Vec<ScoredDecision>, DataError> 
     }
     let mut rows = Vec::new();
     for batch in batches {
-        let batch = batch?;
+        let batch = normalize(path, &batch?, rows.len())?;
         let cols = Columns::parse(path, &batch)?;
         cols.append_rows(path, rows.len(), &mut rows)?;
     }

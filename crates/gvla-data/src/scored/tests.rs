@@ -6,7 +6,7 @@ use super::*;
 use arrow_array::{ArrayRef, RecordBatch};
 use parquet::arrow::ArrowWriter;
 
-fn row(i: usize, d: usize) -> ScoredDecision {
+pub(super) fn row(i: usize, d: usize) -> ScoredDecision {
     ScoredDecision {
         decision_id: format!("d{i}"),
         scene_id: format!("s{}", i / 3),
@@ -36,7 +36,7 @@ fn row(i: usize, d: usize) -> ScoredDecision {
 }
 
 /// Writes raw columns with arrow directly, bypassing `write_scored`'s validation.
-fn write_raw(path: &Path, cols: Vec<(&'static str, ArrayRef, bool)>) {
+pub(super) fn write_raw(path: &Path, cols: Vec<(&'static str, ArrayRef, bool)>) {
     let schema = schema_of(&cols);
     let batch =
         RecordBatch::try_new(schema.clone(), cols.into_iter().map(|c| c.1).collect()).unwrap();
@@ -46,7 +46,10 @@ fn write_raw(path: &Path, cols: Vec<(&'static str, ArrayRef, bool)>) {
     w.close().unwrap();
 }
 
-fn raw_cols(embs: Vec<Vec<f32>>, base_ade: Vec<f64>) -> Vec<(&'static str, ArrayRef, bool)> {
+pub(super) fn raw_cols(
+    embs: Vec<Vec<f32>>,
+    base_ade: Vec<f64>,
+) -> Vec<(&'static str, ArrayRef, bool)> {
     let n = embs.len();
     let ids: Vec<String> = (0..n).map(|i| format!("d{i}")).collect();
     vec![

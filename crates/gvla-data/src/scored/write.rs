@@ -1,6 +1,6 @@
 //! Writing a scored-decisions table (the contract is in the parent module's docs).
 
-use super::{validate_scored, ScoredDecision, FORMAT};
+use super::{validate_scored, ScoredDecision, ScoredMeta, FORMAT};
 use crate::table::append_waypoints;
 use crate::DataError;
 use arrow_array::builder::{
@@ -100,7 +100,7 @@ fn latent_cols(rows: &[ScoredDecision]) -> Vec<(&'static str, ArrayRef, bool)> {
     ]
 }
 
-fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
+pub(super) fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
     let mut cols: Vec<(&'static str, ArrayRef, bool)> = vec![
         (
             "decision_id",
@@ -182,8 +182,17 @@ fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowE
 /// Writes `rows` to `path` as a scored-decisions Parquet table (module docs), atomically.
 /// The rows are validated first; on any error nothing appears at `path`.
 pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
+    write_scored_with_meta(path, rows, &ScoredMeta::default())
+}
+
+/// [`write_scored`] with the table's provenance in its file metadata (`meta` module).
+pub fn write_scored_with_meta(
+    path: &Path,
+    rows: &[ScoredDecision],
+    meta: &ScoredMeta,
+) -> Result<(), DataError> {
     validate_scored(path, rows)?;
-    write_scored_shard(path, rows)
+    write_rows(path, rows, &meta.to_kv())
 }
 
 /// Writes `rows` in the table's columns, atomically, without the row contract: the
@@ -191,13 +200,21 @@ pub fn write_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataErro
 /// Parquet, so [`super::read_scored_shard`] returns every float bit for bit (a resumed run
 /// equals an uninterrupted one).
 pub fn write_scored_shard(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
+    write_rows(path, rows, &[])
+}
+
+fn write_rows(
+    path: &Path,
+    rows: &[ScoredDecision],
+    kv: &[(String, String)],
+) -> Result<(), DataError> {
     let arrow = |source| DataError::Arrow {
         path: path.into(),
         source,
     };
     let schema = to_batch(&[]).map_err(arrow)?.schema();
     let batches = rows
-        .chunks(FORMAT.rows_per_group)
+        .chunks(FORMAT.rows_per_batch)
         .map(|chunk| to_batch(chunk).map_err(arrow));
-    FORMAT.write(path, schema, batches)
+    FORMAT.write(path, schema, batches, kv)
 }
