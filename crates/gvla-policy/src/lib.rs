@@ -31,6 +31,8 @@ pub use model::net::{ForwardOut, KvCache, MicroVlaNet, ModelConfig};
 pub use model::ops::{layer_norm, softmax_last_dim};
 pub use model::params::Params;
 pub use score::latency::{calibrate, LatencyModel};
+pub use score::parts::{part_decisions, run_provenance, score_part, PartOutcome};
+pub use score::provenance::Provenance;
 pub use score::run::{score_decisions, ScoreMode, ScoreOptions};
 pub use score::summary::{merge_slow, write_summary, ScoreSummary};
 pub use select::load_policy;

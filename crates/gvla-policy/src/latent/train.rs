@@ -27,7 +27,7 @@ use crate::train::base::check_nonempty;
 use crate::train::checkpoint::write_json;
 use crate::train::examples::prepare_decisions;
 use crate::vla::micro_vla::{
-    MicroVla, CODEBOOK_FILE, CONFIG_FILE, POLICY_FILE, TOKENIZER_FILE, WEIGHTS_FILE,
+    write_model_files, MicroVla, CODEBOOK_FILE, POLICY_FILE, WEIGHTS_FILE,
 };
 use candle_core::{Device, Tensor};
 use gvla_core::{Progress, Waypoint};
@@ -465,8 +465,7 @@ fn save_student(
     report: &LatentTrainReport,
 ) -> Result<(), PolicyError> {
     let v = &s.vla;
-    write_json(&dir.join(CONFIG_FILE), v.config())?;
-    write_json(&dir.join(TOKENIZER_FILE), v.tokenizer())?;
+    write_model_files(dir, v.config(), v.tokenizer())?;
     write_json(&dir.join(CODEBOOK_FILE), v.codebook())?;
     write_json(&dir.join(POLICY_FILE), v.meta())?;
     write_json(&dir.join(LATENT_FILE), s.latent_config())?;

@@ -8,11 +8,14 @@
 //! every row carries its own measured wall times instead.
 
 pub(crate) mod latency;
+pub(crate) mod parts;
 pub(crate) mod provenance;
 pub(crate) mod rows;
 pub(crate) mod run;
 pub(crate) mod summary;
 
+#[cfg(test)]
+mod parts_tests;
 #[cfg(test)]
 mod resume_tests;
 #[cfg(test)]

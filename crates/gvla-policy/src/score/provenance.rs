@@ -12,7 +12,7 @@ use std::path::Path;
 
 /// What the rows of a scoring run depend on, as stored in its manifest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(crate) struct Provenance {
+pub struct Provenance {
     /// Digest of the decisions (ids, histories, futures, images, facts) and horizons.
     pub data: String,
     /// Policy name and digest (its weights, or its outputs on a probe input).

@@ -16,7 +16,7 @@ use gvla_data::Decision;
 use std::path::Path;
 
 /// An untrained micro VLA (weights from `seed`); its name does not depend on the seed.
-fn vla(data: &[Decision], seed: u64) -> MicroVla {
+pub(super) fn vla(data: &[Decision], seed: u64) -> MicroVla {
     let book = Codebook::fit(
         0.05,
         data.iter()
@@ -34,7 +34,7 @@ fn vla(data: &[Decision], seed: u64) -> MicroVla {
     MicroVla::from_parts(cfg, &params, tok, book, meta).unwrap()
 }
 
-fn opts() -> ScoreOptions {
+pub(super) fn opts() -> ScoreOptions {
     let mut o = ScoreOptions {
         mode: ScoreMode::Both,
         batch: 4,

@@ -3,4 +3,8 @@
 
 pub(crate) mod codebook;
 pub(crate) mod cot;
+pub(crate) mod hf;
 pub(crate) mod tokenizer;
+
+#[cfg(test)]
+mod hf_tests;

@@ -7,9 +7,7 @@ use crate::model::params::Params;
 use crate::train::adam::AdamW;
 use crate::train::config::{TrainConfig, TrainReport};
 use crate::train::run::Job;
-use crate::vla::micro_vla::{
-    CODEBOOK_FILE, CONFIG_FILE, POLICY_FILE, TOKENIZER_FILE, WEIGHTS_FILE,
-};
+use crate::vla::micro_vla::{write_model_files, CODEBOOK_FILE, POLICY_FILE, WEIGHTS_FILE};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -35,8 +33,7 @@ pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), PolicyE
 
 /// Writes a loadable model directory (weights last, so a partial write is not loadable).
 pub(crate) fn save_model(dir: &Path, job: &Job<'_>) -> Result<(), PolicyError> {
-    write_json(&dir.join(CONFIG_FILE), &job.cfg.model)?;
-    write_json(&dir.join(TOKENIZER_FILE), &job.tok)?;
+    write_model_files(dir, &job.cfg.model, &job.tok)?;
     write_json(&dir.join(CODEBOOK_FILE), &job.book)?;
     write_json(&dir.join(POLICY_FILE), &job.meta)?;
     write_json(&dir.join("train_config.json"), job.cfg)?;

@@ -12,6 +12,7 @@ use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
 use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
+use crate::train::checkpoint::write_json;
 use crate::vla::decode::{decode_rows, Phase, RowOut};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
@@ -21,7 +22,59 @@ use std::time::Instant;
 
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.json";
+/// The vocabulary in the Hugging Face `tokenizers` format (`tokens/hf.rs`).
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
+/// The vocabulary in this crate's own format (`Tokenizer`); checkpoints saved before the
+/// Hugging Face file existed hold it in `tokenizer.json`, and still load.
+pub const GVLA_TOKENIZER_FILE: &str = "gvla_tokenizer.json";
+/// `config.json`'s Hugging Face keys (ignored on load).
+pub const MODEL_TYPE: &str = "gvla_micro_vla";
+pub const ARCHITECTURES: [&str; 1] = ["GvlaMicroVla"];
+
+/// Writes a checkpoint's `config.json` (the network shape with Hugging Face's
+/// `model_type` and `architectures`), `tokenizer.json` (Hugging Face) and
+/// `gvla_tokenizer.json` (ours).
+pub(crate) fn write_model_files(
+    dir: &Path,
+    cfg: &ModelConfig,
+    tok: &Tokenizer,
+) -> Result<(), PolicyError> {
+    let err = |e: serde_json::Error| PolicyError::Checkpoint {
+        path: dir.join(CONFIG_FILE).display().to_string(),
+        reason: e.to_string(),
+    };
+    let mut config = serde_json::to_value(cfg).map_err(err)?;
+    if let Some(m) = config.as_object_mut() {
+        m.insert("model_type".into(), MODEL_TYPE.into());
+        m.insert("architectures".into(), serde_json::json!(ARCHITECTURES));
+    }
+    write_json(&dir.join(CONFIG_FILE), &config)?;
+    write_json(
+        &dir.join(TOKENIZER_FILE),
+        &crate::tokens::hf::to_hf_json(tok),
+    )?;
+    write_json(&dir.join(GVLA_TOKENIZER_FILE), tok)
+}
+
+/// A checkpoint's network shape (its Hugging Face keys dropped) and vocabulary (ours, or
+/// the legacy `tokenizer.json` of older checkpoints).
+fn read_model_files(dir: &Path) -> Result<(ModelConfig, Tokenizer), PolicyError> {
+    let mut config: serde_json::Value = read_json(dir, CONFIG_FILE)?;
+    if let Some(m) = config.as_object_mut() {
+        m.remove("model_type");
+        m.remove("architectures");
+    }
+    let cfg: ModelConfig = serde_json::from_value(config).map_err(|e| PolicyError::Checkpoint {
+        path: dir.join(CONFIG_FILE).display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let tok_file = if dir.join(GVLA_TOKENIZER_FILE).exists() {
+        GVLA_TOKENIZER_FILE
+    } else {
+        TOKENIZER_FILE
+    };
+    Ok((cfg, read_json(dir, tok_file)?))
+}
 pub const CODEBOOK_FILE: &str = "codebook.json";
 pub const POLICY_FILE: &str = "policy.json";
 
@@ -107,12 +160,11 @@ impl MicroVla {
 
     /// Loads `dir/{model.safetensors, config.json, tokenizer.json, codebook.json, policy.json}`.
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
-        let cfg: ModelConfig = read_json(dir, CONFIG_FILE)?;
+        let (cfg, tok) = read_model_files(dir)?;
         cfg.validate().map_err(|reason| PolicyError::Checkpoint {
             path: dir.join(CONFIG_FILE).display().to_string(),
             reason,
         })?;
-        let tok: Tokenizer = read_json(dir, TOKENIZER_FILE)?;
         let book: Codebook = read_json(dir, CODEBOOK_FILE)?;
         let meta: PolicyMeta = read_json(dir, POLICY_FILE)?;
         if tok.vocab_size() != cfg.vocab_size || tok.n_codes as usize != book.len() {
