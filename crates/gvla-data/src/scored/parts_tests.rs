@@ -130,3 +130,48 @@ fn an_untagged_uint16_embedding_is_refused_naming_file_and_column() {
         "{msg}"
     );
 }
+
+/// Not a test: the file size and read time of one table before (snappy, 4096-row groups)
+/// and after (zstd, 64 Ki-row groups) — `GVLA_BENCH_SCORED=table.parquet cargo test -p
+/// gvla-data --release --lib bench_zstd -- --ignored --nocapture` (BENCHMARKS.md).
+#[test]
+#[ignore]
+fn bench_zstd_against_snappy() {
+    let src = std::path::PathBuf::from(std::env::var("GVLA_BENCH_SCORED").unwrap());
+    let rows = read_scored(&src).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let (old, new) = (
+        dir.path().join("snappy.parquet"),
+        dir.path().join("zstd.parquet"),
+    );
+    let before = TableFormat {
+        rows_per_group: 4096,
+        codec: Codec::Snappy,
+        ..FORMAT
+    };
+    let batches = rows.chunks(FORMAT.rows_per_batch).map(|c| {
+        write::to_batch(c).map_err(|source| DataError::Arrow {
+            path: old.clone(),
+            source,
+        })
+    });
+    before
+        .write(&old, write::to_batch(&[]).unwrap().schema(), batches, &[])
+        .unwrap();
+    write_scored(&new, &rows).unwrap();
+    for p in [&old, &new] {
+        let size = std::fs::metadata(p).unwrap().len();
+        let mut best = f64::INFINITY;
+        for _ in 0..7 {
+            let t = std::time::Instant::now();
+            assert_eq!(read_scored(p).unwrap().len(), rows.len());
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let d = rows[0].embedding.len();
+        println!(
+            "{}: {} rows, d = {d}: {size} bytes, read best of 7 {best:.1} ms",
+            p.display(),
+            rows.len()
+        );
+    }
+}
