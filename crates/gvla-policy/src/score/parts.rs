@@ -65,6 +65,8 @@ pub fn part_decisions(decisions: &[Decision], part: ScenePart) -> Vec<Decision> 
 
 /// What scoring one part did.
 #[derive(Debug)]
+// Returned once per run; boxing the rows' summary would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum PartOutcome {
     /// The part file already held this run's rows (same provenance); nothing was scored.
     Kept { path: PathBuf },
