@@ -60,6 +60,42 @@ pub struct ImportArgs {
     /// Image width and height of the dataset (frames are resized).
     #[arg(long, default_value_t = 96)]
     pub image_size: u32,
+    /// Waypoint period t_s, s (the log's own period for a 2 Hz log: 0.5).
+    #[arg(long, default_value_t = 0.25)]
+    pub dt: f64,
+    /// History waypoints H_past (T_hist = (H_past − 1) · t_s); default: T_hist = 2 s.
+    #[arg(long)]
+    pub past_steps: Option<usize>,
+    /// Future waypoints H.
+    #[arg(long, default_value_t = 24)]
+    pub future_steps: usize,
+    /// Time between two decisions of one scene, s.
+    #[arg(long, default_value_t = 1.0)]
+    pub stride: f64,
+    /// Largest gap between two pose samples, s (default max(0.3, 1.2 · t_s)).
+    #[arg(long)]
+    pub max_pose_gap: Option<f64>,
+}
+
+impl ImportArgs {
+    /// The import settings these flags give.
+    fn config(&self) -> gvla_data::ImportConfig {
+        let horizons = gvla_core::Horizons {
+            dt_s: self.dt,
+            future_steps: self.future_steps,
+            history_s: self
+                .past_steps
+                .map_or(2.0, |n| n.saturating_sub(1) as f64 * self.dt),
+            stride_s: self.stride,
+        };
+        gvla_data::ImportConfig {
+            horizons,
+            image_width: self.image_size,
+            image_height: self.image_size,
+            default_region: self.region.clone(),
+            max_pose_gap_s: self.max_pose_gap,
+        }
+    }
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -111,12 +147,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         }
         DataCmd::Import(a) => {
-            let cfg = gvla_data::ImportConfig {
-                image_width: a.image_size,
-                image_height: a.image_size,
-                default_region: a.region.clone(),
-                ..gvla_data::ImportConfig::default()
-            };
+            let cfg = a.config();
             let meta = gvla_data::import_logs(&a.from, &a.out, &cfg)?;
             eprintln!(
                 "imported {} decisions from {} scenes ({}) into {}",

@@ -32,7 +32,7 @@ pub enum GovernorCmd {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct TrainArgs {
-    /// Scored decisions of the training region.
+    /// Scored decisions of the training region (a file, a folder of part files, or a glob).
     #[arg(long)]
     pub scored: PathBuf,
     /// Output directory (governor.safetensors, governor.json).
@@ -87,7 +87,7 @@ pub struct CalibrateArgs {
     /// Governor directory to calibrate (governor.json is rewritten unless --dry-run).
     #[arg(long)]
     pub governor: PathBuf,
-    /// Calibration table.
+    /// Calibration table (a file, a folder of part files, or a glob).
     #[arg(long)]
     pub scored: PathBuf,
     /// Calibration mode; without it, inferred from the flag given (--target-rate: rate,

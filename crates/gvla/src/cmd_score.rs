@@ -1,12 +1,17 @@
 //! `gvla score`: run a policy over a decision dataset and write the scored-decisions
 //! table (ADE, latency, embeddings, waypoints, reasoning). Resumable: finished shards are
-//! kept in `<out>.parts/` until the table is written.
+//! kept in `<out>.parts/` until the table is written. With `--shard k/n` it scores the
+//! k-th of n scene-whole slices into the part file `<out>/part-k-of-n.parquet` of the
+//! table folder `<out>` (which reads as one table once its n parts are there); a rerun
+//! keeps a finished part with the same inputs.
 
 use anyhow::Context as _;
 use clap::ValueEnum;
 use gvla_data::is_val_scene;
+use gvla_data::ScoredDecision;
 use gvla_policy::{
-    load_policy, merge_slow, score_decisions, write_summary, ScoreMode, ScoreOptions,
+    load_policy, merge_slow, run_provenance, score_decisions, score_part, write_summary,
+    PartOutcome, ScoreMode, ScoreOptions,
 };
 use std::path::PathBuf;
 
@@ -43,9 +48,13 @@ pub struct Args {
     /// Decision dataset directory.
     #[arg(long)]
     pub data: PathBuf,
-    /// Output Parquet file.
+    /// Output Parquet file; with `--shard`, the table's folder (its part files).
     #[arg(long)]
     pub out: PathBuf,
+    /// Score only part k of n deterministic, scene-whole slices (`k/n`, k in 0..n, e.g.
+    /// 0/4), into `<out>/part-KKKKK-of-NNNNN.parquet`; run it once per k (on any machines).
+    #[arg(long)]
+    pub shard: Option<gvla_data::ScenePart>,
     /// With `--mode slow`: the fast table whose rows receive the slow columns.
     #[arg(long)]
     pub merge: Option<PathBuf>,
@@ -81,27 +90,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.mode != ModeArg::Slow || args.merge.is_some(),
         "--mode slow needs --merge FAST.parquet (the base columns), or use --mode both"
     );
-    let gvla_data::Dataset {
-        meta,
-        mut decisions,
-    } = gvla_data::load_decisions(&args.data)
-        .with_context(|| format!("loading {}", args.data.display()))?;
-    decisions.retain(|d| match args.split {
-        SplitArg::All => true,
-        SplitArg::Val => is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
-        SplitArg::Train => !is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
-    });
-    if args.max > 0 {
-        decisions.truncate(args.max);
-    }
+    let (horizons, decisions) = selected(&args)?;
     if args.mode == ModeArg::Latent {
-        return crate::cmd_latent::score(&args, &decisions, &meta.horizons);
+        anyhow::ensure!(
+            args.shard.is_none(),
+            "--shard does not apply to --mode latent"
+        );
+        return crate::cmd_latent::score(&args, &decisions, &horizons);
     }
-    let policy = load_policy(&args.policy, &meta.horizons)?;
+    let policy = load_policy(&args.policy, &horizons)?;
     let slow = args
         .slow_policy
         .as_deref()
-        .map(|s| load_policy(s, &meta.horizons))
+        .map(|s| load_policy(s, &horizons))
         .transpose()?;
     let mode = match args.mode {
         ModeArg::Fast => ScoreMode::Fast,
@@ -115,41 +116,145 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..ScoreOptions::default()
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;
-    let parts = PathBuf::from(format!("{}.parts", args.out.display()));
-    if args.fresh && parts.exists() {
-        std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
-    }
-    // Temp files a killed run left beside the table (the shards' are cleaned on resume).
-    let out_dir = args.out.parent().filter(|d| !d.as_os_str().is_empty());
-    gvla_data::remove_stale_temps(out_dir.unwrap_or(std::path::Path::new(".")))?;
     // In slow-only mode the slow policy is the one that runs.
     let (first, second) = match (mode, &slow) {
         (ScoreMode::Slow, Some(s)) => (s.as_ref(), None),
         _ => (policy.as_ref(), slow.as_deref()),
     };
-    let (mut rows, summary) = score_decisions(
-        first,
-        second,
-        &decisions,
-        &meta.horizons,
-        &opts,
-        Some(&parts),
-        &*crate::progress::progress(args.no_progress),
-    )?;
-    if let Some(m) = &args.merge {
-        let mut fast =
-            gvla_data::read_scored(m).with_context(|| format!("reading {}", m.display()))?;
-        let keep: std::collections::HashSet<&str> =
-            rows.iter().map(|r| r.decision_id.as_str()).collect();
-        fast.retain(|r| keep.contains(r.decision_id.as_str()));
-        merge_slow(&mut fast, &rows)?;
-        rows = fast;
+    let progress = crate::progress::progress(args.no_progress);
+    let target = (decisions.as_slice(), &horizons, &opts);
+    let Some((out, meta, rows, summary)) = score(&args, (first, second), target, &*progress)?
+    else {
+        return Ok(());
+    };
+    let rows = merged(&args, rows)?;
+    write_table(&out, &meta, &rows, &summary)
+}
+
+/// What one scoring run produced: the table (or part) path, its metadata, rows, summary.
+type Scored = (
+    PathBuf,
+    gvla_data::ScoredMeta,
+    Vec<ScoredDecision>,
+    gvla_policy::ScoreSummary,
+);
+
+/// Scores the whole selection, or with `--shard` its part; `None` where a finished part
+/// with the same inputs was kept.
+fn score(
+    args: &Args,
+    (first, second): (&dyn gvla_policy::Policy, Option<&dyn gvla_policy::Policy>),
+    (decisions, horizons, opts): (&[gvla_data::Decision], &gvla_core::Horizons, &ScoreOptions),
+    progress: &dyn gvla_core::Progress,
+) -> anyhow::Result<Option<Scored>> {
+    Ok(Some(match args.shard {
+        Some(part) => {
+            std::fs::create_dir_all(&args.out)
+                .with_context(|| format!("creating {}", args.out.display()))?;
+            if args.fresh {
+                remove_part(&args.out.join(part.file_name()))?;
+            }
+            gvla_data::remove_stale_temps(&args.out)?;
+            let h = horizons;
+            match score_part(first, second, decisions, h, opts, part, &args.out, progress)? {
+                PartOutcome::Kept { path } => {
+                    println!(
+                        "part {part} already scored with these inputs: {}",
+                        path.display()
+                    );
+                    return Ok(None);
+                }
+                PartOutcome::Scored {
+                    path,
+                    meta,
+                    rows,
+                    summary,
+                } => (path, meta, rows, summary),
+            }
+        }
+        None => {
+            let parts = PathBuf::from(format!("{}.parts", args.out.display()));
+            if args.fresh && parts.exists() {
+                std::fs::remove_dir_all(&parts)
+                    .with_context(|| format!("removing {}", parts.display()))?;
+            }
+            // Temp files a killed run left beside the table (the shards' are cleaned on resume).
+            let out_dir = args.out.parent().filter(|d| !d.as_os_str().is_empty());
+            gvla_data::remove_stale_temps(out_dir.unwrap_or(std::path::Path::new(".")))?;
+            anyhow::ensure!(!decisions.is_empty(), "no decisions to score");
+            let meta = run_provenance(first, second, decisions, horizons, opts)?.table_meta(None);
+            let (rows, summary) = score_decisions(
+                first,
+                second,
+                decisions,
+                horizons,
+                opts,
+                Some(&parts),
+                progress,
+            )?;
+            (args.out.clone(), meta, rows, summary)
+        }
+    }))
+}
+
+/// The decisions `args` select (split side, `--max`), and their dataset's horizons.
+fn selected(args: &Args) -> anyhow::Result<(gvla_core::Horizons, Vec<gvla_data::Decision>)> {
+    let gvla_data::Dataset {
+        meta,
+        mut decisions,
+    } = gvla_data::load_decisions(&args.data)
+        .with_context(|| format!("loading {}", args.data.display()))?;
+    decisions.retain(|d| match args.split {
+        SplitArg::All => true,
+        SplitArg::Val => is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
+        SplitArg::Train => !is_val_scene(&d.scene_id, args.val_frac, args.split_seed),
+    });
+    if args.max > 0 {
+        decisions.truncate(args.max);
     }
-    gvla_data::write_scored(&args.out, &rows)
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    write_summary(&args.out.with_extension("summary.json"), &summary)?;
-    std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok((meta.horizons, decisions))
+}
+
+/// `--fresh` with `--shard`: the earlier part file at `out` and its shards are discarded.
+fn remove_part(out: &std::path::Path) -> anyhow::Result<()> {
+    let parts = PathBuf::from(format!("{}.parts", out.display()));
+    if parts.exists() {
+        std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
+    }
+    if out.is_file() {
+        std::fs::remove_file(out).with_context(|| format!("removing {}", out.display()))?;
+    }
+    Ok(())
+}
+
+/// With `--merge`: the fast table's rows of these decisions, with the slow columns of `rows`.
+fn merged(args: &Args, rows: Vec<ScoredDecision>) -> anyhow::Result<Vec<ScoredDecision>> {
+    let Some(m) = &args.merge else {
+        return Ok(rows);
+    };
+    let mut fast = gvla_data::read_scored(m).with_context(|| format!("reading {}", m.display()))?;
+    let keep: std::collections::HashSet<&str> =
+        rows.iter().map(|r| r.decision_id.as_str()).collect();
+    fast.retain(|r| keep.contains(r.decision_id.as_str()));
+    merge_slow(&mut fast, &rows)?;
+    Ok(fast)
+}
+
+/// Writes the table (or part) with its metadata and summary, then drops its shards.
+fn write_table(
+    out: &std::path::Path,
+    meta: &gvla_data::ScoredMeta,
+    rows: &[ScoredDecision],
+    summary: &gvla_policy::ScoreSummary,
+) -> anyhow::Result<()> {
+    gvla_data::write_scored_with_meta(out, rows, meta)
+        .with_context(|| format!("writing {}", out.display()))?;
+    write_summary(&out.with_extension("summary.json"), summary)?;
+    let parts = PathBuf::from(format!("{}.parts", out.display()));
+    if parts.exists() {
+        std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
+    }
+    println!("{}", serde_json::to_string_pretty(summary)?);
     report_parse_rate(summary.slow_parse_rate);
     Ok(())
 }
