@@ -2,11 +2,10 @@
 //! (`poses.csv`, `frames.csv`, `meta.json`, the frame images). Damaged inputs (bit flips,
 //! truncations, inserted bytes and parser-hostile tokens) must give `Ok` or a typed
 //! `DataError`, never a panic; an `Ok` import must reload; valid scenes round-trip.
-//! Case counts: `support/fuzz.rs` (`GVLA_FUZZ_CASES` for a long run).
+//! Case counts: `gvla_fuzz` (crates/gvla-fuzz) (`GVLA_FUZZ_CASES` for a long run).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // Test code: a panic is a failure.
 
-#[path = "support/fuzz.rs"]
-mod fuzz;
+use gvla_fuzz as fuzz;
 
 use gvla_data::{import_logs, load_decisions, DataError, ImportConfig};
 use proptest::prelude::*;

@@ -3,11 +3,10 @@
 //! files truncated, bit-flipped or spliced. Property: `Ok` or a typed `DataError`, never a
 //! panic; whatever is accepted is a valid table (decisions give images or a typed error,
 //! scored rows pass `validate_scored`); valid tables round-trip exactly.
-//! Case counts: `support/fuzz.rs` (`GVLA_FUZZ_CASES` for a long run).
+//! Case counts: `gvla_fuzz` (crates/gvla-fuzz) (`GVLA_FUZZ_CASES` for a long run).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // Test code: a panic is a failure.
 
-#[path = "support/fuzz.rs"]
-mod fuzz;
+use gvla_fuzz as fuzz;
 
 use gvla_core::{NoProgress, Waypoint};
 use gvla_data::{

@@ -1,11 +1,10 @@
 //! Fuzz target (property-based): the `/v1/plan` request decoder (JSON body, base64 image,
 //! PNG/JPEG decoding, history). Damaged bodies and damaged images must give a request or
 //! a `FieldError` naming a field, never a panic; valid bodies round-trip through the
-//! client encoder (`plan_request_json`). Case counts: `gvla-data/tests/support/fuzz.rs`.
+//! client encoder (`plan_request_json`). Case counts: `gvla_fuzz` (crates/gvla-fuzz).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // Test code: a panic is a failure.
 
-#[path = "../../gvla-data/tests/support/fuzz.rs"]
-mod fuzz;
+use gvla_fuzz as fuzz;
 
 use gvla_core::{Horizons, Waypoint};
 use gvla_hybrid::RouteMode;

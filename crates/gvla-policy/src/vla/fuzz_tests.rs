@@ -3,10 +3,9 @@
 //! token ids, code values, lengths and grammar errors, and on any history. Property: a
 //! plan of exactly H finite waypoints or `PolicyError::Unparseable`, never a panic; a row
 //! made from a labelled decision (its chain of thought and its codes) round-trips.
-//! Case counts: `gvla-data/tests/support/fuzz.rs` (`GVLA_FUZZ_CASES` for a long run).
+//! Case counts: `gvla_fuzz` (crates/gvla-fuzz) (`GVLA_FUZZ_CASES` for a long run).
 
-#[path = "../../../gvla-data/tests/support/fuzz.rs"]
-mod fuzz;
+use gvla_fuzz as fuzz;
 
 use super::tests::tiny_vla;
 use crate::api::{Mode, PolicyError};

@@ -1,11 +1,9 @@
-//! Shared by the property-based fuzz targets of every crate (included with `#[path]`, so
-//! the case-count rule and the byte mutator have one home): how many cases a target runs
-//! and how a valid input is damaged.
+//! The one home of what the property-based fuzz targets of every crate share (a
+//! dev-dependency only): how many cases a target runs and how a valid input is damaged.
 //!
 //! Case counts: each target passes a small CI default (a few seconds in release);
 //! `GVLA_FUZZ_CASES=100000` runs every target longer on demand. The seed is fixed (CI
 //! runs the same cases every time); `GVLA_FUZZ_SEED=<u64>` explores other ones.
-#![allow(dead_code)] // Each test crate uses the part it needs.
 
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
