@@ -36,3 +36,4 @@ pub use sim::{
 pub use split::{is_val_scene, scene_fold, split_by_scene, ScenePart, PART_SEED};
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};
 pub use synthetic::synthetic_decisions;
+pub use table::in_guarded_decode;

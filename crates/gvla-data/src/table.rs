@@ -170,6 +170,17 @@ impl TableFormat {
     }
 }
 
+thread_local! {
+    static GUARDED_DECODE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread is inside a guarded Parquet decode, where a panic of the parquet
+/// crate is caught and becomes a typed error: a binary's panic hook stays silent for it
+/// (the caller reports the error), and reports every other panic as usual.
+pub fn in_guarded_decode() -> bool {
+    GUARDED_DECODE.with(std::cell::Cell::get)
+}
+
 /// The record batches of an opened table; errors name the file.
 pub(crate) struct Batches {
     path: std::path::PathBuf,
@@ -188,7 +199,9 @@ impl Iterator for Batches {
         // The parquet crate (60.2) asserts on some damaged pages instead of returning an
         // error (fuzz crash 2 in BENCHMARKS.md: "Decoder for dict should have been set");
         // a damaged file must be a typed error naming it, never a panic of the caller.
+        GUARDED_DECODE.with(|g| g.set(true));
         let next = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.reader.next()));
+        GUARDED_DECODE.with(|g| g.set(false));
         match next {
             Ok(b) => b.map(|b| {
                 b.map_err(|source| DataError::Arrow {

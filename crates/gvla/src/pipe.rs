@@ -5,7 +5,8 @@
 //! (denied in this workspace), and output is printed from many places, so a panic hook
 //! recognises that one panic and exits with status 0 — the reader asked for no more
 //! output, which is how `ripgrep` and other Rust CLIs answer it. Every other panic keeps
-//! the default report.
+//! the default report, except the parquet crate's panics that `gvla_data`'s reader catches
+//! and reports as errors (`gvla_data::in_guarded_decode`).
 
 /// The standard library's message for a failed `print!`/`println!`.
 const PRINT_FAILED: &str = "failed printing to stdout";
@@ -22,6 +23,11 @@ pub fn exit_quietly_on_broken_pipe() {
             .unwrap_or("");
         if msg.contains(PRINT_FAILED) && msg.contains("Broken pipe") {
             std::process::exit(0);
+        }
+        // A damaged Parquet page the parquet crate asserts on is caught by the reader and
+        // reported as a typed error naming the file; its panic message would only confuse.
+        if gvla_data::in_guarded_decode() {
+            return;
         }
         default(info);
     }));

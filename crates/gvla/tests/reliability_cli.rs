@@ -171,6 +171,14 @@ fn corrupt_dataset(dir: &Path) {
     std::fs::write(dir.join("bad.json"), b"{\"scene_s\": ").unwrap();
     std::fs::write(dir.join("unknown.json"), b"{\"no_such_field\": 1}").unwrap();
     std::fs::write(dir.join("scored.parquet"), b"PAR1 not really PAR1").unwrap();
+    // Fuzz crash 2 (BENCHMARKS.md, Reliability): case 3 577 of gvla-data's
+    // `damaged_scored_parquet_is_ok_or_a_typed_error` (GVLA_FUZZ_CASES=3600, seed 13), a data
+    // page asking for an absent dictionary, on which the parquet crate asserts.
+    let damaged = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../gvla-data/tests/fixtures/damaged_dict_page_scored.parquet"
+    );
+    std::fs::copy(damaged, dir.join("damaged.parquet")).unwrap();
 }
 
 #[test]
@@ -250,6 +258,14 @@ fn no_bad_invocation_panics_or_exits_101() {
             "train",
             "--scored",
             "missing.parquet",
+            "--out",
+            "g",
+        ],
+        &[
+            "governor",
+            "train",
+            "--scored",
+            "damaged.parquet",
             "--out",
             "g",
         ],
