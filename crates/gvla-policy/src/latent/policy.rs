@@ -110,13 +110,7 @@ impl LatentVla {
             .verb
             .as_ref()
             .ok_or(PolicyError::Unsupported("verbalising (no verbalizer)"))?;
-        let (patches, history) =
-            batch_tensors(items, self.vla.config(), &Device::Cpu).map_err(model_err)?;
-        let mut cache = KvCache::default();
-        let last = self
-            .lnet
-            .prefill_slow(&patches, &history, &mut cache)
-            .map_err(model_err)?;
+        let (mut cache, last) = self.prefill_slow(items)?;
         let z = self.lnet.think(&mut cache, &last).map_err(model_err)?;
         let texts = v.write(&z, &self.vla.tok).map_err(model_err)?;
         Ok(texts
@@ -128,6 +122,19 @@ impl LatentVla {
                 })
             })
             .collect())
+    }
+
+    /// One prefill of prefix + `SLOW` for a batch: the cache the latent steps continue
+    /// from and the final-layer state of the last input token.
+    fn prefill_slow(&self, items: &[&Prepared]) -> Result<(KvCache, Tensor), PolicyError> {
+        let (patches, history) =
+            batch_tensors(items, self.vla.config(), &Device::Cpu).map_err(model_err)?;
+        let mut cache = KvCache::default();
+        let last = self
+            .lnet
+            .prefill_slow(&patches, &history, &mut cache)
+            .map_err(model_err)?;
+        Ok((cache, last))
     }
 
     /// The verbalised latent reasoning of one decision (see `explain_items`).
@@ -146,13 +153,7 @@ impl LatentVla {
         opts: &DecodeOptions,
     ) -> Result<LatentGen, PolicyError> {
         let t0 = Instant::now();
-        let (patches, history) =
-            batch_tensors(items, self.vla.config(), &Device::Cpu).map_err(model_err)?;
-        let mut cache = KvCache::default();
-        let last = self
-            .lnet
-            .prefill_slow(&patches, &history, &mut cache)
-            .map_err(model_err)?;
+        let (mut cache, last) = self.prefill_slow(items)?;
         let embeddings = last.to_vec2::<f32>().map_err(model_err)?;
         let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
         deadline_check(opts, "prefill")?;
