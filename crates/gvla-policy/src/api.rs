@@ -131,6 +131,11 @@ pub trait Policy: Send + Sync {
     ) -> Result<PlanOutput, PolicyError>;
     /// Prefill the shared context and l_b, returning the embedding and a resumable state.
     fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError>;
+    /// A continuous batch over this policy, where the backend batches decodes (the
+    /// default: none, callers plan one context at a time).
+    fn decode_batch(&self) -> Option<Box<dyn DecodeBatch + '_>> {
+        None
+    }
     /// Many complete calls at once (offline scoring): the outer error fails the batch,
     /// the inner ones are per decision (e.g. an unparseable chain of thought). Backends
     /// that batch on the device override this; the default plans one context at a time.
@@ -152,6 +157,44 @@ pub trait Policy: Send + Sync {
             })
             .collect())
     }
+}
+
+/// Identifies a parked prefill or a running decode in a [`DecodeBatch`].
+pub type SeqId = u64;
+
+/// A context prefilled into a [`DecodeBatch`] under l_b and parked there until released.
+#[derive(Debug, Clone)]
+pub struct Parked {
+    pub id: SeqId,
+    /// h_last^(L) of the l_b prefill (the governor's input).
+    pub embedding: Vec<f32>,
+    /// Wall time of the batched prefill this context was part of.
+    pub prefill_ms: f64,
+}
+
+/// Continuous batching (the server's batched decoding): contexts are prefilled together
+/// and parked under l_b; a parked context starts fast or slow (l_s after the shared
+/// prefix) decodes — several, e.g. the eager fast plan beside the slow one — and every
+/// running decode advances one token per [`DecodeBatch::step`], decodes joining and
+/// leaving between steps. Each decode's result equals the single call's
+/// ([`Prefilled::decode_fast`] / [`Prefilled::decode_slow`]); a decode past its
+/// `DecodeOptions::deadline` leaves with [`PolicyError::DeadlineExceeded`].
+pub trait DecodeBatch: Send {
+    /// Prefills `ctxs` under l_b in one batched forward; each is parked.
+    fn prefill(&mut self, ctxs: &[&Context]) -> Result<Vec<Parked>, PolicyError>;
+    /// Starts a decode of parked `parked` in `mode`; the prefill stays parked.
+    fn start(
+        &mut self,
+        parked: SeqId,
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<SeqId, PolicyError>;
+    /// One token of every running decode; returns the decodes that finished.
+    fn step(&mut self) -> Result<Vec<(SeqId, Result<PlanOutput, PolicyError>)>, PolicyError>;
+    /// Drops a running decode or a parked prefill.
+    fn release(&mut self, id: SeqId);
+    /// Decodes running now (the batch size of the next step).
+    fn running(&self) -> usize;
 }
 
 #[derive(Debug, thiserror::Error)]

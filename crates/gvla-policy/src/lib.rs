@@ -14,8 +14,8 @@ mod train;
 mod vla;
 
 pub use api::{
-    BatchPlan, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled,
-    StageTimings, TokenCounts,
+    BatchPlan, DecodeBatch, DecodeOptions, Mode, Parked, PlanOutput, Policy, PolicyError,
+    PolicyInfo, Prefilled, SeqId, StageTimings, TokenCounts,
 };
 pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};
 pub use bench::{bench_latency, bench_train, LatencyBench, ModeLatency, TrainBench};

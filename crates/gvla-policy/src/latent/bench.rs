@@ -52,7 +52,7 @@ pub(crate) fn answer_only(
     let rows = decode_rows(
         &teacher.net,
         &teacher.tok,
-        &mut cache,
+        &cache,
         last,
         Phase::Action,
         steps,

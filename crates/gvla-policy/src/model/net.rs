@@ -8,6 +8,9 @@ use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
 use serde::{Deserialize, Serialize};
 
+mod rows;
+pub use rows::RowKv;
+
 /// Network shape; saved as `config.json` beside the weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -1,13 +1,14 @@
-//! Batched, lock-step autoregressive decoding with a KV cache and a grammar: under l_s a
-//! row writes words until ACT, then exactly H waypoint tokens; under l_b it writes the
-//! waypoint tokens directly. Rows that finish early feed PAD (their outputs are ignored),
-//! so every row sees the same positions as it would alone.
+//! Batched autoregressive decoding with a grammar: under l_s a row writes words until
+//! ACT, then exactly H waypoint tokens; under l_b it writes the waypoint tokens directly.
+//! Each [`Row`] keeps its own cache (`RowKv`), so rows join and leave between steps
+//! (continuous batching, [`step`]) and a row decodes bit-identically alone or in a batch.
+//! The one home of decoding: single calls, scoring batches and the server's batches.
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
-use crate::model::net::{KvCache, MicroVlaNet};
+use crate::model::net::{KvCache, MicroVlaNet, RowKv};
 use crate::model::positions::PositionTracker;
 use crate::tokens::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
@@ -60,81 +61,217 @@ fn pick(row: &[f32], allowed: &[std::ops::Range<u32>], temp: f64, rng: &mut ChaC
     ids.last().copied().unwrap_or(PAD)
 }
 
-/// Decodes from `hidden [B, d]` (the state after the instruction) until every row is done.
+/// One sequence being decoded: its own cache (`RowKv`), grammar state, positions and
+/// sampler, so that it can join and leave a batch between steps.
+pub(crate) struct Row {
+    kv: RowKv,
+    /// Final state of the last token fed; `None` while `pending` is still to be fed.
+    hidden: Option<Vec<f32>>,
+    pending: Option<u32>,
+    phase: Phase,
+    track: PositionTracker,
+    out: RowOut,
+    rng: ChaCha8Rng,
+    temperature: f64,
+    cap: usize,
+    deadline: Option<Instant>,
+}
+
+impl Row {
+    fn new(
+        net: &MicroVlaNet,
+        tok: &Tokenizer,
+        kv: RowKv,
+        instr: u32,
+        opts: &DecodeOptions,
+    ) -> Self {
+        Self {
+            kv,
+            hidden: None,
+            pending: None,
+            phase: if instr == SLOW {
+                Phase::Thought
+            } else {
+                Phase::Action
+            },
+            track: PositionTracker::new(net.config(), tok),
+            out: RowOut::default(),
+            rng: ChaCha8Rng::seed_from_u64(opts.seed),
+            temperature: opts.temperature,
+            cap: opts.max_reasoning_tokens,
+            deadline: opts.deadline,
+        }
+    }
+
+    /// A row whose cache ends with the instruction `instr` (`FAST` or `SLOW`), `hidden`
+    /// being the final state after it.
+    pub(crate) fn after_instruction(
+        net: &MicroVlaNet,
+        tok: &Tokenizer,
+        kv: RowKv,
+        hidden: Vec<f32>,
+        instr: u32,
+        opts: &DecodeOptions,
+    ) -> Self {
+        let mut row = Self::new(net, tok, kv, instr, opts);
+        row.track.next(instr);
+        row.hidden = Some(hidden);
+        row
+    }
+
+    /// A row whose cache ends with the shared prefix: `instr` is fed at its first step
+    /// (l_s after the prefix that l_b was prefilled with).
+    pub(crate) fn before_instruction(
+        net: &MicroVlaNet,
+        tok: &Tokenizer,
+        kv: RowKv,
+        instr: u32,
+        opts: &DecodeOptions,
+    ) -> Self {
+        let mut row = Self::new(net, tok, kv, instr, opts);
+        row.pending = Some(instr);
+        row
+    }
+
+    /// Picks the next token from `logits` under the grammar; `None` when the row is done.
+    fn advance(&mut self, logits: &[f32], tok: &Tokenizer, steps: usize) -> Option<u32> {
+        let (temp, rng) = (self.temperature, &mut self.rng);
+        match self.phase {
+            Phase::Thought => {
+                let t = pick(logits, &[tok.word_range(), ACT..ACT + 1], temp, rng);
+                if t == ACT {
+                    self.phase = Phase::Action;
+                } else if self.out.thought.len() >= self.cap {
+                    let cap = self.cap;
+                    self.out.error = Some(format!("no end of reasoning within {cap} tokens"));
+                    self.phase = Phase::Done;
+                    return None;
+                } else {
+                    self.out.thought.push(t);
+                }
+                Some(t)
+            }
+            Phase::Action => {
+                let t = pick(logits, &[tok.action_range()], temp, rng);
+                self.out.codes.extend(tok.code_of(t));
+                if self.out.codes.len() >= steps {
+                    self.phase = Phase::Done;
+                    return None;
+                }
+                Some(t)
+            }
+            Phase::Done => None,
+        }
+    }
+}
+
+/// What left the batch at a step: the row's key and its output, or the deadline it missed.
+pub(crate) type Finished<K> = Vec<(K, Result<RowOut, PolicyError>)>;
+
+/// One decode step of every row in `rows` (continuous batching: the caller adds rows
+/// between steps): rows past their deadline leave with `DeadlineExceeded`; rows with a
+/// state pick their next token (one batched logits matmul), and those that finish leave;
+/// then every remaining row feeds its next token in one batched [`MicroVlaNet::step_rows`].
+pub(crate) fn step<K>(
+    net: &MicroVlaNet,
+    tok: &Tokenizer,
+    steps: usize,
+    rows: &mut Vec<(K, Row)>,
+) -> Result<Finished<K>, PolicyError> {
+    let now = Instant::now();
+    let mut left = Vec::new();
+    let (late, kept): (Vec<_>, Vec<_>) = std::mem::take(rows)
+        .into_iter()
+        .partition(|(_, r)| r.deadline.is_some_and(|d| now > d));
+    *rows = kept;
+    for (k, _) in late {
+        left.push((k, Err(PolicyError::DeadlineExceeded { stage: "decode" })));
+    }
+    let ready: Vec<f32> = rows
+        .iter()
+        .filter_map(|(_, r)| r.hidden.as_deref())
+        .flatten()
+        .copied()
+        .collect();
+    let d = net.config().d_model;
+    if !ready.is_empty() {
+        let n = ready.len() / d;
+        let h = Tensor::from_vec(ready, (n, d), &Device::Cpu).map_err(model_err)?;
+        let logits: Vec<Vec<f32>> = net
+            .row_logits(&h)
+            .and_then(|l| l.to_vec2())
+            .map_err(model_err)?;
+        let mut next = logits.iter();
+        for (_, r) in rows.iter_mut().filter(|(_, r)| r.hidden.is_some()) {
+            let l = next
+                .next()
+                .ok_or(PolicyError::Model("logits rows".into()))?;
+            r.hidden = None;
+            r.pending = r.advance(l, tok, steps);
+        }
+    }
+    let (done, going): (Vec<_>, Vec<_>) = std::mem::take(rows)
+        .into_iter()
+        .partition(|(_, r)| r.pending.is_none());
+    *rows = going;
+    left.extend(done.into_iter().map(|(k, r)| (k, Ok(r.out))));
+    if rows.is_empty() {
+        return Ok(left);
+    }
+    let mut tokens = Vec::with_capacity(rows.len());
+    let mut pos = Vec::with_capacity(rows.len());
+    for (_, r) in rows.iter_mut() {
+        let t = r.pending.take().unwrap_or(PAD);
+        tokens.push(t);
+        pos.push(r.track.next(t));
+    }
+    let mut kvs: Vec<&mut RowKv> = rows.iter_mut().map(|(_, r)| &mut r.kv).collect();
+    let hidden: Vec<Vec<f32>> = net
+        .step_rows(&tokens, &pos, &mut kvs)
+        .and_then(|h| h.to_vec2())
+        .map_err(model_err)?;
+    for ((_, r), h) in rows.iter_mut().zip(hidden) {
+        r.hidden = Some(h);
+    }
+    Ok(left)
+}
+
+/// Steps `rows` until every one has left; outputs in key order (keys `0..rows.len()`).
+/// A missed deadline fails the whole call, as it would a single decode.
+pub(crate) fn run_rows(
+    net: &MicroVlaNet,
+    tok: &Tokenizer,
+    steps: usize,
+    mut rows: Vec<(usize, Row)>,
+) -> Result<Vec<RowOut>, PolicyError> {
+    let mut out = vec![RowOut::default(); rows.len()];
+    while !rows.is_empty() {
+        for (i, r) in step(net, tok, steps, &mut rows)? {
+            out[i] = r?;
+        }
+    }
+    Ok(out)
+}
+
+/// Decodes from `hidden [B, d]` (the state after the instruction the prefill in `cache`
+/// ended with) until every row is done. `cache` itself is left as it was.
 pub(crate) fn decode_rows(
     net: &MicroVlaNet,
     tok: &Tokenizer,
-    cache: &mut KvCache,
+    cache: &KvCache,
     hidden: Tensor,
     start: Phase,
     steps: usize,
     opts: &DecodeOptions,
 ) -> Result<Vec<RowOut>, PolicyError> {
-    let b = hidden.dim(0).map_err(model_err)?;
-    let mut phase = vec![start; b];
-    let mut out = vec![RowOut::default(); b];
-    let mut rngs: Vec<ChaCha8Rng> = (0..b)
-        .map(|_| ChaCha8Rng::seed_from_u64(opts.seed))
-        .collect();
-    // Each row's position ids, from the instruction the prefill ended with.
     let instr = if start == Phase::Thought { SLOW } else { FAST };
-    let mut tracks: Vec<PositionTracker> = (0..b)
-        .map(|_| {
-            let mut t = PositionTracker::new(net.config(), tok);
-            t.next(instr);
-            t
-        })
+    let states: Vec<Vec<f32>> = hidden.to_vec2().map_err(model_err)?;
+    let kvs = cache.rows().map_err(model_err)?;
+    let rows = kvs
+        .into_iter()
+        .zip(states)
+        .map(|(kv, h)| Row::after_instruction(net, tok, kv, h, instr, opts))
+        .enumerate()
         .collect();
-    let thought_allowed = [tok.word_range(), ACT..ACT + 1];
-    let action_allowed = [tok.action_range()];
-    let mut hidden = hidden;
-    let cap = opts.max_reasoning_tokens;
-    loop {
-        if let Some(d) = opts.deadline {
-            if Instant::now() > d {
-                return Err(PolicyError::DeadlineExceeded { stage: "decode" });
-            }
-        }
-        let logits = net.logits(&hidden).map_err(model_err)?;
-        let rows: Vec<Vec<f32>> = logits.to_vec2().map_err(model_err)?;
-        let mut next = vec![PAD; b];
-        for i in 0..b {
-            match phase[i] {
-                Phase::Thought => {
-                    let t = pick(&rows[i], &thought_allowed, opts.temperature, &mut rngs[i]);
-                    next[i] = t;
-                    if t == ACT {
-                        phase[i] = Phase::Action;
-                    } else if out[i].thought.len() >= cap {
-                        out[i].error = Some(format!("no end of reasoning within {cap} tokens"));
-                        phase[i] = Phase::Done;
-                    } else {
-                        out[i].thought.push(t);
-                    }
-                }
-                Phase::Action => {
-                    let t = pick(&rows[i], &action_allowed, opts.temperature, &mut rngs[i]);
-                    next[i] = t;
-                    out[i].codes.extend(tok.code_of(t));
-                    if out[i].codes.len() >= steps {
-                        phase[i] = Phase::Done;
-                    }
-                }
-                Phase::Done => {}
-            }
-        }
-        if phase.iter().all(|p| *p == Phase::Done) {
-            return Ok(out);
-        }
-        let pos: Vec<u32> = next
-            .iter()
-            .zip(&mut tracks)
-            .map(|(&t, tr)| tr.next(t))
-            .collect();
-        let pos = Tensor::from_vec(pos, b, &Device::Cpu).map_err(model_err)?;
-        let t = Tensor::from_vec(next, b, &Device::Cpu)
-            .and_then(|t| t.to_dtype(DType::U32))
-            .map_err(model_err)?;
-        hidden = net.step(&t, &pos, cache).map_err(model_err)?;
-    }
+    run_rows(net, tok, steps, rows)
 }

@@ -4,8 +4,8 @@
 
 use crate::api::model_err;
 use crate::api::{
-    BatchPlan, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled,
-    StageTimings, TokenCounts,
+    BatchPlan, DecodeBatch, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo,
+    Prefilled, StageTimings, TokenCounts,
 };
 use crate::inputs::{batch_tensors, prepare, Prepared};
 use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
@@ -13,7 +13,7 @@ use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
 use crate::train::checkpoint::write_json;
-use crate::vla::decode::{decode_rows, Phase, RowOut};
+use crate::vla::decode::{decode_rows, run_rows, Phase, Row, RowOut};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
 use serde::{Deserialize, Serialize};
@@ -261,7 +261,7 @@ impl MicroVla {
         opts: &DecodeOptions,
     ) -> Result<Generation, PolicyError> {
         let t0 = Instant::now();
-        let (mut cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
+        let (cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
         let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
         if let Some(d) = opts.deadline {
             if Instant::now() > d {
@@ -276,7 +276,7 @@ impl MicroVla {
         let rows = decode_rows(
             &self.net,
             &self.tok,
-            &mut cache,
+            &cache,
             last,
             start,
             self.meta.horizons.future_steps,
@@ -411,12 +411,10 @@ impl Prefilled for MicroPrefilled<'_> {
 
     fn decode_fast(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
         let t = Instant::now();
-        let prompt = self.vla.cfg.prefix_len() + 1;
-        self.cache.truncate(prompt).map_err(model_err)?;
         let rows = decode_rows(
             &self.vla.net,
             &self.vla.tok,
-            &mut self.cache,
+            &self.cache,
             self.last.clone(),
             Phase::Action,
             self.vla.meta.horizons.future_steps,
@@ -431,39 +429,23 @@ impl Prefilled for MicroPrefilled<'_> {
             .to_plan(row, &self.item, Mode::Fast, self.embedding.clone(), timings)
     }
 
-    /// Reuses the cached image+history prefix: drops l_b, appends l_s, decodes. The
-    /// reported prefill is the shared prefill plus the l_s step.
+    /// Reuses the cached image+history prefix: l_s replaces l_b after it and decoding
+    /// starts there (the l_s step is the first decode step); the cache itself is kept, so
+    /// a fast decode afterwards is still exact.
     fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
         let t = Instant::now();
-        self.cache
-            .truncate(self.vla.cfg.prefix_len())
-            .map_err(model_err)?;
-        let slow = Tensor::from_vec(vec![SLOW], 1, &Device::Cpu)
-            .and_then(|t| t.to_dtype(DType::U32))
-            .map_err(model_err)?;
-        let last = self
-            .vla
-            .net
-            .step(
-                &slow,
-                &self.vla.instr_position(1)?.squeeze(1).map_err(model_err)?,
-                &mut self.cache,
-            )
-            .map_err(model_err)?;
-        let instr_ms = t.elapsed().as_secs_f64() * 1e3;
-        let t1 = Instant::now();
-        let rows = decode_rows(
-            &self.vla.net,
-            &self.vla.tok,
-            &mut self.cache,
-            last,
-            Phase::Thought,
-            self.vla.meta.horizons.future_steps,
-            opts,
-        )?;
-        let decode_ms = t1.elapsed().as_secs_f64() * 1e3;
-        let prefill_ms = self.prefill_ms + instr_ms;
-        let timings = StageTimings::sequential(prefill_ms, decode_ms);
+        let mut kv = self
+            .cache
+            .rows()
+            .map_err(model_err)?
+            .pop()
+            .ok_or(PolicyError::Model("empty prefill".into()))?;
+        kv.truncate(self.vla.cfg.prefix_len());
+        let row = Row::before_instruction(&self.vla.net, &self.vla.tok, kv, SLOW, opts);
+        let steps = self.vla.meta.horizons.future_steps;
+        let rows = run_rows(&self.vla.net, &self.vla.tok, steps, vec![(0, row)])?;
+        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
+        let timings = StageTimings::sequential(self.prefill_ms, decode_ms);
         let row = rows
             .first()
             .ok_or(PolicyError::Model("empty decode".into()))?;
@@ -504,6 +486,10 @@ impl Policy for MicroVla {
 
     fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError> {
         Ok(Box::new(self.prefill_one(ctx)?))
+    }
+
+    fn decode_batch(&self) -> Option<Box<dyn DecodeBatch + '_>> {
+        Some(Box::new(crate::vla::batch::MicroBatch::new(self)))
     }
 
     fn plan_batch(
