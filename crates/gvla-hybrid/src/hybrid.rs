@@ -127,8 +127,39 @@ pub struct HybridPolicy {
     slow_delay: Option<Duration>,
 }
 
-fn ms(d: Duration) -> f64 {
+pub(crate) fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
+}
+
+/// What routing decided for one decision (the answer's header).
+pub(crate) struct Routed {
+    pub mode: RouteMode,
+    pub tier: Tier,
+    pub score: f64,
+    pub deadline: Option<Instant>,
+}
+
+/// A slow path that may not start: the deadline has passed already.
+pub(crate) fn missed_at_start(deadline: Option<Instant>) -> Option<PolicyError> {
+    deadline
+        .is_some_and(|d| Instant::now() >= d)
+        .then_some(PolicyError::DeadlineExceeded {
+            stage: "slow path start",
+        })
+}
+
+/// The fallback to the fast plan after the slow (or latent) path failed with `error`.
+pub(crate) fn fallback_of(error: &PolicyError) -> Fallback {
+    let reason = match error {
+        PolicyError::DeadlineExceeded { .. } => FallbackReason::DeadlineExceeded,
+        PolicyError::Unparseable { .. } => FallbackReason::Unparseable,
+        _ => FallbackReason::SlowError,
+    };
+    tracing::debug!(reason = reason.as_str(), %error, "slow path fell back to the fast plan");
+    Fallback {
+        reason,
+        detail: error.to_string(),
+    }
 }
 
 /// The fast plan and its decode time, once decoded.
@@ -167,6 +198,11 @@ impl HybridPolicy {
         self.slow_path
     }
 
+    /// Whether the test instrumentation `inject_slow_delay` is set.
+    pub(crate) fn has_slow_delay(&self) -> bool {
+        self.slow_delay.is_some()
+    }
+
     pub fn config(&self) -> &HybridConfig {
         &self.config
     }
@@ -195,11 +231,6 @@ impl HybridPolicy {
         let threshold = self.router.threshold();
 
         let tier = self.tier_of(mode, score, threshold)?;
-        let route = if tier == Tier::Fast {
-            Mode::Fast
-        } else {
-            Mode::Slow
-        };
         let mut timings = HybridTimings {
             prefill_ms,
             governor_ms,
@@ -213,30 +244,80 @@ impl HybridPolicy {
             }
             _ => self.run_slow(ctx, prefilled.as_mut(), tier, deadline, &mut timings)?,
         };
-        let slow_path = (tier == Tier::Textual).then_some(self.slow_path);
         timings.total_ms = ms(t0.elapsed());
-        Ok(HybridOutput {
-            waypoints: plan.waypoints,
-            mode_requested: mode,
-            route,
+        let routed = Routed {
+            mode,
             tier,
+            score,
+            deadline,
+        };
+        Ok(self.finish(&routed, plan, fallback, timings))
+    }
+
+    /// The answer of a routed decision from the plan it returns.
+    pub(crate) fn finish(
+        &self,
+        r: &Routed,
+        plan: PlanOutput,
+        fallback: Option<Fallback>,
+        timings: HybridTimings,
+    ) -> HybridOutput {
+        HybridOutput {
+            waypoints: plan.waypoints,
+            mode_requested: r.mode,
+            route: if r.tier == Tier::Fast {
+                Mode::Fast
+            } else {
+                Mode::Slow
+            },
+            tier: r.tier,
             mode_used: plan.mode,
             // Reported in f32 (the governor's own precision; the API's number type).
-            score: score as f32,
-            threshold: threshold as f32,
+            score: r.score as f32,
+            threshold: self.router.threshold() as f32,
             reasoning: plan.reasoning,
             fallback,
-            slow_path,
-            deadline_missed: deadline.is_some_and(|d| Instant::now() > d),
+            slow_path: (r.tier == Tier::Textual).then_some(self.slow_path),
+            deadline_missed: r.deadline.is_some_and(|d| Instant::now() > d),
             tokens: plan.tokens,
             timings,
-        })
+        }
+    }
+
+    /// Whether a slow decision decodes its fast plan before the slow path (`fast_plan`).
+    pub(crate) fn eager(&self, deadline: Option<Instant>) -> bool {
+        match self.config.fast_plan {
+            FastPlanPolicy::Eager => true,
+            FastPlanPolicy::Lazy => false,
+            FastPlanPolicy::EagerUnderDeadline => deadline.is_some(),
+        }
+    }
+
+    /// Decoding options of the slow path: the configured ones under the call's deadline.
+    pub(crate) fn slow_options(&self, deadline: Option<Instant>) -> DecodeOptions {
+        DecodeOptions {
+            deadline,
+            ..self.config.decode.clone()
+        }
+    }
+
+    /// Decoding options of the fast plan: no deadline, it is the answer of last resort.
+    pub(crate) fn fast_options(&self) -> DecodeOptions {
+        DecodeOptions {
+            deadline: None,
+            ..self.config.decode.clone()
+        }
     }
 
     /// The tier of a decision: forced by `mode`, or for `auto` eq. 8 (fast where
     /// r_phi ≤ α; the governor's f32 score and α widen to f64 exactly, so this is its f32
     /// comparison) or, with a latent tier, its three-tier thresholds.
-    fn tier_of(&self, mode: RouteMode, score: f64, threshold: f64) -> Result<Tier, HybridError> {
+    pub(crate) fn tier_of(
+        &self,
+        mode: RouteMode,
+        score: f64,
+        threshold: f64,
+    ) -> Result<Tier, HybridError> {
         Ok(match (mode, &self.latent) {
             (RouteMode::Fast, _) => Tier::Fast,
             (RouteMode::Slow, _) => Tier::Textual,
@@ -250,12 +331,9 @@ impl HybridPolicy {
 
     fn decode_fast(&self, prefilled: &mut dyn Prefilled) -> Result<FastPlan, HybridError> {
         let t = Instant::now();
-        // No deadline on the fast plan: it is the answer of last resort.
-        let opts = DecodeOptions {
-            deadline: None,
-            ..self.config.decode.clone()
-        };
-        let plan = prefilled.decode_fast(&opts).map_err(HybridError::Base)?;
+        let plan = prefilled
+            .decode_fast(&self.fast_options())
+            .map_err(HybridError::Base)?;
         Ok((plan, ms(t.elapsed())))
     }
 
@@ -271,13 +349,8 @@ impl HybridPolicy {
         deadline: Option<Instant>,
         timings: &mut HybridTimings,
     ) -> Result<(PlanOutput, Option<Fallback>), HybridError> {
-        let eager = match self.config.fast_plan {
-            FastPlanPolicy::Eager => true,
-            FastPlanPolicy::Lazy => false,
-            FastPlanPolicy::EagerUnderDeadline => deadline.is_some(),
-        };
         let mut fast = None;
-        if eager {
+        if self.eager(deadline) {
             let (plan, fast_ms) = self.decode_fast(prefilled)?;
             timings.decode_fast_ms = Some(fast_ms);
             fast = Some(plan);
@@ -295,12 +368,7 @@ impl HybridPolicy {
             Ok(plan) => return Ok((plan, None)),
             Err(e) => e,
         };
-        let reason = match &error {
-            PolicyError::DeadlineExceeded { .. } => FallbackReason::DeadlineExceeded,
-            PolicyError::Unparseable { .. } => FallbackReason::Unparseable,
-            _ => FallbackReason::SlowError,
-        };
-        tracing::debug!(reason = reason.as_str(), %error, "slow path fell back to the fast plan");
+        let fallback = fallback_of(&error);
         let fast = match fast {
             Some(plan) => plan,
             None => {
@@ -308,10 +376,6 @@ impl HybridPolicy {
                 timings.decode_fast_ms = Some(fast_ms);
                 plan
             }
-        };
-        let fallback = Fallback {
-            reason,
-            detail: error.to_string(),
         };
         Ok((fast, Some(fallback)))
     }
@@ -356,15 +420,10 @@ impl HybridPolicy {
                 });
             }
         }
-        if deadline.is_some_and(|d| Instant::now() >= d) {
-            return Err(PolicyError::DeadlineExceeded {
-                stage: "slow path start",
-            });
+        if let Some(e) = missed_at_start(deadline) {
+            return Err(e);
         }
-        let opts = DecodeOptions {
-            deadline,
-            ..self.config.decode.clone()
-        };
+        let opts = self.slow_options(deadline);
         if let (Tier::Latent, Some(l)) = (tier, &self.latent) {
             return l.student.plan(ctx, Mode::Slow, &opts);
         }

@@ -7,11 +7,13 @@
 //! with a separate reasoner it is a complete call. The fast plan is the anytime fallback
 //! when the slow path misses its deadline or its text does not parse.
 
+mod batch;
 mod bench;
 mod error;
 mod hybrid;
 mod output;
 
+pub use batch::{Answers, BatchRequest, HybridBatch};
 pub use bench::{bench_routing, with_fast_plan, BenchReport};
 pub use error::HybridError;
 pub use hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy, HybridPolicyBuilder, LatentTier};

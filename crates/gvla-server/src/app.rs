@@ -2,6 +2,7 @@
 //! blocking pool behind a semaphore of `max_concurrency` permits; admission beyond
 //! concurrency + queue is refused at once with 503, so the executor threads only move bytes.
 
+use crate::batcher::{Batcher, Job};
 use crate::error::{error_response, ApiError};
 use crate::guard;
 use crate::metrics::Metrics;
@@ -13,7 +14,8 @@ use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use gvla_hybrid::{HybridError, HybridPolicy};
+use gvla_core::Context;
+use gvla_hybrid::{HybridError, HybridOutput, HybridPolicy, RouteMode};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
@@ -24,7 +26,9 @@ pub const OPENAPI_JSON: &str = include_str!("../openapi.json");
 pub(crate) struct AppState {
     pub hybrid: Arc<HybridPolicy>,
     pub config: ServerConfig,
-    pub metrics: Metrics,
+    pub metrics: Arc<Metrics>,
+    /// The batch lanes, where batching is on and the hybrid can batch.
+    pub batcher: Option<Batcher>,
     /// Admission: concurrency + queue permits, taken without waiting.
     pub slots: Arc<Semaphore>,
     /// Workers: concurrency permits, held while a decision runs on the blocking pool.
@@ -35,22 +39,35 @@ pub(crate) struct AppState {
 
 impl AppState {
     pub fn new(hybrid: Arc<HybridPolicy>, config: ServerConfig) -> Self {
-        let slots = config.max_concurrency + config.max_queue;
+        let metrics = Arc::new(Metrics::default());
+        let batcher = Batcher::start(&hybrid, &config.batch, config.max_concurrency, &metrics);
+        // Batched, each lane holds up to `max_batch` decisions at once.
+        let running = match &batcher {
+            Some(_) => config.max_concurrency * config.batch.max_batch,
+            None => config.max_concurrency,
+        };
         Self {
-            slots: Arc::new(Semaphore::new(slots)),
+            slots: Arc::new(Semaphore::new(running + config.max_queue)),
             workers: Arc::new(Semaphore::new(config.max_concurrency)),
             uploads: Arc::new(Semaphore::new(config.max_uploads)),
             hybrid,
             config,
-            metrics: Metrics::default(),
+            metrics,
+            batcher,
         }
     }
 
     fn in_flight(&self) -> usize {
+        if let Some(b) = &self.batcher {
+            return b.load().0;
+        }
         self.config.max_concurrency - self.workers.available_permits()
     }
 
     fn queued(&self) -> usize {
+        if let Some(b) = &self.batcher {
+            return b.load().1;
+        }
         let admitted =
             self.config.max_concurrency + self.config.max_queue - self.slots.available_permits();
         admitted.saturating_sub(self.in_flight())
@@ -178,6 +195,9 @@ async fn plan_inner(
     let Ok(slot) = st.slots.clone().try_acquire_owned() else {
         return ("-", Err(ApiError::Overloaded));
     };
+    if st.batcher.is_some() {
+        return plan_batched(st, bytes, slot, arrived, hard).await;
+    }
     let worker = match tokio::time::timeout_at(hard, st.workers.clone().acquire_owned()).await {
         Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
         Ok(Err(_)) => return ("-", Err(ApiError::Internal("worker pool closed".into()))),
@@ -224,6 +244,75 @@ async fn read_body(
     crate::body::read_limited(body, &limits).await
 }
 
+/// A request parsed into a decision: context, mode, deadline (from arrival: queueing
+/// eats into the caller's budget) and the image decoding time.
+struct Parsed {
+    ctx: Context,
+    mode: RouteMode,
+    deadline: Option<Instant>,
+    decode_image_ms: f64,
+}
+
+/// Parses the body and decodes the image (CPU work: on the blocking pool).
+fn parse(st: &AppState, body: &[u8], arrived: Instant) -> Result<Parsed, (&'static str, ApiError)> {
+    let horizons = &st.config.horizons;
+    let req = parse_plan_request(body, horizons).map_err(|e| ("-", ApiError::BadRequest(e)))?;
+    let mode = req.mode.as_str();
+    let t = Instant::now();
+    let ctx = build_context(&req.image_bytes, req.history, horizons)
+        .map_err(|e| (mode, ApiError::BadRequest(e)))?;
+    Ok(Parsed {
+        ctx,
+        mode: req.mode,
+        deadline: req.deadline.map(|d| arrived + d),
+        decode_image_ms: t.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// The batched path: parse on the blocking pool, then hand the decision to a lane and
+/// wait for its answer (the admission slot travels with it until answered).
+async fn plan_batched(
+    st: &Arc<AppState>,
+    bytes: axum::body::Bytes,
+    slot: tokio::sync::OwnedSemaphorePermit,
+    arrived: Instant,
+    hard: tokio::time::Instant,
+) -> (&'static str, Result<PlanResponse, ApiError>) {
+    let limit_ms = st.config.request_timeout_ms;
+    let state = Arc::clone(st);
+    let parsed = tokio::task::spawn_blocking(move || parse(&state, &bytes, arrived));
+    let p = match tokio::time::timeout_at(hard, parsed).await {
+        Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(e)) => {
+            return (
+                "-",
+                Err(ApiError::Internal(format!("parse task failed: {e}"))),
+            )
+        }
+        Ok(Ok(Err((mode, e)))) => return (mode, Err(e)),
+        Ok(Ok(Ok(p))) => p,
+    };
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let job = Job {
+        ctx: p.ctx,
+        mode: p.mode,
+        deadline: p.deadline,
+        arrived,
+        reply: tx,
+        slot,
+    };
+    let Some(batcher) = &st.batcher else {
+        return ("-", Err(ApiError::Internal("no batch lanes".into())));
+    };
+    batcher.submit(job);
+    let mode = p.mode.as_str();
+    match tokio::time::timeout_at(hard, rx).await {
+        Err(_) => (mode, Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(_)) => (mode, Err(ApiError::Internal("batch lane stopped".into()))),
+        Ok(Ok((result, queue_ms))) => answer(st, mode, result, queue_ms, p.decode_image_ms),
+    }
+}
+
 /// The blocking part: parse, decode the image, run the hybrid policy.
 fn decide(
     st: &AppState,
@@ -231,21 +320,23 @@ fn decide(
     arrived: Instant,
     queue_ms: f64,
 ) -> (&'static str, Result<PlanResponse, ApiError>) {
-    let horizons = &st.config.horizons;
-    let req = match parse_plan_request(body, horizons) {
-        Ok(r) => r,
-        Err(e) => return ("-", Err(ApiError::BadRequest(e))),
+    let p = match parse(st, body, arrived) {
+        Ok(p) => p,
+        Err((mode, e)) => return (mode, Err(e)),
     };
-    let mode = req.mode.as_str();
-    let t = Instant::now();
-    let ctx = match build_context(&req.image_bytes, req.history, horizons) {
-        Ok(c) => c,
-        Err(e) => return (mode, Err(ApiError::BadRequest(e))),
-    };
-    let decode_image_ms = t.elapsed().as_secs_f64() * 1e3;
-    // The deadline counts from arrival: queueing eats into the caller's budget.
-    let deadline = req.deadline.map(|d| arrived + d);
-    match st.hybrid.plan(&ctx, req.mode, deadline) {
+    let result = st.hybrid.plan(&p.ctx, p.mode, p.deadline);
+    answer(st, p.mode.as_str(), result, queue_ms, p.decode_image_ms)
+}
+
+/// A decision's HTTP answer, counted in the metrics.
+fn answer(
+    st: &AppState,
+    mode: &'static str,
+    result: Result<HybridOutput, HybridError>,
+    queue_ms: f64,
+    decode_image_ms: f64,
+) -> (&'static str, Result<PlanResponse, ApiError>) {
+    match result {
         Ok(out) => {
             st.metrics.decision(&out, queue_ms);
             (mode, Ok(PlanResponse::new(out, queue_ms, decode_image_ms)))

@@ -1,5 +1,6 @@
 //! `ServerConfig`: the limits and settings of one server.
 
+pub use crate::batcher::BatchConfig;
 use gvla_core::Horizons;
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +38,8 @@ pub struct ServerConfig {
     /// otherwise); `/healthz` and `/openapi.json` stay open for probes.
     #[serde(skip_serializing)]
     pub auth_token: Option<String>,
+    /// Batched serving across requests (continuous batching; `batcher.rs`).
+    pub batch: BatchConfig,
 }
 
 impl Default for ServerConfig {
@@ -54,6 +57,7 @@ impl Default for ServerConfig {
             max_uploads: 64,
             max_connections: 256,
             auth_token: None,
+            batch: BatchConfig::default(),
         }
     }
 }

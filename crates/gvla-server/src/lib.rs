@@ -5,6 +5,7 @@
 //! beyond `max_concurrency + max_queue` is answered 503 at once.
 
 mod app;
+mod batcher;
 mod body;
 mod config;
 mod conn;
@@ -17,7 +18,7 @@ mod server;
 
 pub use app::OPENAPI_JSON;
 pub use body::BODY_RATE_GRACE;
-pub use config::ServerConfig;
+pub use config::{BatchConfig, ServerConfig};
 pub use error::ServerError;
 pub use request::{
     build_context, parse_plan_request, plan_request_json, FieldError, PlanRequest, MAX_IMAGE_SIDE,

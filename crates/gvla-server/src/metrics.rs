@@ -40,8 +40,36 @@ impl Histogram {
     }
 }
 
+/// Upper bounds of the batch-size buckets.
+const BATCH_BUCKETS: [usize; 8] = [1, 2, 4, 8, 16, 32, 64, 128];
+
+/// Cumulative counts of batch sizes (a histogram over sizes, not seconds).
+#[derive(Debug, Clone, Default)]
+struct SizeHistogram {
+    counts: [u64; BATCH_BUCKETS.len()],
+    sum: u64,
+    count: u64,
+}
+
+impl SizeHistogram {
+    fn observe(&mut self, n: usize) {
+        for (bound, c) in BATCH_BUCKETS.iter().zip(self.counts.iter_mut()) {
+            if n <= *bound {
+                *c += 1;
+            }
+        }
+        self.sum += n as u64;
+        self.count += 1;
+    }
+}
+
+/// The batch kinds that get a size histogram: decisions prefilled together, decodes
+/// stepped together.
+pub const BATCH_KINDS: [&str; 2] = ["prefill", "decode"];
+
 #[derive(Debug, Default)]
 struct State {
+    batches: BTreeMap<&'static str, SizeHistogram>,
     /// (endpoint, requested mode or "-", HTTP status) -> count.
     requests: BTreeMap<(&'static str, &'static str, u16), u64>,
     /// (requested mode, route, mode used) -> count, successful decisions only.
@@ -71,6 +99,11 @@ impl Metrics {
 
     pub fn request(&self, endpoint: &'static str, mode: &'static str, status: u16) {
         self.with(|s| *s.requests.entry((endpoint, mode, status)).or_default() += 1);
+    }
+
+    /// Records one batch of `n` (`kind`: one of [`BATCH_KINDS`]).
+    pub fn batch(&self, kind: &'static str, n: usize) {
+        self.with(|s| s.batches.entry(kind).or_default().observe(n));
     }
 
     pub fn rejection(&self, reason: &'static str) {
@@ -130,7 +163,35 @@ fn render_state(s: &State, in_flight: usize, queued: usize) -> String {
     render_refusals(&mut o, s);
     render_load(&mut o, in_flight, queued);
     render_stages(&mut o, s);
+    render_batches(&mut o, s);
     o
+}
+
+/// Batch sizes of the batched path (empty where batching is off).
+fn render_batches(o: &mut String, s: &State) {
+    header(
+        o,
+        "gvla_batch_size",
+        "histogram",
+        "Batch sizes: decisions prefilled together (prefill) and decodes run as one step (decode).",
+    );
+    let empty = SizeHistogram::default();
+    for kind in BATCH_KINDS {
+        let h = s.batches.get(kind).unwrap_or(&empty);
+        for (bound, c) in BATCH_BUCKETS.iter().zip(h.counts.iter()) {
+            let _ = writeln!(
+                o,
+                "gvla_batch_size_bucket{{kind=\"{kind}\",le=\"{bound}\"}} {c}"
+            );
+        }
+        let _ = writeln!(
+            o,
+            "gvla_batch_size_bucket{{kind=\"{kind}\",le=\"+Inf\"}} {}",
+            h.count
+        );
+        let _ = writeln!(o, "gvla_batch_size_sum{{kind=\"{kind}\"}} {}", h.sum);
+        let _ = writeln!(o, "gvla_batch_size_count{{kind=\"{kind}\"}} {}", h.count);
+    }
 }
 
 /// Requests by endpoint and decisions by route.
@@ -297,7 +358,13 @@ mod tests {
         m.request("plan", "auto", 200);
         m.request("plan", "fast", 503);
         m.rejection("overload");
+        m.batch("decode", 3);
+        m.batch("decode", 20);
         let text = m.render(1, 2);
+        assert!(text.contains("gvla_batch_size_bucket{kind=\"decode\",le=\"4\"} 1"));
+        assert!(text.contains("gvla_batch_size_bucket{kind=\"decode\",le=\"32\"} 2"));
+        assert!(text.contains("gvla_batch_size_sum{kind=\"decode\"} 23"));
+        assert!(text.contains("gvla_batch_size_count{kind=\"prefill\"} 0"));
         assert!(
             text.contains("gvla_requests_total{endpoint=\"plan\",mode=\"auto\",status=\"200\"} 1")
         );

@@ -55,6 +55,7 @@ impl ServerBuilder {
                 "max_uploads and max_connections must be >= 1".into(),
             ));
         }
+        c.batch.check().map_err(ServerError::Config)?;
         if c.auth_token.as_deref().is_some_and(|t| t.trim().is_empty()) {
             return Err(ServerError::Config("auth_token is empty".into()));
         }

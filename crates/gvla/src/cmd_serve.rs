@@ -10,7 +10,7 @@ use gvla_hybrid::{
     bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
 };
 use gvla_policy::{decision_context, load_policy, DecodeOptions, Policy};
-use gvla_server::{plan_request_json, serve_until_signal, ServerConfig};
+use gvla_server::{plan_request_json, serve_until_signal, BatchConfig, ServerConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -77,6 +77,15 @@ pub struct Args {
     /// Cap on chain-of-thought tokens.
     #[arg(long, default_value_t = 96)]
     pub max_reasoning_tokens: usize,
+    /// Plan every decision alone on a worker (no batching across requests).
+    #[arg(long)]
+    pub no_batch: bool,
+    /// Batching: an idle lane waits this long after a request for others to join it, ms.
+    #[arg(long, default_value_t = 2.0)]
+    pub batch_window_ms: f64,
+    /// Batching: decisions one lane (one of --max-concurrency) holds at once.
+    #[arg(long, default_value_t = 16)]
+    pub max_batch: usize,
     /// Run the latency benchmark instead of serving.
     #[arg(long)]
     pub bench: bool,
@@ -186,6 +195,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         body_timeout_ms: args.body_timeout_ms,
         body_min_rate: args.body_min_rate,
         auth_token: read_token(args.auth_token_file.as_deref())?,
+        batch: BatchConfig {
+            enabled: !args.no_batch,
+            window_ms: args.batch_window_ms,
+            max_batch: args.max_batch,
+        },
         ..ServerConfig::default()
     };
     if let Some(n) = args.max_concurrency {

@@ -1,0 +1,278 @@
+//! Batched serving: `max_concurrency` lanes (threads), each running one continuous batch
+//! of the hybrid policy ([`gvla_hybrid::HybridBatch`]). An idle lane takes the first
+//! waiting request and whatever else arrives within `batch.window_ms` (up to
+//! `batch.max_batch`), prefills them and starts their decodes; a busy lane admits the
+//! requests waiting at each step boundary into the running batch, and answers each
+//! decision as soon as it completes (continuous batching). Answers equal unbatched ones.
+
+use crate::metrics::Metrics;
+use gvla_core::Context;
+use gvla_hybrid::{BatchRequest, HybridBatch, HybridError, HybridOutput, HybridPolicy, RouteMode};
+use serde::{Deserialize, Serialize};
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use tokio::sync::{oneshot, OwnedSemaphorePermit};
+
+/// Batched serving settings (`ServerConfig::batch`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BatchConfig {
+    /// Batch decisions across requests (where the hybrid can: shared weights, no latent
+    /// tier); off, every decision runs alone on a worker.
+    pub enabled: bool,
+    /// An idle lane waits this long after the first request for others to prefill with it.
+    pub window_ms: f64,
+    /// Decisions one lane holds at once (prefilled and decoding).
+    pub max_batch: usize,
+}
+
+impl Default for BatchConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            window_ms: 2.0,
+            max_batch: 16,
+        }
+    }
+}
+
+impl BatchConfig {
+    pub(crate) fn check(&self) -> Result<(), String> {
+        if !(0.0..=1000.0).contains(&self.window_ms) {
+            return Err(format!(
+                "batch.window_ms {} must be in 0..=1000",
+                self.window_ms
+            ));
+        }
+        if self.max_batch == 0 {
+            return Err("batch.max_batch must be >= 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// What a lane sends back: the decision and the time it waited before its prefill.
+pub(crate) type Reply = (Result<HybridOutput, HybridError>, f64);
+
+/// A parsed request waiting for a lane.
+pub(crate) struct Job {
+    pub ctx: Context,
+    pub mode: RouteMode,
+    pub deadline: Option<Instant>,
+    pub arrived: Instant,
+    pub reply: oneshot::Sender<Reply>,
+    /// The admission slot, held until the decision is answered.
+    pub slot: OwnedSemaphorePermit,
+}
+
+#[derive(Default)]
+struct Shared {
+    queue: Mutex<VecDeque<(Instant, Job)>>,
+    ready: Condvar,
+    closed: AtomicBool,
+    /// Decisions inside lanes (admitted into a batch, not yet answered).
+    in_lanes: AtomicUsize,
+}
+
+impl Shared {
+    fn lock(&self) -> MutexGuard<'_, VecDeque<(Instant, Job)>> {
+        self.queue
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Blocks for the first job, then collects arrivals for `window` after it (at most
+    /// `room`); `None` once closed with nothing left.
+    fn wait_first(&self, window: Duration, room: usize) -> Option<Vec<Job>> {
+        let mut q = self.lock();
+        while q.is_empty() {
+            if self.closed.load(Ordering::Acquire) {
+                return None;
+            }
+            q = self
+                .ready
+                .wait_timeout(q, Duration::from_millis(100))
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+        let until = q.front().map_or_else(Instant::now, |(t, _)| *t + window);
+        while q.len() < room {
+            let now = Instant::now();
+            if now >= until || self.closed.load(Ordering::Acquire) {
+                break;
+            }
+            q = self
+                .ready
+                .wait_timeout(q, until - now)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|e| e.into_inner().0);
+        }
+        Some(Self::take(&mut q, room))
+    }
+
+    fn take(q: &mut VecDeque<(Instant, Job)>, room: usize) -> Vec<Job> {
+        let n = room.min(q.len());
+        q.drain(..n).map(|(_, j)| j).collect()
+    }
+}
+
+/// The lanes of one server; dropping it lets them finish their batches and stop.
+pub(crate) struct Batcher {
+    shared: Arc<Shared>,
+}
+
+impl Batcher {
+    /// Starts `lanes` lanes, or `None` where the hybrid cannot batch.
+    pub fn start(
+        hybrid: &Arc<HybridPolicy>,
+        cfg: &BatchConfig,
+        lanes: usize,
+        metrics: &Arc<Metrics>,
+    ) -> Option<Self> {
+        if !cfg.enabled || hybrid.batch().is_none() {
+            return None;
+        }
+        let shared = Arc::new(Shared::default());
+        for i in 0..lanes {
+            let lane = Lane {
+                shared: Arc::clone(&shared),
+                hybrid: Arc::clone(hybrid),
+                cfg: cfg.clone(),
+                metrics: Arc::clone(metrics),
+            };
+            let spawned = std::thread::Builder::new()
+                .name(format!("gvla-lane-{i}"))
+                .spawn(move || lane.run());
+            if let Err(e) = spawned {
+                tracing::warn!(error = %e, "cannot start a batch lane");
+            }
+        }
+        Some(Self { shared })
+    }
+
+    pub fn submit(&self, job: Job) {
+        self.shared.lock().push_back((Instant::now(), job));
+        self.shared.ready.notify_one();
+    }
+
+    /// Decisions inside lanes, and requests waiting for one.
+    pub fn load(&self) -> (usize, usize) {
+        let queued = self.shared.lock().len();
+        (self.shared.in_lanes.load(Ordering::Relaxed), queued)
+    }
+}
+
+impl Drop for Batcher {
+    fn drop(&mut self) {
+        self.shared.closed.store(true, Ordering::Release);
+        self.shared.ready.notify_all();
+    }
+}
+
+/// A decision inside a lane: where its answer goes.
+struct Waiting {
+    reply: oneshot::Sender<Reply>,
+    queue_ms: f64,
+    _slot: OwnedSemaphorePermit,
+}
+
+struct Lane {
+    shared: Arc<Shared>,
+    hybrid: Arc<HybridPolicy>,
+    cfg: BatchConfig,
+    metrics: Arc<Metrics>,
+}
+
+impl Lane {
+    fn run(self) {
+        let Some(mut batch) = self.hybrid.batch() else {
+            return;
+        };
+        let window = Duration::from_secs_f64(self.cfg.window_ms / 1e3);
+        let mut waiting: HashMap<u64, Waiting> = HashMap::new();
+        let mut next = 0u64;
+        loop {
+            let room = self.cfg.max_batch.saturating_sub(batch.pending());
+            let jobs = if batch.pending() == 0 {
+                match self.shared.wait_first(window, room) {
+                    Some(j) => j,
+                    None => return,
+                }
+            } else if room > 0 {
+                Shared::take(&mut self.shared.lock(), room)
+            } else {
+                Vec::new()
+            };
+            if !jobs.is_empty() {
+                self.admit(&mut batch, jobs, &mut waiting, &mut next);
+            }
+            if batch.running() > 0 {
+                self.metrics.batch("decode", batch.running());
+                match batch.step() {
+                    Ok(answers) => self.answer(answers, &mut waiting),
+                    Err(e) => {
+                        // The batch is broken: every decision in it gets the error.
+                        tracing::warn!(error = %e, "batch step failed");
+                        let msg = e.to_string();
+                        for (_, w) in waiting.drain() {
+                            let e = gvla_policy::PolicyError::Model(msg.clone());
+                            let _ = w.reply.send((Err(HybridError::Base(e)), w.queue_ms));
+                        }
+                        self.shared.in_lanes.store(0, Ordering::Relaxed);
+                        match self.hybrid.batch() {
+                            Some(b) => batch = b,
+                            None => return,
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn admit(
+        &self,
+        batch: &mut HybridBatch<'_>,
+        jobs: Vec<Job>,
+        waiting: &mut HashMap<u64, Waiting>,
+        next: &mut u64,
+    ) {
+        self.metrics.batch("prefill", jobs.len());
+        self.shared
+            .in_lanes
+            .fetch_add(jobs.len(), Ordering::Relaxed);
+        let mut reqs = Vec::with_capacity(jobs.len());
+        let mut ctxs = Vec::with_capacity(jobs.len());
+        for job in jobs {
+            *next += 1;
+            let w = Waiting {
+                reply: job.reply,
+                queue_ms: job.arrived.elapsed().as_secs_f64() * 1e3,
+                _slot: job.slot,
+            };
+            waiting.insert(*next, w);
+            ctxs.push((*next, job.ctx, job.mode, job.deadline));
+        }
+        for (key, ctx, mode, deadline) in &ctxs {
+            reqs.push(BatchRequest {
+                key: *key,
+                ctx,
+                mode: *mode,
+                deadline: *deadline,
+            });
+        }
+        let answers = batch.admit(&reqs);
+        self.answer(answers, waiting);
+    }
+
+    fn answer(&self, answers: gvla_hybrid::Answers, waiting: &mut HashMap<u64, Waiting>) {
+        for (key, a) in answers {
+            if let Some(w) = waiting.remove(&key) {
+                self.shared.in_lanes.fetch_sub(1, Ordering::Relaxed);
+                // The client may have gone (timeout): nobody to answer.
+                let _ = w.reply.send((a, w.queue_ms));
+            }
+        }
+    }
+}
