@@ -6,36 +6,17 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
 
-use base64::Engine;
-use gvla_hybrid::HybridPolicy;
-use gvla_server::{Server, ServerConfig, ServerHandle};
-use gvla_testkit::fixture;
+mod common;
+
+use common::start;
+
+use gvla_server::ServerConfig;
 use serde_json::{json, Value};
 use std::io::{Read, Write};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-async fn start(config: ServerConfig) -> (ServerHandle, String) {
-    let f = fixture();
-    let hybrid = HybridPolicy::builder(f.shared.clone(), f.governor.clone())
-        .build()
-        .unwrap();
-    let handle = Server::builder(Arc::new(hybrid))
-        .config(config)
-        .bind("127.0.0.1:0")
-        .await
-        .unwrap();
-    let url = format!("http://{}", handle.local_addr());
-    (handle, url)
-}
-
 fn request(i: usize) -> Value {
-    let d = &fixture().decisions[i];
-    json!({
-        "image": base64::engine::general_purpose::STANDARD.encode(&d.image_png),
-        "history": d.history.iter().map(|w| [w.dx, w.dy, w.dtheta]).collect::<Vec<_>>(),
-        "mode": "fast",
-    })
+    common::request_in(i, "fast")
 }
 
 /// Status and JSON body (which every answer here must have).

@@ -3,6 +3,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)] // helpers outside #[test] fns
 
+mod common;
 mod schema;
 
 use base64::Engine;
@@ -20,14 +21,7 @@ async fn start(config: ServerConfig, slow_delay: Option<Duration>) -> (ServerHan
     if let Some(d) = slow_delay {
         b = b.inject_slow_delay(d); // test instrumentation
     }
-    let hybrid = Arc::new(b.build().unwrap());
-    let handle = Server::builder(hybrid)
-        .config(config)
-        .bind("127.0.0.1:0")
-        .await
-        .unwrap();
-    let url = format!("http://{}", handle.local_addr());
-    (handle, url)
+    common::bind(b.build().unwrap(), config).await
 }
 
 fn request(i: usize, mode: &str) -> Value {
