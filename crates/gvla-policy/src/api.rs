@@ -162,6 +162,9 @@ pub trait Policy: Send + Sync {
 /// Identifies a parked prefill or a running decode in a [`DecodeBatch`].
 pub type SeqId = u64;
 
+/// Decodes that finished at a [`DecodeBatch::step`], each with its plan or error.
+pub type Decoded = Vec<(SeqId, Result<PlanOutput, PolicyError>)>;
+
 /// A context prefilled into a [`DecodeBatch`] under l_b and parked there until released.
 #[derive(Debug, Clone)]
 pub struct Parked {
@@ -190,7 +193,7 @@ pub trait DecodeBatch: Send {
         opts: &DecodeOptions,
     ) -> Result<SeqId, PolicyError>;
     /// One token of every running decode; returns the decodes that finished.
-    fn step(&mut self) -> Result<Vec<(SeqId, Result<PlanOutput, PolicyError>)>, PolicyError>;
+    fn step(&mut self) -> Result<Decoded, PolicyError>;
     /// Drops a running decode or a parked prefill.
     fn release(&mut self, id: SeqId);
     /// Decodes running now (the batch size of the next step).

@@ -14,7 +14,7 @@ mod train;
 mod vla;
 
 pub use api::{
-    BatchPlan, DecodeBatch, DecodeOptions, Mode, Parked, PlanOutput, Policy, PolicyError,
+    BatchPlan, DecodeBatch, DecodeOptions, Decoded, Mode, Parked, PlanOutput, Policy, PolicyError,
     PolicyInfo, Prefilled, SeqId, StageTimings, TokenCounts,
 };
 pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};

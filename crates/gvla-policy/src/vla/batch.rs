@@ -7,8 +7,8 @@
 //! (measured at the `tiny` preset: terminal embeddings differ in the last bits), and the
 //! governor routes on those bits; the decode steps, where the time goes, are batched.
 
-use crate::api::{model_err, DecodeBatch, DecodeOptions, Mode, Parked, PlanOutput, PolicyError};
-use crate::api::{SeqId, StageTimings};
+use crate::api::{model_err, DecodeBatch, DecodeOptions, Mode, Parked, PolicyError};
+use crate::api::{Decoded, SeqId, StageTimings};
 use crate::inputs::Prepared;
 use crate::model::net::RowKv;
 use crate::tokens::tokenizer::{FAST, SLOW};
@@ -136,7 +136,7 @@ impl DecodeBatch for MicroBatch<'_> {
         Ok(id)
     }
 
-    fn step(&mut self) -> Result<Vec<(SeqId, Result<PlanOutput, PolicyError>)>, PolicyError> {
+    fn step(&mut self) -> Result<Decoded, PolicyError> {
         let steps = self.vla.meta.horizons.future_steps;
         let left = step(&self.vla.net, &self.vla.tok, steps, &mut self.running)?;
         let mut out = Vec::with_capacity(left.len());
