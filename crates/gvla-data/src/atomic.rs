@@ -100,6 +100,27 @@ pub fn remove_stale_temps(dir: &Path) -> Result<usize, DataError> {
     Ok(removed)
 }
 
+/// [`remove_stale_temps`] in `dir` and every directory below it (symlinks not followed):
+/// for commands such as `gvla demo` that write a whole tree of artifacts.
+pub fn remove_stale_temps_below(dir: &Path) -> Result<usize, DataError> {
+    let mut removed = remove_stale_temps(dir)?;
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(removed),
+        Err(e) => return Err(DataError::io(dir, e)),
+    };
+    for entry in entries {
+        let entry = entry.map_err(|e| DataError::io(dir, e))?;
+        let kind = entry
+            .file_type()
+            .map_err(|e| DataError::io(entry.path(), e))?;
+        if kind.is_dir() {
+            removed += remove_stale_temps_below(&entry.path())?;
+        }
+    }
+    Ok(removed)
+}
+
 /// Whether the temp file named `.tmp-<rest>` belongs to no running writer.
 fn is_stale(rest: &str, meta: &std::fs::Metadata) -> bool {
     let pid = rest.split('-').next().and_then(|p| p.parse::<u32>().ok());
@@ -158,5 +179,10 @@ mod tests {
         assert_eq!(remove_stale_temps(dir.path()).unwrap(), 1);
         assert!(!dead.exists() && mine.exists() && other.exists());
         assert_eq!(remove_stale_temps(&dir.path().join("absent")).unwrap(), 0);
+        let deep = dir.path().join("a/b");
+        std::fs::create_dir_all(&deep).unwrap();
+        std::fs::write(deep.join(".tmp-4294967294-def"), b"x").unwrap();
+        assert_eq!(remove_stale_temps_below(dir.path()).unwrap(), 1);
+        assert!(mine.exists());
     }
 }

@@ -15,7 +15,7 @@ mod stats;
 mod synthetic;
 mod table;
 
-pub use atomic::{remove_stale_temps, write_atomic, write_atomic_with};
+pub use atomic::{remove_stale_temps, remove_stale_temps_below, write_atomic, write_atomic_with};
 pub use dataset::{load_decisions, write_dataset, Dataset};
 pub use decision::{decode_image, decode_image_within, encode_png, Decision};
 pub use error::DataError;

@@ -254,6 +254,8 @@ impl Governor {
             "norm.std".into(),
             Tensor::from_slice(&self.std, self.std.len(), &dev)?,
         );
+        // Temp files of a killed earlier save into this directory go first.
+        gvla_data::remove_stale_temps(dir)?;
         write_tensors(&dir.join(WEIGHTS), &map)?;
         write_json(&dir.join(GOVERNOR_META), &self.meta)
     }

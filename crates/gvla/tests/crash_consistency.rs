@@ -1,4 +1,4 @@
-//! Crash consistency (issue 13): `gvla sim`, `gvla score` and `gvla train base` are killed
+//! Crash consistency (issue 13): `gvla sim`, `gvla score`, `gvla train base` and `gvla demo` are killed
 //! with SIGKILL at seeded random points; after each kill no reader accepts a half-written
 //! artifact (an output that loads is the finished one), the rerun resumes to the result of
 //! an uninterrupted run (identical bytes, or identical rows up to measured wall times), and
@@ -334,4 +334,122 @@ fn a_checkpoint_of_other_data_is_refused_naming_what_changed() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+}
+
+/// A demo small enough to run five times in a test: tiny networks, one epoch each, a
+/// two-scene closed loop at fixed per-tier latencies (measured ones would differ per run).
+const TINY_DEMO: &str = r#"{
+  "us_scenes": 16, "de_scenes": 10, "val_fraction": 0.25,
+  "base": {"preset": "tiny", "model": {"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2,
+           "image_size": 16, "patch": 8, "max_seq": 160},
+           "epochs": 1, "batch_size": 8, "warmup_steps": 5, "val_max": 16},
+  "reasoner": {"train": {"preset": "tiny", "epochs": 1, "batch_size": 8, "warmup_steps": 5, "val_max": 16}},
+  "governor": {"epochs": 3},
+  "examples": 1,
+  "closed_loop": {"scenes": 2, "calib_scenes": 0, "curve_rates": [], "resamples": 50,
+                  "pictures": false, "fast_ms": 10.0, "slow_ms": 30.0}
+}"#;
+
+/// A report without what a rerun measures anew: wall times, latencies, and the
+/// latency-budget router (its threshold is chosen from the measured latencies).
+fn untimed_json(v: &serde_json::Value) -> serde_json::Value {
+    use serde_json::Value;
+    match v {
+        Value::Object(m) => Value::Object(
+            m.iter()
+                .filter(|(k, _)| {
+                    !(k.contains("latency")
+                        || k.ends_with("_ms")
+                        || *k == "seconds"
+                        || *k == "wall_s")
+                })
+                .map(|(k, x)| (k.clone(), untimed_json(x)))
+                .collect(),
+        ),
+        Value::Array(a) => Value::Array(
+            a.iter()
+                .filter(|x| x.get("key").and_then(Value::as_str) != Some("governor_budget"))
+                .map(untimed_json)
+                .collect(),
+        ),
+        x => x.clone(),
+    }
+}
+
+/// What a finished demo in `dir` must reproduce: weights, scored rows, Table I, closed loop.
+fn demo_outcome(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for m in ["base", "fold0", "fold1", "reasoner"] {
+        let w = bytes(&dir.join("models").join(m).join("model.safetensors")).unwrap();
+        out.push(format!("{m}: {:x?}", &w[..w.len().min(64)]));
+        out.push(format!(
+            "{m} digest {}",
+            w.iter().map(|&b| u64::from(b)).sum::<u64>()
+        ));
+    }
+    let g = bytes(&dir.join("governor/governor.safetensors")).unwrap();
+    out.push(format!("governor {g:?}"));
+    let mut tables: Vec<PathBuf> = std::fs::read_dir(dir.join("scored"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "parquet"))
+        .collect();
+    tables.sort();
+    for t in tables {
+        let rows = untimed(read_scored(&t).unwrap());
+        out.push(format!("{:?}: {rows:?}", t.file_name()));
+    }
+    for j in ["eval/metrics.json", "closed_loop/closed_loop.json"] {
+        let v: serde_json::Value = serde_json::from_slice(&bytes(&dir.join(j)).unwrap()).unwrap();
+        out.push(untimed_json(&v).to_string());
+    }
+    out
+}
+
+#[test]
+fn killed_demo_resumes_to_identical_results() {
+    let root = tempfile::tempdir().unwrap();
+    std::fs::write(root.path().join("tiny.json"), TINY_DEMO).unwrap();
+    let args = |out: &str| {
+        [
+            "demo",
+            "--preset",
+            "quick",
+            "--config",
+            "tiny.json",
+            "--out",
+            out,
+            "--no-progress",
+        ]
+        .map(String::from)
+    };
+    let a = args("ref");
+    let a: Vec<&str> = a.iter().map(String::as_str).collect();
+    let total = run_ok(&a, root.path());
+    let reference = demo_outcome(&root.path().join("ref"));
+    for (k, at) in kill_points(41, total).into_iter().enumerate() {
+        let name = format!("k{k}");
+        let a = args(&name);
+        let a: Vec<&str> = a.iter().map(String::as_str).collect();
+        let killed = kill_after(&a, root.path(), at);
+        let dir = root.path().join(&name);
+        // The closed loop is the last stage: a demo with its stage record is finished.
+        let finished = dir.join("stages/closed-loop-de.json").exists();
+        let cached = std::fs::read_dir(dir.join("stages")).map_or(0, |d| d.count());
+        if finished {
+            assert_eq!(demo_outcome(&dir), reference, "kill {k}: partial demo");
+        }
+        run_ok(&a, root.path());
+        let got = demo_outcome(&dir);
+        for (g, r) in got.iter().zip(&reference) {
+            assert_eq!(g, r, "kill {k}: resumed demo differs");
+        }
+        assert_eq!(got.len(), reference.len());
+        assert!(temps(&dir).is_empty(), "kill {k}: {:?}", temps(&dir));
+        println!(
+            "demo kill {k} at {at:?} of {total:?}: killed {killed}, {cached} stages cached, finished \
+             before kill {finished}, rerun identical weights, rows, Table I and closed loop"
+        );
+    }
 }

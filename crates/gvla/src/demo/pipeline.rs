@@ -16,7 +16,8 @@ use gvla_policy::{label_cot, score_decisions, Policy, ScoreMode, ScoreOptions};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-const STAGES: usize = 14;
+/// Stages `run` walks through (the progress lines count `[k/STAGES]`).
+const STAGES: usize = 13;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -83,6 +84,8 @@ pub(super) fn score_into(
 
 pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    // A killed earlier run may have left temp files anywhere in the tree.
+    gvla_data::remove_stale_temps_below(out)?;
     write_atomic(
         &out.join("demo_config.json"),
         &serde_json::to_vec_pretty(cfg)?,
