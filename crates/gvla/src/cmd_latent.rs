@@ -72,7 +72,7 @@ pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> an
     gvla_data::write_scored(&args.out, &rows)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let summary = args.out.with_extension("latent_summary.json");
-    std::fs::write(&summary, serde_json::to_vec_pretty(&s)?)
+    gvla_data::write_atomic(&summary, &serde_json::to_vec_pretty(&s)?)
         .with_context(|| format!("writing {}", summary.display()))?;
     println!("{}", serde_json::to_string_pretty(&s)?);
     Ok(())

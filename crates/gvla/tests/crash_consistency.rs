@@ -337,13 +337,15 @@ fn a_checkpoint_of_other_data_is_refused_naming_what_changed() {
 }
 
 /// A demo small enough to run five times in a test: tiny networks, one epoch each, a
-/// two-scene closed loop at fixed per-tier latencies (measured ones would differ per run).
+/// two-scene closed loop at fixed per-tier latencies (measured ones would differ per run),
+/// no latent tier (its stages alone would triple the test's time).
 const TINY_DEMO: &str = r#"{
   "us_scenes": 16, "de_scenes": 10, "val_fraction": 0.25,
   "base": {"preset": "tiny", "model": {"d_model": 32, "n_layers": 1, "n_heads": 2, "mlp_ratio": 2,
            "image_size": 16, "patch": 8, "max_seq": 160},
            "epochs": 1, "batch_size": 8, "warmup_steps": 5, "val_max": 16},
   "reasoner": {"train": {"preset": "tiny", "epochs": 1, "batch_size": 8, "warmup_steps": 5, "val_max": 16}},
+  "latent": null,
   "governor": {"epochs": 3},
   "examples": 1,
   "closed_loop": {"scenes": 2, "calib_scenes": 0, "curve_rates": [], "resamples": 50,

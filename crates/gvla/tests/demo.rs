@@ -24,9 +24,10 @@ fn json(path: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
-const STRATEGIES: [&str; 11] = [
+const STRATEGIES: [&str; 13] = [
     "π_b only",
     "π_s only",
+    "π_z only (latent)",
     "Random",
     "Mahalanobis",
     "AESOP",
@@ -35,6 +36,7 @@ const STRATEGIES: [&str; 11] = [
     "Governor (c: FPR on labelled de)",
     "Governor (c: conformal on labelled de)",
     "Governor (d: latency budget)",
+    "Three-tier governor (fast / latent / textual)",
     "Oracle",
 ];
 
@@ -89,7 +91,8 @@ fn quick_preset_writes_a_complete_report() {
         .all(|c| test.iter().all(|t| t.scene_id != c.scene_id)));
     let want = test.iter().filter(|r| r.base_ade >= eps).count();
     assert_eq!(m["eval"]["n_long_tail"].as_u64().unwrap() as usize, want);
-    let oracle = &strategies[10];
+    let by_key = |k: &str| strategies.iter().find(|s| s["key"] == k).unwrap();
+    let oracle = by_key("oracle");
     assert_eq!(oracle["n_routed"].as_u64().unwrap() as usize, want);
     assert_eq!(oracle["n"].as_u64().unwrap() as usize, test.len());
     // CI exercises reasoning: the quick reasoner's chains of thought parse into plans.
@@ -102,6 +105,17 @@ fn quick_preset_writes_a_complete_report() {
         .is_some_and(|e| !e.is_empty()));
     assert_eq!(strategies[0]["activation"].as_f64().unwrap(), 0.0);
     assert_eq!(strategies[1]["activation"].as_f64().unwrap(), 1.0);
+    // The latent tier ran for real: every test decision has a parsed latent plan of its own.
+    assert!(test.iter().all(|r| r.latent_parsed == Some(true)));
+    assert!(test
+        .iter()
+        .all(|r| r.latent_ade.is_some_and(f64::is_finite)));
+    let three = &strategies[STRATEGIES.len() - 2]["tier_shares"];
+    let shares: f64 = ["fast", "latent", "textual"]
+        .iter()
+        .map(|t| three[t].as_f64().unwrap())
+        .sum();
+    assert!((shares - 1.0).abs() < 1e-9, "{three}");
 
     for s in strategies.iter().filter(|s| !s["router"].is_null()) {
         let auroc = s["router"]["test_auroc"].as_f64().unwrap();
@@ -179,6 +193,7 @@ fn same_seed_same_table() {
                   "mlp_ratio": 2, "image_size": 16, "patch": 8, "max_seq": 160 },
                   "epochs": 1, "batch_size": 16, "warmup_steps": 5, "val_max": 32 },
         "reasoner": { "train": { "epochs": 1, "batch_size": 16, "warmup_steps": 5, "val_max": 32 } },
+        "latent": null,
         "governor": { "epochs": 5, "hidden": 32 },
         "score": { "calibration_calls": 2 },
         "examples": 1,

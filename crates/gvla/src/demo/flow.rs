@@ -2,6 +2,7 @@
 //! `pipeline::run` chains them; each records its fingerprint in `stages/` and resumes.
 
 use super::crossfit::{self, CrossFit};
+use super::latent;
 use super::pipeline::{
     governor_train_rows, load, score_into, split_de, train_rows, us_split, Curation, Layout,
 };
@@ -334,10 +335,12 @@ impl Ctx<'_> {
         &self,
         st: &mut Stages,
         cal: &Done<(Calibration, Calibration)>,
+        score_z: &Done<Vec<gvla_policy::LatentScoreSummary>>,
     ) -> Result<Done<report::EvalSummary>> {
         let l = self.l;
         let eval_deps = (
             &cal.fingerprint,
+            &score_z.fingerprint,
             &self.cfg.eval,
             self.cfg.de_calibration_fraction,
             self.cfg.seed,
@@ -345,10 +348,12 @@ impl Ctx<'_> {
         st.run("evaluate-de", &eval_deps, || {
             let g = Governor::load(&l.root.join("governor"))?;
             let train = governor_train_rows(self.cfg, l)?;
-            let (de_cal, test) = split_de(self.cfg, read_scored(&l.scored("de"))?);
+            // With a latent tier the tables carry its columns (π_z and three-tier rows).
+            let de = read_scored(&l.scored(&latent::table_name(self, "de")))?;
+            let (de_cal, test) = split_de(self.cfg, de);
             write_scored(&l.scored("de_cal"), &de_cal)?;
             write_scored(&l.scored("de_test"), &test)?;
-            let us_val = read_scored(&l.scored("us_val"))?;
+            let us_val = read_scored(&l.scored(&latent::table_name(self, "us_val")))?;
             let data = gvla_eval::CalibrationData {
                 us_val: Some(&us_val),
                 de_cal: (!de_cal.is_empty()).then_some(de_cal.as_slice()),

@@ -6,6 +6,7 @@ mod closed_loop;
 mod crossfit;
 mod examples;
 mod flow;
+mod latent;
 mod pipeline;
 mod preset;
 mod report;

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Stages `run` walks through (the progress lines count `[k/STAGES]`).
-const STAGES: usize = 13;
+const STAGES: usize = 15;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -116,11 +116,13 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         curate(&l, cfg)
     })?;
     let reasoner = cx.train_reasoner(&mut st, &curate)?;
+    let latent = cx.train_latent(&mut st, &reasoner)?;
     let score_eval = cx.score_eval(&mut st, &us, &de, &reasoner)?;
+    let score_z = cx.score_latent(&mut st, &us, &latent, &score_eval)?;
     let crossfit = cx.crossfit(&mut st, &us, &score_us)?;
     let gov = cx.train_governor(&mut st, &crossfit, &curate)?;
     let cal = cx.calibrate(&mut st, &gov, &score_eval)?;
-    let eval = cx.evaluate(&mut st, &cal)?;
+    let eval = cx.evaluate(&mut st, &cal, &score_z)?;
 
     let stage_log = st.log().to_vec();
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
@@ -146,6 +148,8 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
             regions: &regions,
             base: &base.summary,
             reasoner: &reasoner.summary,
+            latent: latent.summary.as_ref(),
+            latent_scores: &score_z.summary,
             governor: &gov.summary,
             calibration: &cal.summary,
             examples: &ex,

@@ -5,7 +5,7 @@ use super::closed_loop::ClosedLoopPreset;
 use gvla_data::SimConfig;
 use gvla_eval::EvalConfig;
 use gvla_governor::GovernorConfig;
-use gvla_policy::{ReasonerConfig, ScoreOptions, TrainConfig};
+use gvla_policy::{LatentTrainConfig, ReasonerConfig, ScoreOptions, TrainConfig};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -26,6 +26,9 @@ pub struct DemoConfig {
     pub sim: SimConfig,
     pub base: TrainConfig,
     pub reasoner: ReasonerConfig,
+    /// The latent tier π_z distilled from π_s (`latent.rs`); `null`: no latent stages, and
+    /// Table I without the π_z and three-tier rows.
+    pub latent: Option<LatentTrainConfig>,
     pub governor: GovernorConfig,
     pub eval: EvalConfig,
     pub score: ScoreOptions,
@@ -39,6 +42,22 @@ pub struct DemoConfig {
     pub governor_label_folds: usize,
     /// The closed-loop stage (after the report; no earlier stage depends on it).
     pub closed_loop: ClosedLoopPreset,
+}
+
+/// The latent student of both presets: `train latent --preset quick` with two epochs (the
+/// student's val ADE after 2 of its 6 epochs was within 8 % of the 6th in the measured run,
+/// docs/governor.md) on at most 2 500 training decisions (the quick preset's 1 248 all; the
+/// full preset's first 2 500), so the stage stays minutes, not the better part of an hour.
+fn demo_latent() -> LatentTrainConfig {
+    let quick = LatentTrainConfig::quick();
+    LatentTrainConfig {
+        train: TrainConfig {
+            epochs: 2,
+            max_train: 2500,
+            ..quick.train.clone()
+        },
+        ..quick
+    }
 }
 
 impl Default for DemoConfig {
@@ -60,6 +79,7 @@ impl DemoConfig {
             sim: SimConfig::default(),
             base: TrainConfig::full(),
             reasoner: ReasonerConfig::full(),
+            latent: Some(demo_latent()),
             governor: GovernorConfig::default(),
             eval: EvalConfig::default(),
             score: ScoreOptions::default(),
@@ -78,6 +98,7 @@ impl DemoConfig {
             val_fraction: 0.2,
             base: TrainConfig::quick(),
             reasoner: ReasonerConfig::quick(),
+            latent: Some(demo_latent()),
             governor: GovernorConfig {
                 epochs: 20,
                 ..GovernorConfig::default()
@@ -105,6 +126,9 @@ impl DemoConfig {
         self.seed = seed;
         self.base.seed = seed.wrapping_mul(31).wrapping_add(17);
         self.reasoner.train.seed = seed.wrapping_mul(31).wrapping_add(29);
+        if let Some(z) = &mut self.latent {
+            z.train.seed = seed.wrapping_mul(31).wrapping_add(41);
+        }
         self.governor.seed = seed;
         self.eval.seed = seed;
         self

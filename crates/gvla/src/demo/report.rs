@@ -10,7 +10,7 @@ use anyhow::Result;
 use gvla_data::write_atomic;
 use gvla_eval::EvalReport;
 use gvla_governor::{Calibration, TrainReport as GovernorReport};
-use gvla_policy::{LongTailReport, TrainReport};
+use gvla_policy::{LatentScoreSummary, LatentTrainReport, LongTailReport, TrainReport};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -53,6 +53,9 @@ pub struct Report<'a> {
     pub regions: &'a [RegionSummary],
     pub base: &'a TrainReport,
     pub reasoner: &'a (TrainReport, LongTailReport),
+    /// The latent student's training and its scoring of `us_val` and `de` (absent: no tier).
+    pub latent: Option<&'a LatentTrainReport>,
+    pub latent_scores: &'a [LatentScoreSummary],
     pub governor: &'a GovernorReport,
     /// (FPR calibration used for routing, split-conformal variant for reference).
     pub calibration: &'a (Calibration, Calibration),
