@@ -127,19 +127,7 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     let stage_log = st.log().to_vec();
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
         let g = Governor::load(&l.root.join("governor"))?;
-        // The one long-tail definition: base ADE ≥ ε_90 of the `us` training scenes, as in Table I.
-        let eps = eval.summary.epsilon_90;
-        let mut regions = Vec::new();
-        for (name, scored, baselines) in [
-            ("us_val", "us_val", "us_val"),
-            ("de", "de", "de"),
-            ("de_test", "de_test", "de"),
-        ] {
-            let rows = read_scored(&l.scored(scored))?;
-            let cv = read_scored(&l.scored(&format!("{baselines}_cv")))?;
-            let mt = read_scored(&l.scored(&format!("{baselines}_mean_traj")))?;
-            regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
-        }
+        let regions = region_summaries(&l, eval.summary.epsilon_90)?;
         let ex = examples::draw(&l, &g, cfg.examples)?;
         let doc = report::Report {
             config: cfg,
@@ -165,6 +153,23 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     closed_loop::last_stage(&cx, &mut st, deps)?;
     println!("report: {}", l.root.join("report.md").display());
     Ok(())
+}
+
+/// The per-region policy summary of the report, under the one long-tail definition: base
+/// ADE ≥ ε_90 of the `us` training scenes (`eps`), as in Table I.
+fn region_summaries(l: &Layout, eps: f64) -> Result<Vec<summary::RegionSummary>> {
+    let mut regions = Vec::new();
+    for (name, scored, baselines) in [
+        ("us_val", "us_val", "us_val"),
+        ("de", "de", "de"),
+        ("de_test", "de_test", "de"),
+    ] {
+        let rows = read_scored(&l.scored(scored))?;
+        let cv = read_scored(&l.scored(&format!("{baselines}_cv")))?;
+        let mt = read_scored(&l.scored(&format!("{baselines}_mean_traj")))?;
+        regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
+    }
+    Ok(regions)
 }
 
 /// (de calibration split, de test split): `de_calibration_fraction` of the `de` scenes, by a
