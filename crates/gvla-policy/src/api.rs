@@ -1,5 +1,5 @@
 //! The `Policy` interface: product, not a detail of the micro VLA. Real checkpoints and
-//! remote engines implement the same traits later.
+//! remote engines (`gvla-remote`) implement the same traits.
 
 use gvla_core::{Context, Waypoint};
 use serde::{Deserialize, Serialize};
@@ -168,6 +168,10 @@ pub enum PolicyError {
     Checkpoint { path: String, reason: String },
     #[error("input: {0}")]
     Input(String),
+    /// A remote engine's failure (HTTP status, timeout, malformed body, missing hidden
+    /// state); the source is the backend's typed error (`gvla_remote::RemoteError`).
+    #[error("remote engine: {0}")]
+    Remote(#[source] Box<dyn std::error::Error + Send + Sync>),
     #[error("io {path}: {source}")]
     Io {
         path: String,
