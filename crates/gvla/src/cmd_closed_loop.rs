@@ -11,7 +11,8 @@ use gvla_core::Horizons;
 use gvla_data::Region;
 use gvla_governor::load_router;
 use gvla_hybrid::HybridPolicy;
-use gvla_policy::{load_policy, Policy};
+use gvla_policy::Policy;
+use gvla_remote::load_policy;
 use std::path::PathBuf;
 use std::sync::Arc;
 

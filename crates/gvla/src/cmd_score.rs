@@ -10,9 +10,10 @@ use clap::ValueEnum;
 use gvla_data::is_val_scene;
 use gvla_data::ScoredDecision;
 use gvla_policy::{
-    load_policy, merge_slow, run_provenance, score_decisions, score_part, write_summary,
-    PartOutcome, ScoreMode, ScoreOptions,
+    merge_slow, run_provenance, score_decisions, score_part, write_summary, PartOutcome, ScoreMode,
+    ScoreOptions,
 };
+use gvla_remote::load_policy;
 use std::path::PathBuf;
 
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -36,7 +37,8 @@ pub enum SplitArg {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
-    /// `constant-velocity`, a mean-trajectory .json, or a micro VLA checkpoint directory.
+    /// `constant-velocity`, a mean-trajectory .json, a micro VLA checkpoint directory, or a
+    /// remote engine `openai:URL`, `sglang:URL`, `vllm:URL` (`#CONFIG.json`; docs/engines.md).
     #[arg(long)]
     pub policy: String,
     /// Separate slow weights (θ_b ≠ θ_s); default: `--policy` answers l_s too.

@@ -9,7 +9,8 @@ use gvla_governor::{load_router, TierCalibration};
 use gvla_hybrid::{
     bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
 };
-use gvla_policy::{decision_context, load_policy, DecodeOptions, Policy};
+use gvla_policy::{decision_context, DecodeOptions, Policy};
+use gvla_remote::load_policy;
 use gvla_server::{plan_request_json, serve_until_signal, ServerConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -110,6 +110,18 @@ pub struct ScoredDecision {
     pub latent_parsed: Option<bool>,
 }
 
+impl ScoredDecision {
+    /// The row without its measured latencies (`base_latency_ms`, `slow_latency_ms`,
+    /// `base_prefill_ms` zeroed where set): what two runs of the same scoring share, e.g.
+    /// the parts of a sharded run and the unsharded run.
+    pub fn untimed(mut self) -> Self {
+        self.base_latency_ms = 0.0;
+        self.slow_latency_ms = self.slow_latency_ms.map(|_| 0.0);
+        self.base_prefill_ms = self.base_prefill_ms.map(|_| 0.0);
+        self
+    }
+}
+
 /// Share of `rows` whose slow output parsed, over the rows where the slow policy ran
 /// (`slow_parsed` is set); `None` where no row carries the flag (e.g. an older table).
 pub fn slow_parse_rate(rows: &[ScoredDecision]) -> Option<f64> {

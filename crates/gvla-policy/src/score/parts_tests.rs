@@ -10,17 +10,10 @@ use gvla_core::{Horizons, NoProgress};
 use gvla_data::{read_scored, write_scored_with_meta, ScenePart, ScoredDecision};
 use std::path::Path;
 
-/// A row without its latency columns: each part measures its own latency calibration
-/// (on its own machine, in a fleet), so only the timings may differ between runs.
-fn untimed(mut r: ScoredDecision) -> ScoredDecision {
-    r.base_latency_ms = 0.0;
-    r.slow_latency_ms = r.slow_latency_ms.map(|_| 0.0);
-    r.base_prefill_ms = r.base_prefill_ms.map(|_| 0.0);
-    r
-}
-
+/// Rows without their latency columns (each part measures its own latency calibration, on
+/// its own machine in a fleet, so only the timings may differ between runs), in id order.
 fn sorted(rows: Vec<ScoredDecision>) -> Vec<ScoredDecision> {
-    let mut rows: Vec<ScoredDecision> = rows.into_iter().map(untimed).collect();
+    let mut rows: Vec<ScoredDecision> = rows.into_iter().map(ScoredDecision::untimed).collect();
     rows.sort_by(|a, b| a.decision_id.cmp(&b.decision_id));
     rows
 }
