@@ -27,7 +27,7 @@ pub use latent::score::{score_latent, LatentScoreSummary};
 pub use latent::teacher::TeacherStats;
 pub use latent::train::{train_latent, LatentEpoch, LatentTrainReport};
 pub use latent::verbalizer::{VerbalizerConfig, VERBALIZER_FILE};
-pub use model::net::{ForwardOut, KvCache, MicroVlaNet, ModelConfig};
+pub use model::net::{causal_mask, ForwardOut, KvCache, MicroVlaNet, ModelConfig};
 pub use model::ops::{layer_norm, softmax_last_dim};
 pub use model::params::Params;
 pub use score::latency::{calibrate, LatencyModel};

@@ -403,7 +403,7 @@ impl MicroVlaNet {
 }
 
 /// Additive causal mask `[T, offset+T]`: query i sees keys 0..=offset+i.
-pub(crate) fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
+pub fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
     let total = offset + t;
     let m: Vec<f32> = (0..t)
         .flat_map(|i| {
