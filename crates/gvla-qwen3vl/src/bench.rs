@@ -3,7 +3,6 @@
 //! prompt), a prefill, then greedy decoding through the KV cache for a fixed number of tokens
 //! (stop tokens ignored); medians over repeats after one warm-up run.
 
-use crate::chat::{Message, Part};
 use crate::model::{Qwen3Vl, Sampler};
 use gvla_policy::PolicyError;
 use image::RgbImage;
@@ -31,10 +30,7 @@ pub fn bench(
     tokens: usize,
     repeats: usize,
 ) -> Result<Bench, PolicyError> {
-    let msgs = [Message::user(vec![
-        Part::Image,
-        Part::Text(prompt.to_string()),
-    ])];
+    let msgs = [crate::chat::user(true, prompt)];
     let p = model.encode_chat(&msgs, Some(image))?;
     let (mut prefill, mut decode) = (Vec::new(), Vec::new());
     for _ in 0..=repeats {

@@ -1,37 +1,22 @@
-//! The Qwen3-VL chat format for image and text content, rendered natively (no template
-//! engine): `<|im_start|>{role}\n{content}<|im_end|>\n` per message, an image as
-//! `<|vision_start|><|image_pad|><|vision_end|>`, and `<|im_start|>assistant\n` as the
+//! The Qwen3-VL chat format of the contract's messages (`gvla_policy::Message`), rendered
+//! natively (no template engine): `<|im_start|>{role}\n{content}<|im_end|>\n` per message, the
+//! image as `<|vision_start|><|image_pad|><|vision_end|>`, and `<|im_start|>assistant\n` as the
 //! generation prompt. It is the string Qwen3-VL's `chat_template.jinja` renders for such
 //! messages (no tools, no thinking block); the conformance fixture checks it token for token.
 
 use crate::model::{IMAGE_PAD, VISION_END, VISION_START};
+use gvla_policy::{Message, Part, Role};
 
-/// One part of a message's content.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Part {
-    Image,
-    Text(String),
-}
-
-/// One chat message.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Message {
-    pub role: String,
-    pub parts: Vec<Part>,
-}
-
-impl Message {
-    pub fn system(text: impl Into<String>) -> Self {
-        Self {
-            role: "system".into(),
-            parts: vec![Part::Text(text.into())],
-        }
+/// One user message: the image (where there is one), then `text`.
+pub fn user(image: bool, text: &str) -> Message {
+    let mut parts = Vec::new();
+    if image {
+        parts.push(Part::Image);
     }
-    pub fn user(parts: Vec<Part>) -> Self {
-        Self {
-            role: "user".into(),
-            parts,
-        }
+    parts.push(Part::Text(text.to_string()));
+    Message {
+        role: Role::User,
+        parts,
     }
 }
 
@@ -40,7 +25,11 @@ pub fn render(messages: &[Message], add_generation_prompt: bool) -> String {
     let mut s = String::new();
     for m in messages {
         s.push_str("<|im_start|>");
-        s.push_str(&m.role);
+        s.push_str(match m.role {
+            Role::System => "system",
+            Role::User => "user",
+            Role::Assistant => "assistant",
+        });
         s.push('\n');
         for p in &m.parts {
             match p {

@@ -2,7 +2,6 @@
 //! the preprocessed grid, the prompt's token ids and M-RoPE positions, the last prompt token's
 //! final-layer hidden state (h_last^(L)) and the top logits.
 
-use crate::chat::{Message, Part};
 use crate::model::Qwen3Vl;
 use gvla_policy::PolicyError;
 use image::RgbImage;
@@ -39,12 +38,7 @@ pub fn inspect(
     prompt: &str,
     top: usize,
 ) -> Result<Inspection, PolicyError> {
-    let mut parts = Vec::new();
-    if image.is_some() {
-        parts.push(Part::Image);
-    }
-    parts.push(Part::Text(prompt.to_string()));
-    let p = model.encode_chat(&[Message::user(parts)], image)?;
+    let p = model.encode_chat(&[crate::chat::user(image.is_some(), prompt)], image)?;
     let t0 = Instant::now();
     let s = model.prefill(&p)?;
     let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -2,7 +2,7 @@
 //! image-token expansion), prefill with KV cache and the terminal hidden state, decode steps
 //! and greedy or seeded sampling.
 
-use crate::chat::{render, Message};
+use crate::chat::render;
 use crate::config::{ckpt_err, ImageConfig, Qwen3VlConfig};
 use crate::image::{preprocess, Pixels};
 use crate::nn::model_err;
@@ -11,6 +11,7 @@ use crate::text::{Cache, Deepstack, Text};
 use crate::vision::{check_act, Vision};
 use crate::weights::Weights;
 use candle_core::{Device, Tensor};
+use gvla_policy::Message;
 use gvla_policy::PolicyError;
 use image::RgbImage;
 use rand::{Rng, SeedableRng};

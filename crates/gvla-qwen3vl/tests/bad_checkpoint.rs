@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)] // Test helpers: a panic is a test failure.
 
 use candle_core::{DType, Device, Tensor};
-use gvla_qwen3vl::{Message, Part, Qwen3Vl};
+use gvla_qwen3vl::{user, Qwen3Vl};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -112,7 +112,7 @@ fn bf16_weights_load_converted_to_f32_and_stay_close() {
     let d = copy();
     rewrite_shards(d.path(), |_, t| t.to_dtype(DType::BF16).unwrap());
     let img = image("image.png");
-    let msgs = vec![Message::user(vec![Part::Image, Part::Text("Plan.".into())])];
+    let msgs = vec![user(true, "Plan.")];
     let run = |dir: &Path| {
         let m = Qwen3Vl::load(dir).unwrap();
         let p = m.encode_chat(&msgs, Some(&img)).unwrap();

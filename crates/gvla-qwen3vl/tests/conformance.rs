@@ -4,7 +4,7 @@
 #![allow(clippy::unwrap_used)] // Test helpers: a panic is a test failure.
 
 use candle_core::{Device, Tensor};
-use gvla_qwen3vl::{preprocess, Message, Part, Qwen3Vl, Sampler};
+use gvla_qwen3vl::{preprocess, user, Qwen3Vl, Sampler};
 mod common;
 use common::{fixture, image, max_abs};
 
@@ -32,8 +32,8 @@ fn ints(v: &serde_json::Value) -> Vec<i64> {
         .collect()
 }
 
-fn messages(prompt: &str) -> Vec<Message> {
-    vec![Message::user(vec![Part::Image, Part::Text(prompt.into())])]
+fn messages(prompt: &str) -> Vec<gvla_policy::Message> {
+    vec![user(true, prompt)]
 }
 
 #[test]
