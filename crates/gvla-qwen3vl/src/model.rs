@@ -123,10 +123,22 @@ fn check_tokenizer(
     Ok(stop)
 }
 
+/// The first CUDA GPU with the `cuda` feature, else the CPU.
+fn device() -> Result<Device, PolicyError> {
+    #[cfg(feature = "cuda")]
+    {
+        Device::new_cuda(0).map_err(|e| PolicyError::Model(format!("CUDA device 0: {e}")))
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        Ok(Device::Cpu)
+    }
+}
+
 impl Qwen3Vl {
     /// Loads a checkpoint directory as transformers' `save_pretrained` writes it.
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
-        let device = Device::Cpu;
+        let device = device()?;
         let cfg_path = dir.join("config.json");
         let cfg = Qwen3VlConfig::load(&cfg_path)?;
         check_act(&cfg.vision_config, &cfg_path)?;

@@ -2,6 +2,7 @@
 //! score every strategy — expert, expert replay, π_b only, and with a governor π_s only,
 //! the governor hybrid and random routing at its rate — on the same scenes.
 
+use crate::cmd_policy::load_policy;
 use anyhow::{bail, Context as _};
 use gvla_closedloop::{
     markdown, run_closed_loop, write_report, ClosedLoopConfig, LatencyModel, LoopConfig, Policies,
@@ -11,7 +12,7 @@ use gvla_core::Horizons;
 use gvla_data::Region;
 use gvla_governor::load_router;
 use gvla_hybrid::HybridPolicy;
-use gvla_policy::{load_policy, Policy};
+use gvla_policy::Policy;
 use std::path::PathBuf;
 use std::sync::Arc;
 

@@ -5,13 +5,14 @@
 //! table folder `<out>` (which reads as one table once its n parts are there); a rerun
 //! keeps a finished part with the same inputs.
 
+use crate::cmd_policy::load_policy;
 use anyhow::Context as _;
 use clap::ValueEnum;
 use gvla_data::is_val_scene;
 use gvla_data::ScoredDecision;
 use gvla_policy::{
-    load_policy, merge_slow, run_provenance, score_decisions, score_part, write_summary,
-    PartOutcome, ScoreMode, ScoreOptions,
+    merge_slow, run_provenance, score_decisions, score_part, write_summary, PartOutcome, ScoreMode,
+    ScoreOptions,
 };
 use std::path::PathBuf;
 

@@ -2,6 +2,7 @@
 //! runtime's latency benchmark (routed slow with KV reuse vs a fresh slow call, the
 //! governor's share of a fast decision).
 
+use crate::cmd_policy::load_policy;
 use anyhow::{bail, Context as _};
 use gvla_core::{Context, Horizons};
 use gvla_data::Decision;
@@ -9,7 +10,7 @@ use gvla_governor::{load_router, TierCalibration};
 use gvla_hybrid::{
     bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
 };
-use gvla_policy::{decision_context, load_policy, DecodeOptions, Policy};
+use gvla_policy::{decision_context, DecodeOptions, Policy};
 use gvla_server::{plan_request_json, serve_until_signal, ServerConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

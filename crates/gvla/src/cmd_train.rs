@@ -252,7 +252,7 @@ fn bench_latency(policy: &str, data: &Path, calls: usize, fast_only: bool) -> an
         .take(calls)
         .map(|d| gvla_policy::decision_context(d, &meta.horizons))
         .collect::<Result<Vec<_>, _>>()?;
-    let p = gvla_policy::load_policy(policy, &meta.horizons)?;
+    let p = crate::cmd_policy::load_policy(policy, &meta.horizons)?;
     let b = gvla_policy::bench_latency(
         p.as_ref(),
         &ctxs,

@@ -10,6 +10,7 @@ mod cmd_demo;
 mod cmd_eval;
 mod cmd_governor;
 mod cmd_latent;
+mod cmd_policy;
 mod cmd_score;
 mod cmd_serve;
 mod cmd_sim;
@@ -56,6 +57,8 @@ enum Command {
     Explain(cmd_latent::ExplainArgs),
     /// Run the whole GovernorVLA loop on the embedded default.
     Demo(cmd_demo::Args),
+    /// Check a real checkpoint (`qwen3vl:DIR`) against its reference: inspect, bench.
+    Policy(cmd_policy::Args),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -78,5 +81,6 @@ fn main() -> anyhow::Result<()> {
         Command::ClosedLoop(a) => cmd_closed_loop::run(a),
         Command::Demo(a) => cmd_demo::run(a),
         Command::Explain(a) => cmd_latent::explain(&a),
+        Command::Policy(a) => cmd_policy::run(a),
     }
 }
