@@ -2,6 +2,7 @@
 //! score every strategy — expert, expert replay, π_b only, and with a governor π_s only,
 //! the governor hybrid and random routing at its rate — on the same scenes.
 
+use crate::cmd_policy::load_policy;
 use anyhow::{bail, Context as _};
 use gvla_closedloop::{
     markdown, run_closed_loop, write_report, ClosedLoopConfig, LatencyModel, LoopConfig, Policies,
@@ -12,7 +13,6 @@ use gvla_data::Region;
 use gvla_governor::load_router;
 use gvla_hybrid::HybridPolicy;
 use gvla_policy::Policy;
-use gvla_remote::load_policy;
 use std::path::PathBuf;
 use std::sync::Arc;
 

@@ -5,6 +5,7 @@
 //! table folder `<out>` (which reads as one table once its n parts are there); a rerun
 //! keeps a finished part with the same inputs.
 
+use crate::cmd_policy::load_policy;
 use anyhow::Context as _;
 use clap::ValueEnum;
 use gvla_data::is_val_scene;
@@ -13,7 +14,6 @@ use gvla_policy::{
     merge_slow, run_provenance, score_decisions, score_part, write_summary, PartOutcome, ScoreMode,
     ScoreOptions,
 };
-use gvla_remote::load_policy;
 use std::path::PathBuf;
 
 #[derive(ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
