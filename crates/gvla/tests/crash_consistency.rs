@@ -132,14 +132,8 @@ fn killed_sim_reruns_to_identical_bytes() {
 }
 
 /// Rows without their measured wall times (the rest must be identical).
-fn untimed(mut rows: Vec<ScoredDecision>) -> Vec<ScoredDecision> {
-    for r in &mut rows {
-        r.base_latency_ms = 0.0;
-        r.base_prefill_ms = None;
-        r.slow_latency_ms = None;
-        r.latent_latency_ms = None;
-    }
-    rows
+fn untimed(rows: Vec<ScoredDecision>) -> Vec<ScoredDecision> {
+    rows.into_iter().map(ScoredDecision::untimed).collect()
 }
 
 /// A tiny dataset and base policy in `root` (`data/`, `base/`).

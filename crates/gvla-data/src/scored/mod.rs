@@ -112,12 +112,13 @@ pub struct ScoredDecision {
 
 impl ScoredDecision {
     /// The row without its measured latencies (`base_latency_ms`, `slow_latency_ms`,
-    /// `base_prefill_ms` zeroed where set): what two runs of the same scoring share, e.g.
+    /// `base_prefill_ms`, `latent_latency_ms` zeroed where set): what two runs of the same scoring share, e.g.
     /// the parts of a sharded run and the unsharded run.
     pub fn untimed(mut self) -> Self {
         self.base_latency_ms = 0.0;
         self.slow_latency_ms = self.slow_latency_ms.map(|_| 0.0);
         self.base_prefill_ms = self.base_prefill_ms.map(|_| 0.0);
+        self.latent_latency_ms = self.latent_latency_ms.map(|_| 0.0);
         self
     }
 }
