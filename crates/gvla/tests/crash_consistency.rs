@@ -375,16 +375,19 @@ fn untimed_json(v: &serde_json::Value) -> serde_json::Value {
 /// What a finished demo in `dir` must reproduce: weights, scored rows, Table I, closed loop.
 fn demo_outcome(dir: &Path) -> Vec<String> {
     let mut out = Vec::new();
-    for m in ["base", "fold0", "fold1", "reasoner"] {
-        let w = bytes(&dir.join("models").join(m).join("model.safetensors")).unwrap();
-        out.push(format!("{m}: {:x?}", &w[..w.len().min(64)]));
+    // Every weight file whole (length and a 64-bit hash of all its bytes).
+    for m in ["base", "fold0", "fold1", "reasoner"]
+        .map(|m| format!("models/{m}/model.safetensors"))
+        .into_iter()
+        .chain(["governor/governor.safetensors".to_string()])
+    {
+        let w = bytes(&dir.join(&m)).unwrap();
         out.push(format!(
-            "{m} digest {}",
-            w.iter().map(|&b| u64::from(b)).sum::<u64>()
+            "{m}: {} bytes, fnv {:016x}",
+            w.len(),
+            gvla_core::fnv1a64(&w, 0)
         ));
     }
-    let g = bytes(&dir.join("governor/governor.safetensors")).unwrap();
-    out.push(format!("governor {g:?}"));
     let mut tables: Vec<PathBuf> = std::fs::read_dir(dir.join("scored"))
         .unwrap()
         .flatten()
