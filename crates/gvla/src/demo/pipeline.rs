@@ -16,7 +16,8 @@ use gvla_policy::{label_cot, score_decisions, Policy, ScoreMode, ScoreOptions};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-const STAGES: usize = 14;
+/// Stages `run` walks through (the progress lines count `[k/STAGES]`).
+const STAGES: usize = 15;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -83,6 +84,8 @@ pub(super) fn score_into(
 
 pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    // A killed earlier run may have left temp files anywhere in the tree.
+    gvla_data::remove_stale_temps_below(out)?;
     write_atomic(
         &out.join("demo_config.json"),
         &serde_json::to_vec_pretty(cfg)?,
@@ -113,28 +116,18 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         curate(&l, cfg)
     })?;
     let reasoner = cx.train_reasoner(&mut st, &curate)?;
+    let latent = cx.train_latent(&mut st, &reasoner)?;
     let score_eval = cx.score_eval(&mut st, &us, &de, &reasoner)?;
+    let score_z = cx.score_latent(&mut st, &us, &latent, &score_eval)?;
     let crossfit = cx.crossfit(&mut st, &us, &score_us)?;
     let gov = cx.train_governor(&mut st, &crossfit, &curate)?;
     let cal = cx.calibrate(&mut st, &gov, &score_eval)?;
-    let eval = cx.evaluate(&mut st, &cal)?;
+    let eval = cx.evaluate(&mut st, &cal, &score_z)?;
 
     let stage_log = st.log().to_vec();
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
         let g = Governor::load(&l.root.join("governor"))?;
-        // The one long-tail definition: base ADE ≥ ε_90 of the `us` training scenes, as in Table I.
-        let eps = eval.summary.epsilon_90;
-        let mut regions = Vec::new();
-        for (name, scored, baselines) in [
-            ("us_val", "us_val", "us_val"),
-            ("de", "de", "de"),
-            ("de_test", "de_test", "de"),
-        ] {
-            let rows = read_scored(&l.scored(scored))?;
-            let cv = read_scored(&l.scored(&format!("{baselines}_cv")))?;
-            let mt = read_scored(&l.scored(&format!("{baselines}_mean_traj")))?;
-            regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
-        }
+        let regions = region_summaries(&l, eval.summary.epsilon_90)?;
         let ex = examples::draw(&l, &g, cfg.examples)?;
         let doc = report::Report {
             config: cfg,
@@ -143,6 +136,8 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
             regions: &regions,
             base: &base.summary,
             reasoner: &reasoner.summary,
+            latent: latent.summary.as_ref(),
+            latent_scores: &score_z.summary,
             governor: &gov.summary,
             calibration: &cal.summary,
             examples: &ex,
@@ -158,6 +153,23 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     closed_loop::last_stage(&cx, &mut st, deps)?;
     println!("report: {}", l.root.join("report.md").display());
     Ok(())
+}
+
+/// The per-region policy summary of the report, under the one long-tail definition: base
+/// ADE ≥ ε_90 of the `us` training scenes (`eps`), as in Table I.
+fn region_summaries(l: &Layout, eps: f64) -> Result<Vec<summary::RegionSummary>> {
+    let mut regions = Vec::new();
+    for (name, scored, baselines) in [
+        ("us_val", "us_val", "us_val"),
+        ("de", "de", "de"),
+        ("de_test", "de_test", "de"),
+    ] {
+        let rows = read_scored(&l.scored(scored))?;
+        let cv = read_scored(&l.scored(&format!("{baselines}_cv")))?;
+        let mt = read_scored(&l.scored(&format!("{baselines}_mean_traj")))?;
+        regions.push(summary::summarise(name, eps, &rows, &cv, &mt)?);
+    }
+    Ok(regions)
 }
 
 /// (de calibration split, de test split): `de_calibration_fraction` of the `de` scenes, by a
