@@ -191,10 +191,11 @@ fn scored_table_with_latent_columns_round_trips_and_an_old_table_loads() {
         decisions,
         &Horizons::default(),
         &so,
+        None,
         &NoProgress,
     )
     .unwrap();
-    assert_eq!((sum.rows, sum.unparseable), (16, 0));
+    assert_eq!((sum.rows, sum.unparseable, sum.verbalized), (16, 0, 16));
     assert!(sum.latent_latency.prefill_ms > 0.0 && sum.latent_ade_mean.is_some());
     for (r, d) in rows.iter().zip(decisions) {
         assert!(
@@ -221,7 +222,26 @@ fn scored_table_with_latent_columns_round_trips_and_an_old_table_loads() {
         decisions,
         &Horizons::default(),
         &so,
+        None,
         &NoProgress
     )
     .is_err());
+    // A cap verbalises the first decisions only, across batch boundaries (batch 4, cap 5);
+    // the plans are the uncapped run's.
+    let mut capped = gvla_data::read_scored(&old).unwrap();
+    let sum = score_latent(
+        s,
+        &mut capped,
+        decisions,
+        &Horizons::default(),
+        &so,
+        Some(5),
+        &NoProgress,
+    )
+    .unwrap();
+    assert_eq!(sum.verbalized, 5);
+    for (i, (c, r)) in capped.iter().zip(&rows).enumerate() {
+        assert_eq!(c.latent_reasoning.is_some(), i < 5, "row {i}");
+        assert_eq!(c.latent_waypoints, r.latent_waypoints, "row {i}");
+    }
 }

@@ -67,6 +67,7 @@ pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> an
         decisions,
         h,
         &opts,
+        args.explain_max,
         &*crate::progress::progress(args.no_progress),
     )?;
     gvla_data::write_scored(&args.out, &rows)

@@ -75,6 +75,10 @@ pub struct Args {
     /// Score at most this many decisions (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max: usize,
+    /// With `--mode latent`: verbalise the reasoning of at most this many decisions, the
+    /// first ones (default: all; the verbalizer is off the action path but costs time).
+    #[arg(long)]
+    pub explain_max: Option<usize>,
     /// Cap on chain-of-thought tokens of a slow decision.
     #[arg(long, default_value_t = 96)]
     pub max_reasoning_tokens: usize,

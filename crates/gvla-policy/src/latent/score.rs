@@ -21,6 +21,10 @@ use std::collections::HashMap;
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct LatentScoreSummary {
     pub rows: usize,
+    /// Rows whose reasoning was verbalised (all of them unless the run capped it, e.g. the
+    /// demo: the verbalizer is off the action path and costs more than the decision).
+    #[serde(default)]
+    pub verbalized: usize,
     /// Rows whose readout was not finite (their latent columns hold the base plan).
     pub unparseable: usize,
     /// Rows whose verbalised reasoning did not end within the cap (`latent_reasoning`
@@ -38,12 +42,15 @@ pub struct LatentScoreSummary {
 
 /// Fills the latent columns of the rows of `rows` whose decisions are in `decisions`
 /// (every decision must have a row: the base columns come from an earlier run).
+/// `explain_max`: verbalise the reasoning of at most this many decisions, the first ones
+/// in `decisions` order (`None`: all); the others keep `latent_reasoning` empty.
 pub fn score_latent(
     student: &LatentVla,
     rows: &mut [ScoredDecision],
     decisions: &[Decision],
     horizons: &Horizons,
     opts: &ScoreOptions,
+    explain_max: Option<usize>,
     progress: &dyn Progress,
 ) -> Result<LatentScoreSummary, PolicyError> {
     let Some(first) = decisions.first() else {
@@ -78,7 +85,9 @@ pub fn score_latent(
     for chunk in decisions.chunks(opts.batch.max(1)) {
         let ctxs = contexts(chunk, horizons)?;
         let plans = student.plan_latent_many(&ctxs, &opts.decode, opts.batch.max(1))?;
-        let texts = verbalise(student, &ctxs, &mut summary)?;
+        let todo = explain_max.map_or(ctxs.len(), |m| m.saturating_sub(summary.verbalized));
+        let mut texts = verbalise(student, &ctxs[..todo.min(ctxs.len())], &mut summary)?;
+        texts.resize(ctxs.len(), None);
         for ((d, p), text) in chunk.iter().zip(plans).zip(texts) {
             let r = &mut rows[at[&d.id]];
             r.latent_reasoning = text;
@@ -121,6 +130,10 @@ fn verbalise(
     if student.verb.is_none() {
         return Ok(vec![None; ctxs.len()]);
     }
+    if ctxs.is_empty() {
+        return Ok(Vec::new());
+    }
+    s.verbalized += ctxs.len();
     let items: Vec<_> = ctxs.iter().map(|c| student.vla.prepare(c)).collect();
     let refs: Vec<_> = items.iter().collect();
     let mut out = Vec::with_capacity(ctxs.len());

@@ -8,6 +8,7 @@ use gvla_data::{
     decode_image, load_decisions, read_scored, Dataset, Decision, RasterConfig, ScoredDecision,
 };
 use gvla_governor::Governor;
+use gvla_policy::LatentVla;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 use serde::{Deserialize, Serialize};
@@ -29,13 +30,54 @@ pub struct Example {
     pub base_ade: f64,
     pub slow_ade: Option<f64>,
     pub reasoning: Option<String>,
+    /// The latent student's ADE and its verbalised reasoning for the same decision (absent
+    /// where the demo has no latent tier).
+    #[serde(default)]
+    pub latent_ade: Option<f64>,
+    #[serde(default)]
+    pub latent_reasoning: Option<String>,
     /// Relative to the report directory.
     pub image: String,
 }
 
+/// The latent tier as the examples see it: the student (to verbalise each picked
+/// decision, off the action path) and its scored `de` rows.
+pub struct LatentView {
+    pub student: LatentVla,
+    pub ade: HashMap<String, f64>,
+}
+
+impl LatentView {
+    /// The student at `model` and the latent ADE column of the table at `scored`.
+    pub fn load(model: &std::path::Path, scored: &std::path::Path) -> Result<Self> {
+        let student = LatentVla::load(model)?;
+        let ade = read_scored(scored)?
+            .into_iter()
+            .filter_map(|r| r.latent_ade.map(|a| (r.decision_id, a)))
+            .collect();
+        Ok(Self { student, ade })
+    }
+
+    /// (latent ADE, verbalised reasoning) of `d`; a text that did not end within the
+    /// verbalizer's cap is shown as far as it got.
+    fn explain(&self, d: &Decision, h: &gvla_core::Horizons) -> Result<(Option<f64>, String)> {
+        let text = match self.student.explain(&d.context(h)?) {
+            Ok(t) => t,
+            Err(gvla_policy::PolicyError::Unparseable { text, .. }) => format!("{text} …"),
+            Err(e) => return Err(e.into()),
+        };
+        Ok((self.ade.get(&d.id).copied(), text))
+    }
+}
+
 /// Picks hits, mundane decisions, false alarms and misses of the governor on `de`, in that
 /// order of preference, and draws each one.
-pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
+pub fn draw(
+    l: &Layout,
+    g: &Governor,
+    latent: Option<&LatentView>,
+    n: usize,
+) -> Result<Vec<Example>> {
     let rows = read_scored(&l.scored("de"))?;
     let Dataset {
         meta,
@@ -91,6 +133,13 @@ pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
         })?;
         let file = format!("{}.png", r.decision_id);
         panel(d, r, *s, alpha, kind, &raster, &dir.join(&file))?;
+        let (latent_ade, latent_reasoning) = match latent {
+            Some(z) => {
+                let (a, t) = z.explain(d, &meta.horizons)?;
+                (a, Some(t))
+            }
+            None => (None, None),
+        };
         out.push(Example {
             decision_id: r.decision_id.clone(),
             kind: (*kind).to_string(),
@@ -100,6 +149,8 @@ pub fn draw(l: &Layout, g: &Governor, n: usize) -> Result<Vec<Example>> {
             base_ade: r.base_ade,
             slow_ade: r.slow_ade,
             reasoning: r.reasoning.clone(),
+            latent_ade,
+            latent_reasoning,
             image: format!("examples/{file}"),
         });
     }

@@ -76,6 +76,7 @@ impl Ctx<'_> {
             &score_eval.fingerprint,
             self.cfg.de_score_batch,
             self.both_opts,
+            self.cfg.latent_explain_max,
         );
         st.run("score-latent", &deps, || {
             if latent.summary.is_none() {
@@ -97,7 +98,13 @@ impl Ctx<'_> {
                 let mut rows = read_scored(&l.scored(name))?;
                 let bars = crate::progress::progress(!self.progress);
                 out.push(score_latent(
-                    &student, &mut rows, decisions, h, &opts, &*bars,
+                    &student,
+                    &mut rows,
+                    decisions,
+                    h,
+                    &opts,
+                    self.cfg.latent_explain_max,
+                    &*bars,
                 )?);
                 write_scored(&l.scored(&format!("{name}_z")), &rows)?;
             }

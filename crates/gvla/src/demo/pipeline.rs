@@ -3,7 +3,7 @@
 use super::flow::Ctx;
 use super::preset::DemoConfig;
 use super::stages::Stages;
-use super::{closed_loop, examples, report, summary};
+use super::{closed_loop, examples, latent, report, summary};
 use anyhow::{Context as _, Result};
 use gvla_core::{Horizons, LongTail};
 use gvla_data::write_atomic;
@@ -128,7 +128,14 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     let rep = st.run("report", &(&eval.fingerprint, cfg.examples), || {
         let g = Governor::load(&l.root.join("governor"))?;
         let regions = region_summaries(&l, eval.summary.epsilon_90)?;
-        let ex = examples::draw(&l, &g, cfg.examples)?;
+        let z = match latent.summary {
+            Some(_) => Some(examples::LatentView::load(
+                &l.model("latent"),
+                &l.scored(&latent::table_name(&cx, "de")),
+            )?),
+            None => None,
+        };
+        let ex = examples::draw(&l, &g, z.as_ref(), cfg.examples)?;
         let doc = report::Report {
             config: cfg,
             eval: &eval.summary.report,

@@ -29,6 +29,11 @@ pub struct DemoConfig {
     /// The latent tier π_z distilled from π_s (`latent.rs`); `null`: no latent stages, and
     /// Table I without the π_z and three-tier rows.
     pub latent: Option<LatentTrainConfig>,
+    /// Decisions per scored table whose latent reasoning is verbalised (the first ones;
+    /// `null`: all). V_ψ is off the action path and costs more than the latent decision,
+    /// so the demo measures its parse rate on a sample; the report's examples are
+    /// verbalised on their own.
+    pub latent_explain_max: Option<usize>,
     pub governor: GovernorConfig,
     pub eval: EvalConfig,
     pub score: ScoreOptions,
@@ -80,6 +85,7 @@ impl DemoConfig {
             base: TrainConfig::full(),
             reasoner: ReasonerConfig::full(),
             latent: Some(demo_latent()),
+            latent_explain_max: Some(64),
             governor: GovernorConfig::default(),
             eval: EvalConfig::default(),
             score: ScoreOptions::default(),

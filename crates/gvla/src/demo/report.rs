@@ -166,6 +166,13 @@ impl Report<'_> {
                 e.slow_ade.map(|a| format!("{a:.2} m")).unwrap_or_else(|| "—".into()),
                 e.decision_id, e.image, e.reasoning.as_deref().unwrap_or("(no reasoning)"),
             );
+            if let Some(t) = &e.latent_reasoning {
+                let _ = writeln!(
+                    s,
+                    "Latent student π_z (ADE {}), its M latents verbalised by V_ψ — beside π_s's chain of thought above:\n\n> {t}\n",
+                    e.latent_ade.map(|a| format!("{a:.2} m")).unwrap_or_else(|| "—".into()),
+                );
+            }
         }
         s
     }
