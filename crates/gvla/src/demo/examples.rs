@@ -96,24 +96,7 @@ pub fn draw(
         b.0.total_cmp(&a.0)
             .then(a.1.decision_id.cmp(&b.1.decision_id))
     });
-    let kinds: [(&str, Pick); 4] = [
-        (
-            "caught long tail",
-            Box::new(move |s, r| s > alpha && tail.contains(r.base_ade)),
-        ),
-        (
-            "mundane, kept fast",
-            Box::new(move |s, r| s <= alpha && !tail.contains(r.base_ade)),
-        ),
-        (
-            "false alarm",
-            Box::new(move |s, r| s > alpha && !tail.contains(r.base_ade)),
-        ),
-        (
-            "missed long tail",
-            Box::new(move |s, r| s <= alpha && tail.contains(r.base_ade)),
-        ),
-    ];
+    let kinds = kinds(alpha, tail);
     let dir = l.root.join("examples");
     std::fs::create_dir_all(&dir)?;
     let mut out = Vec::new();
@@ -155,6 +138,28 @@ pub fn draw(
         });
     }
     Ok(out)
+}
+
+/// The example kinds in order of preference, each with the decisions it selects.
+fn kinds(alpha: f64, tail: LongTail) -> [(&'static str, Pick); 4] {
+    [
+        (
+            "caught long tail",
+            Box::new(move |s, r| s > alpha && tail.contains(r.base_ade)),
+        ),
+        (
+            "mundane, kept fast",
+            Box::new(move |s, r| s <= alpha && !tail.contains(r.base_ade)),
+        ),
+        (
+            "false alarm",
+            Box::new(move |s, r| s > alpha && !tail.contains(r.base_ade)),
+        ),
+        (
+            "missed long tail",
+            Box::new(move |s, r| s <= alpha && tail.contains(r.base_ade)),
+        ),
+    ]
 }
 
 /// Body-frame metres → pixels of the enlarged raster (ego reference at `behind_m` from the
