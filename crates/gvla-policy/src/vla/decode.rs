@@ -3,6 +3,9 @@
 //! Each [`Row`] keeps its own cache (`RowKv`), so rows join and leave between steps
 //! (continuous batching, [`step`]) and a row decodes bit-identically alone or in a batch.
 //! The one home of decoding: single calls, scoring batches and the server's batches.
+//! A row that reaches the reasoning cap without `ACT` breaks the grammar
+//! ([`AtCap::Error`]) or, budget-forced, gets `ACT` there ([`AtCap::ForceAct`]: the
+//! teacher capped at a number of textual tokens).
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
 use crate::model::net::{KvCache, MicroVlaNet, RowKv};
@@ -18,6 +21,15 @@ pub(crate) enum Phase {
     Thought,
     Action,
     Done,
+}
+
+/// What a row does at the reasoning cap (`max_reasoning_tokens`) without having written `ACT`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum AtCap {
+    /// The row broke the grammar: `RowOut::error`, no plan.
+    Error,
+    /// `ACT` is forced in place of the next word, and the row goes on to its waypoints.
+    ForceAct,
 }
 
 /// What one row generated.
@@ -74,6 +86,7 @@ pub(crate) struct Row {
     rng: ChaCha8Rng,
     temperature: f64,
     cap: usize,
+    at_cap: AtCap,
     deadline: Option<Instant>,
 }
 
@@ -99,6 +112,7 @@ impl Row {
             rng: ChaCha8Rng::seed_from_u64(opts.seed),
             temperature: opts.temperature,
             cap: opts.max_reasoning_tokens,
+            at_cap: AtCap::Error,
             deadline: opts.deadline,
         }
     }
@@ -141,6 +155,9 @@ impl Row {
                 let t = pick(logits, &[tok.word_range(), ACT..ACT + 1], temp, rng);
                 if t == ACT {
                     self.phase = Phase::Action;
+                } else if self.out.thought.len() >= self.cap && self.at_cap == AtCap::ForceAct {
+                    self.phase = Phase::Action;
+                    return Some(ACT);
                 } else if self.out.thought.len() >= self.cap {
                     let cap = self.cap;
                     self.out.error = Some(format!("no end of reasoning within {cap} tokens"));
@@ -264,13 +281,30 @@ pub(crate) fn decode_rows(
     steps: usize,
     opts: &DecodeOptions,
 ) -> Result<Vec<RowOut>, PolicyError> {
+    decode_rows_at_cap(net, tok, cache, hidden, (start, AtCap::Error), steps, opts)
+}
+
+/// [`decode_rows`] with the reasoning cap's rule given: `(start, at_cap)`.
+pub(crate) fn decode_rows_at_cap(
+    net: &MicroVlaNet,
+    tok: &Tokenizer,
+    cache: &KvCache,
+    hidden: Tensor,
+    (start, at_cap): (Phase, AtCap),
+    steps: usize,
+    opts: &DecodeOptions,
+) -> Result<Vec<RowOut>, PolicyError> {
     let instr = if start == Phase::Thought { SLOW } else { FAST };
     let states: Vec<Vec<f32>> = hidden.to_vec2().map_err(model_err)?;
     let kvs = cache.rows().map_err(model_err)?;
     let rows = kvs
         .into_iter()
         .zip(states)
-        .map(|(kv, h)| Row::after_instruction(net, tok, kv, h, instr, opts))
+        .map(|(kv, h)| {
+            let mut row = Row::after_instruction(net, tok, kv, h, instr, opts);
+            row.at_cap = at_cap;
+            row
+        })
         .enumerate()
         .collect();
     run_rows(net, tok, steps, rows)
