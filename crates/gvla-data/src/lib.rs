@@ -6,6 +6,7 @@ mod dataset;
 mod decision;
 mod error;
 mod import;
+mod lerobot;
 mod meta;
 mod scored;
 mod show;
@@ -20,6 +21,10 @@ pub use dataset::{load_decisions, write_dataset, Dataset};
 pub use decision::{decode_image, decode_image_within, encode_png, Decision};
 pub use error::DataError;
 pub use import::{import_logs, ImportConfig, MAX_FRAME_BYTES, MAX_TABLE_BYTES};
+pub use lerobot::{
+    export_lerobot, import_lerobot, read_lerobot, Feature as LeRobotFeature, Info as LeRobotInfo,
+    LEROBOT_VERSION,
+};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
     read_scored, read_scored_meta, read_scored_shard, scored_table_files, slow_parse_rate,

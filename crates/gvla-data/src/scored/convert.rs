@@ -98,6 +98,25 @@ pub(super) fn normalize(
     })
 }
 
+/// A column of any accepted list kind and float item type as list<float64> (the LeRobot
+/// reader's `observation.state` / `action`); the error says what is wrong with it.
+pub(crate) fn as_f64_lists(a: &ArrayRef) -> Result<ArrayRef, String> {
+    to_list(a, Item::F64).map_err(|p| match p {
+        Problem::Type(expected) => format!("type {}, expected {expected}", a.data_type()),
+        Problem::Row(row, message) => format!("row {row}: {message}"),
+    })
+}
+
+/// A `utf8`, `large_utf8` or `utf8_view` column as `utf8`; `None` for another type.
+pub(crate) fn as_utf8(a: &ArrayRef) -> Option<ArrayRef> {
+    to_utf8(a)
+}
+
+/// A `float64`, `float32` or `float16` column as `float64`; `None` for another type.
+pub(crate) fn as_f64(a: &ArrayRef) -> Option<ArrayRef> {
+    to_f64(a)
+}
+
 /// Why a column could not be converted: its type (with what was expected), or one row.
 enum Problem {
     Type(&'static str),

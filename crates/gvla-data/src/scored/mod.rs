@@ -47,6 +47,7 @@ mod source;
 mod write;
 
 pub use convert::DTYPE_KEY as BF16_DTYPE_KEY;
+pub(crate) use convert::{as_f64, as_f64_lists, as_utf8};
 pub use meta::{
     read_scored_meta, ScoredMeta, DATASET_FINGERPRINT_KEY, PART_KEY, POLICY_FINGERPRINT_KEY,
     SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
