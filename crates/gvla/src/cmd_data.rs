@@ -1,4 +1,5 @@
-//! `gvla data`: import logs recorded elsewhere, summarise a dataset, draw decisions.
+//! `gvla data`: import logs recorded elsewhere or a LeRobot v3 dataset, export to LeRobot
+//! v3, summarise a dataset, draw decisions.
 
 use anyhow::Context;
 use std::path::PathBuf;
@@ -15,8 +16,33 @@ pub enum DataCmd {
     Stats(StatsArgs),
     /// Draw decisions: image enlarged with history and future, facts beside.
     Show(ShowArgs),
-    /// Import logs in the interchange layout (docs/data.md) into a decision dataset.
+    /// Import logs in the interchange layout (docs/data.md), or a LeRobot v3 dataset
+    /// (`--format lerobot`), into a decision dataset.
     Import(ImportArgs),
+    /// Export a decision dataset to another format (`--format lerobot`: LeRobot v3.0).
+    Export(ExportArgs),
+}
+
+/// Dataset formats outside gvla.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// The interchange layout of logs (one folder per scene, poses.csv + frames.csv).
+    Logs,
+    /// LeRobot v3.0 (meta/info.json, meta/episodes/, data/chunk-*/file-*.parquet).
+    Lerobot,
+}
+
+#[derive(clap::Args, Debug, Clone)]
+pub struct ExportArgs {
+    /// The format written.
+    #[arg(long, value_enum)]
+    pub format: Format,
+    /// Decision dataset directory.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output directory (must not hold a dataset already).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -48,9 +74,17 @@ pub struct ShowArgs {
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct ImportArgs {
-    /// Interchange directory: one folder per scene with poses.csv, frames.csv, optional meta.json.
+    /// Interchange directory: one folder per scene with poses.csv, frames.csv, optional
+    /// meta.json; or a LeRobot v3 dataset with `--format lerobot`.
     #[arg(long)]
     pub from: PathBuf,
+    /// The format read.
+    #[arg(long, value_enum, default_value = "logs")]
+    pub format: Format,
+    /// LeRobot: the camera feature used as the front view (default
+    /// `observation.images.front`, else the only camera).
+    #[arg(long)]
+    pub camera: Option<String>,
     /// Output dataset directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -148,7 +182,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         DataCmd::Import(a) => {
             let cfg = a.config();
-            let meta = gvla_data::import_logs(&a.from, &a.out, &cfg)?;
+            let meta = match a.format {
+                Format::Logs => gvla_data::import_logs(&a.from, &a.out, &cfg)?,
+                Format::Lerobot => {
+                    gvla_data::import_lerobot(&a.from, &a.out, &cfg, a.camera.as_deref())?
+                }
+            };
             eprintln!(
                 "imported {} decisions from {} scenes ({}) into {}",
                 meta.decisions,
@@ -158,5 +197,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        DataCmd::Export(a) => export(a),
     }
+}
+
+/// `gvla data export`: a decision dataset → LeRobot v3.0.
+fn export(a: ExportArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.format == Format::Lerobot,
+        "--format logs is an import format; export writes `lerobot`"
+    );
+    let ds = gvla_data::load_decisions(&a.data)?;
+    let info = gvla_data::export_lerobot(&ds, &a.out)?;
+    eprintln!(
+        "exported {} frames in {} episodes (LeRobot {}, {} fps) to {}",
+        info.total_frames,
+        info.total_episodes,
+        info.codebase_version,
+        info.fps,
+        a.out.display()
+    );
+    Ok(())
 }

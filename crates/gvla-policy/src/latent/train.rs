@@ -26,6 +26,7 @@ use crate::tokens::cot::CotLabeller;
 use crate::train::base::check_nonempty;
 use crate::train::checkpoint::write_json;
 use crate::train::examples::prepare_decisions;
+use crate::vla::card::{CardData, ModelCard};
 use crate::vla::micro_vla::{
     write_model_files, MicroVla, CODEBOOK_FILE, POLICY_FILE, WEIGHTS_FILE,
 };
@@ -414,7 +415,10 @@ pub fn train_latent(
         fit_verbalizer(&student, opt.into_verb(), items, &texts, cfg, progress)?;
     report.val_verbalizer_parse_rate = verbalizer_parse_rate(&student, &data.val_items)?;
     report.total_s = t0.elapsed().as_secs_f64();
+    let h = &student.vla.meta().horizons;
+    let data = CardData::pair(train, val, h)?;
     save_student(out, &student, (&params, vparams.as_ref()), cfg, &report)?;
+    ModelCard::of_latent(&report, &cfg.train.preset, data).write(out)?;
     Ok(report)
 }
 

@@ -11,6 +11,7 @@ use crate::tokens::tokenizer::Tokenizer;
 use crate::train::config::{TrainConfig, TrainReport};
 use crate::train::examples::{fast_example, prepare_decisions};
 use crate::train::run::{run_job, Job};
+use crate::vla::card::CardData;
 use crate::vla::micro_vla::PolicyMeta;
 use candle_core::Device;
 use gvla_core::{Horizons, Progress, Waypoint};
@@ -135,6 +136,7 @@ pub(crate) fn train_base_until(
         params = params.num_params(),
         "base policy: starting"
     );
+    let data = CardData::pair(train, val, &horizons)?;
     let job = Job {
         cfg: &cfg,
         params,
@@ -151,6 +153,7 @@ pub(crate) fn train_base_until(
         report,
         stop_after,
         selection: None,
+        data,
     };
     run_job(job, out, progress, false)
 }

@@ -14,6 +14,7 @@ use crate::model::params::Params;
 use crate::train::adam::AdamW;
 use crate::train::config::{TrainConfig, TrainReport};
 use crate::train::run::Job;
+use crate::vla::card::ModelCard;
 use crate::vla::micro_vla::{write_model_files, CODEBOOK_FILE, POLICY_FILE, WEIGHTS_FILE};
 use gvla_core::fnv1a64;
 use serde::{Deserialize, Serialize};
@@ -255,5 +256,6 @@ pub(crate) fn finalise(
     job.report.params = job.params.num_params();
     save_model(out, &job)?;
     write_json(&out.join("train_report.json"), &job.report)?;
+    ModelCard::of_train(&job.report, &job.cfg.preset, job.data.clone()).write(out)?;
     Ok(job.report)
 }

@@ -15,6 +15,7 @@ use crate::train::examples::{
 };
 use crate::train::run::{run_job, Job};
 use crate::train::validate::Selection;
+use crate::vla::card::CardData;
 use crate::vla::micro_vla::{MicroVla, WEIGHTS_FILE};
 use candle_core::Device;
 use gvla_core::{Horizons, LongTail, Progress, Waypoint};
@@ -257,6 +258,7 @@ pub fn train_reasoner(
     let mut meta = base.meta().clone();
     meta.stage = "reasoner".into();
     meta.trained_slow = true;
+    let data = CardData::pair(train, val, &meta.horizons)?;
     let job = Job {
         cfg: &tcfg,
         params,
@@ -273,6 +275,7 @@ pub fn train_reasoner(
             base_ade: val_base.clone(),
             long_tail: thr,
         }),
+        data,
     };
     let report = run_job(job, out, progress, true)?;
     let reasoner = MicroVla::load(out)?;

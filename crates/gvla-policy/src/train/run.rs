@@ -13,6 +13,7 @@ use crate::train::checkpoint::{finalise, resume, save_checkpoint, Inputs};
 use crate::train::config::{EpochReport, TrainConfig, TrainReport};
 use crate::train::examples::{make_batch, Example};
 use crate::train::validate::{validate_epoch, Selection};
+use crate::vla::card::CardData;
 use crate::vla::micro_vla::PolicyMeta;
 use gvla_core::{Progress, Waypoint};
 use rand::seq::SliceRandom;
@@ -37,6 +38,8 @@ pub(crate) struct Job<'a> {
     pub stop_after: Option<usize>,
     /// Keep the best epoch by validation slow ADE (reasoner); `None`: keep the last.
     pub selection: Option<Selection>,
+    /// The training and validation sets as the model card names them.
+    pub data: (CardData, CardData),
 }
 
 /// Runs the loop, writing `out/checkpoint/` each epoch and the final model into `out/`.

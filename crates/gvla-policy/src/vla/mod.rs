@@ -1,6 +1,7 @@
 //! The micro VLA as a [`crate::Policy`]: checkpoint loading, prefill and the batched,
 //! grammar-constrained decoder.
 
+pub(crate) mod card;
 pub(crate) mod decode;
 pub(crate) mod micro_vla;
 
