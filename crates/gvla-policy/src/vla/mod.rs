@@ -2,6 +2,7 @@
 //! grammar-constrained decoder.
 
 pub(crate) mod batch;
+pub(crate) mod card;
 pub(crate) mod decode;
 pub(crate) mod micro_vla;
 
