@@ -201,13 +201,16 @@ fn waypoint_column(rows: &[&[Waypoint]], n: usize) -> ArrayRef {
     Arc::new(b.finish())
 }
 
+/// One frame of the export: (episode index, frame index in it, episode, decision).
+type Frame<'a> = (usize, usize, &'a Episode<'a>, &'a Decision);
+
 fn write_data_file(
     path: &Path,
     eps: &[&Episode],
     all: &[Episode],
     fps: u32,
 ) -> Result<(), DataError> {
-    let rows: Vec<(usize, usize, &Episode, &Decision)> = eps
+    let rows: Vec<Frame<'_>> = eps
         .iter()
         .flat_map(|ep| {
             let index = all.iter().position(|e| std::ptr::eq(e, *ep)).unwrap_or(0);
@@ -238,7 +241,7 @@ fn write_data_file(
     let futs: Vec<&[Waypoint]> = rows.iter().map(|r| r.3.future.as_slice()).collect();
     cols.push((STATE_KEY, waypoint_column(&hist, past)));
     cols.push((ACTION_KEY, waypoint_column(&futs, fut)));
-    let int = |f: &dyn Fn(&(usize, usize, &Episode, &Decision)) -> usize| -> ArrayRef {
+    let int = |f: &dyn Fn(&Frame<'_>) -> usize| -> ArrayRef {
         Arc::new(rows.iter().map(|r| f(r) as i64).collect::<Int64Array>())
     };
     cols.push((
