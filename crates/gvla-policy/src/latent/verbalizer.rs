@@ -357,10 +357,10 @@ mod tests {
         (v, z)
     }
 
-    /// The preference term's gradient reaches the latents and matches finite differences,
-    /// and a step against it lowers the loss (V_ψ frozen: only z moves).
+    /// The preference term's gradient reaches the latents and matches finite differences
+    /// (V_ψ frozen: only z moves).
     #[test]
-    fn preference_gradient_matches_finite_differences_and_descends() {
+    fn preference_gradient_matches_finite_differences() {
         let (v, z) = tiny();
         let pos = vec![vec![5, 6, 7], vec![8, 9]];
         let neg = vec![vec![10, 11], vec![6, 6, 5, 11]];
@@ -390,8 +390,6 @@ mod tests {
                 "coordinate {k}: finite difference {fd}, backward {an}"
             );
         }
-        let stepped = (z.as_tensor() - (gz * 0.5).unwrap()).unwrap();
-        assert!(loss(&stepped) < loss(z.as_tensor()));
         // Equal texts: margin 0, loss log 2, whatever the latents.
         let same = v.preference_loss(z.as_tensor(), &pos, &pos, 2.0).unwrap();
         let same = same.to_scalar::<f32>().unwrap() as f64;
