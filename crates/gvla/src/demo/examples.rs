@@ -40,45 +40,27 @@ pub struct Example {
     pub image: String,
 }
 
-/// The latent tier as the examples see it: the student (to verbalise each picked
-/// decision, off the action path) and its scored `de` rows.
-pub struct LatentView {
-    pub student: LatentVla,
-    pub ade: HashMap<String, f64>,
-}
-
-impl LatentView {
-    /// The student at `model` and the latent ADE column of the table at `scored`.
-    pub fn load(model: &std::path::Path, scored: &std::path::Path) -> Result<Self> {
-        let student = LatentVla::load(model)?;
-        let ade = read_scored(scored)?
-            .into_iter()
-            .filter_map(|r| r.latent_ade.map(|a| (r.decision_id, a)))
-            .collect();
-        Ok(Self { student, ade })
-    }
-
-    /// (latent ADE, verbalised reasoning) of `d`; a text that did not end within the
-    /// verbalizer's cap is shown as far as it got.
-    fn explain(&self, d: &Decision, h: &gvla_core::Horizons) -> Result<(Option<f64>, String)> {
-        let text = match self.student.explain(&d.context(h)?) {
-            Ok(t) => t,
-            Err(gvla_policy::PolicyError::Unparseable { text, .. }) => format!("{text} …"),
-            Err(e) => return Err(e.into()),
-        };
-        Ok((self.ade.get(&d.id).copied(), text))
+/// The verbalised reasoning of `d` by the latent student (off the action path); a text
+/// that did not end within the verbalizer's cap is shown as far as it got.
+fn explain(student: &LatentVla, d: &Decision, h: &gvla_core::Horizons) -> Result<String> {
+    match student.explain(&d.context(h)?) {
+        Ok(t) => Ok(t),
+        Err(gvla_policy::PolicyError::Unparseable { text, .. }) => Ok(format!("{text} …")),
+        Err(e) => Err(e.into()),
     }
 }
 
 /// Picks hits, mundane decisions, false alarms and misses of the governor on `de`, in that
 /// order of preference, and draws each one.
+/// `table`: the scored `de` table to pick from (the latent-merged one where `student` is
+/// given, so each example carries the student's ADE too).
 pub fn draw(
     l: &Layout,
     g: &Governor,
-    latent: Option<&LatentView>,
+    (table, student): (&str, Option<&LatentVla>),
     n: usize,
 ) -> Result<Vec<Example>> {
-    let rows = read_scored(&l.scored("de"))?;
+    let rows = read_scored(&l.scored(table))?;
     let Dataset {
         meta,
         decisions: ds,
@@ -116,12 +98,9 @@ pub fn draw(
         })?;
         let file = format!("{}.png", r.decision_id);
         panel(d, r, *s, alpha, kind, &raster, &dir.join(&file))?;
-        let (latent_ade, latent_reasoning) = match latent {
-            Some(z) => {
-                let (a, t) = z.explain(d, &meta.horizons)?;
-                (a, Some(t))
-            }
-            None => (None, None),
+        let latent_reasoning = match student {
+            Some(z) => Some(explain(z, d, &meta.horizons)?),
+            None => None,
         };
         out.push(Example {
             decision_id: r.decision_id.clone(),
@@ -132,7 +111,7 @@ pub fn draw(
             base_ade: r.base_ade,
             slow_ade: r.slow_ade,
             reasoning: r.reasoning.clone(),
-            latent_ade,
+            latent_ade: r.latent_ade,
             latent_reasoning,
             image: format!("examples/{file}"),
         });

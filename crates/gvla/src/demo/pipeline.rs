@@ -129,13 +129,11 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
         let g = Governor::load(&l.root.join("governor"))?;
         let regions = region_summaries(&l, eval.summary.epsilon_90)?;
         let z = match latent.summary {
-            Some(_) => Some(examples::LatentView::load(
-                &l.model("latent"),
-                &l.scored(&latent::table_name(&cx, "de")),
-            )?),
+            Some(_) => Some(gvla_policy::LatentVla::load(&l.model("latent"))?),
             None => None,
         };
-        let ex = examples::draw(&l, &g, z.as_ref(), cfg.examples)?;
+        let de = latent::table_name(&cx, "de");
+        let ex = examples::draw(&l, &g, (&de, z.as_ref()), cfg.examples)?;
         let doc = report::Report {
             config: cfg,
             eval: &eval.summary.report,
