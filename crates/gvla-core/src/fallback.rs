@@ -3,6 +3,9 @@
 //! Offline reports (scoring, the reasoner's checkpoint selection and its long-tail report)
 //! apply it to ADEs through [`slow_or_fallback`]; the online runtime (`gvla-hybrid`'s
 //! `run_slow`) applies it to plans, with the deadline and model errors as further reasons.
+//! Under it lies the fast-fallback rule (`gvla_policy::fast_fallback`): a fast output that
+//! does not parse takes the constant-velocity plan of the history, so every decision has a
+//! plan.
 
 /// The outcome of a slow call under the fallback rule: `slow` where it parsed (`Some`),
 /// else the fast plan's `fast`.

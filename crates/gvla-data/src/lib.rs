@@ -22,9 +22,9 @@ pub use error::DataError;
 pub use import::{import_logs, ImportConfig, MAX_FRAME_BYTES, MAX_TABLE_BYTES};
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
-    read_scored, read_scored_meta, read_scored_shard, scored_table_files, slow_parse_rate,
-    validate_scored, write_scored, write_scored_shard, write_scored_with_meta, ScoredDecision,
-    ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
+    fast_parse_rate, read_scored, read_scored_meta, read_scored_shard, scored_table_files,
+    slow_parse_rate, validate_scored, write_scored, write_scored_shard, write_scored_with_meta,
+    ScoredDecision, ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
     POLICY_FINGERPRINT_KEY, SCORED_SCHEMA_VERSION, SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
 };
 pub use show::{fact_lines, show_decisions};

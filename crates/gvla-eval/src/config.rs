@@ -47,7 +47,8 @@ pub struct EvalConfig {
     /// latency on the calibration split (1.0: up to twice the fast-only latency).
     pub latency_budget_rel: f64,
     /// Below this share of parsed slow outputs on the test set the report warns that the
-    /// π_s rows mostly measure the fallback to the base plan.
+    /// π_s rows mostly measure the fallback to the base plan (and, for the fast outputs,
+    /// that π_b's rows measure the constant-velocity fallback).
     pub min_slow_parse_rate: f64,
 }
 

@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use gvla_core::NoProgress;
-use gvla_data::{slow_parse_rate, ScoredDecision};
+use gvla_data::{fast_parse_rate, slow_parse_rate, ScoredDecision};
 use gvla_governor::{
     epsilon_90, labels, rates_at, roc_curve, Aesop, AesopConfig, Calibration, FitRouter, Governor,
     GovernorError, Mahalanobis, MahalanobisConfig, MahalanobisStats, RankedScores, Roc, Router,
@@ -443,6 +443,7 @@ pub fn evaluate(
         random_rate: inp.random_rate,
         governor_threshold: alpha,
         slow_parse_rate,
+        fast_parse_rate: fast_parse_rate(test),
         us_val: size(calibration.us_val),
         de_cal: size(calibration.de_cal),
         test_scenes: TableSize::of(test).scenes,

@@ -61,6 +61,10 @@ pub struct EvalReport {
     /// Share of the test rows where the slow policy ran whose output parsed (`slow_parsed`);
     /// `None` where the table has no such flag.
     pub slow_parse_rate: Option<f64>,
+    /// Share of the test rows whose fast output parsed (`base_parsed`; the rest carry the
+    /// constant-velocity fallback); `None` where the table has no such flag.
+    #[serde(default)]
+    pub fast_parse_rate: Option<f64>,
     /// The calibration tables the governor rows used (`None`: not given).
     pub us_val: Option<TableSize>,
     pub de_cal: Option<TableSize>,
@@ -147,6 +151,18 @@ impl EvalReport {
                 self.config.min_slow_parse_rate * 100.0
             ));
         }
+        if let Some(r) = self
+            .fast_parse_rate
+            .filter(|&r| r < self.config.min_slow_parse_rate)
+        {
+            w.push(format!(
+                "WARNING: only {:.1}% of the base policy's fast outputs parsed on the test set (< {:.0}%). \
+                 A fast output that does not parse takes the constant-velocity plan of the history, so \
+                 π_b's ADE (and every label and fallback built on it) then mostly measures that extrapolation.",
+                r * 100.0,
+                self.config.min_slow_parse_rate * 100.0
+            ));
+        }
         w
     }
 
@@ -164,6 +180,9 @@ impl EvalReport {
             Some(r) => writeln!(s, "- Slow outputs that parsed on the test set: {:.1}% (the rest fell back to the base plan).", r * 100.0),
             None => writeln!(s, "- Slow parse rate: unknown (the test table has no `slow_parsed` column)."),
         };
+        if let Some(r) = self.fast_parse_rate {
+            let _ = writeln!(s, "- Fast outputs that parsed on the test set: {:.1}% (the rest took the constant-velocity plan).", r * 100.0);
+        }
         for w in self.warnings() {
             let _ = writeln!(s, "\n**{w}**\n");
         }

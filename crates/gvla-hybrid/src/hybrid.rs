@@ -1,13 +1,16 @@
 //! `HybridPolicy`: one prefill of the fast context, the governor's score on its terminal
 //! embedding, and the route of eq. 8 — or, with a latent tier, three-tier routing (fast /
 //! latent / textual by `gvla_governor::TierThresholds`) — with the fast plan as the anytime
-//! fallback of the slow and the latent tier alike.
+//! fallback of the slow and the latent tier alike, and the constant-velocity plan of
+//! `gvla_policy::fast_fallback` under a fast output that does not parse.
 
 use crate::output::{Fallback, FallbackReason, HybridOutput, HybridTimings, RouteMode, SlowPath};
 use crate::HybridError;
-use gvla_core::Context;
+use gvla_core::{Context, Horizons};
 use gvla_governor::{Router, RouterInput, Tier, TierThresholds};
-use gvla_policy::{DecodeOptions, Mode, PlanOutput, Policy, PolicyError, Prefilled};
+use gvla_policy::{
+    fast_fallback, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, Prefilled, StageTimings,
+};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -34,6 +37,9 @@ pub struct HybridConfig {
     pub fast_plan: FastPlanPolicy,
     /// Decoding settings for both modes (greedy by default); the deadline is per call.
     pub decode: DecodeOptions,
+    /// The horizons plans are made on: the length of the constant-velocity plan a fast
+    /// output that does not parse falls back to.
+    pub horizons: Horizons,
 }
 
 /// Builds a [`HybridPolicy`].
@@ -131,8 +137,33 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// The fast plan and its decode time, once decoded.
-type FastPlan = (PlanOutput, f64);
+/// The fast plan and its decode time, once decoded; `unparsed` holds the error where the
+/// fast text did not parse and `plan` is the constant-velocity fallback.
+struct FastPlan {
+    plan: PlanOutput,
+    ms: f64,
+    unparsed: Option<PolicyError>,
+}
+
+/// The fallback a returned fast plan states: `fast_unparseable` where it is the
+/// constant-velocity plan (after `slow`'s failure, if the slow path ran), else `slow`'s.
+fn fallback_of(fast: &FastPlan, slow: Option<(FallbackReason, &PolicyError)>) -> Option<Fallback> {
+    match (&fast.unparsed, slow) {
+        (Some(f), None) => Some(Fallback {
+            reason: FallbackReason::FastUnparseable,
+            detail: f.to_string(),
+        }),
+        (Some(f), Some((_, s))) => Some(Fallback {
+            reason: FallbackReason::FastUnparseable,
+            detail: format!("slow: {s}; fast: {f}"),
+        }),
+        (None, Some((reason, s))) => Some(Fallback {
+            reason,
+            detail: s.to_string(),
+        }),
+        (None, None) => None,
+    }
+}
 
 impl HybridPolicy {
     pub fn builder(base: Arc<dyn Policy>, router: Arc<dyn Router>) -> HybridPolicyBuilder {
@@ -207,9 +238,10 @@ impl HybridPolicy {
         };
         let (plan, fallback) = match tier {
             Tier::Fast => {
-                let (plan, fast_ms) = self.decode_fast(prefilled.as_mut())?;
-                timings.decode_fast_ms = Some(fast_ms);
-                (plan, None)
+                let fast = self.decode_fast(ctx, prefilled.as_mut())?;
+                timings.decode_fast_ms = Some(fast.ms);
+                let fallback = fallback_of(&fast, None);
+                (fast.plan, fallback)
             }
             _ => self.run_slow(ctx, prefilled.as_mut(), tier, deadline, &mut timings)?,
         };
@@ -248,15 +280,35 @@ impl HybridPolicy {
         })
     }
 
-    fn decode_fast(&self, prefilled: &mut dyn Prefilled) -> Result<FastPlan, HybridError> {
+    /// The fast plan, or where its text does not parse the fast-fallback rule's
+    /// constant-velocity plan (`gvla_policy::fast_fallback`).
+    fn decode_fast(
+        &self,
+        ctx: &Context,
+        prefilled: &mut dyn Prefilled,
+    ) -> Result<FastPlan, HybridError> {
         let t = Instant::now();
         // No deadline on the fast plan: it is the answer of last resort.
         let opts = DecodeOptions {
             deadline: None,
             ..self.config.decode.clone()
         };
-        let plan = prefilled.decode_fast(&opts).map_err(HybridError::Base)?;
-        Ok((plan, ms(t.elapsed())))
+        let (plan, unparsed) = match prefilled.decode_fast(&opts) {
+            Ok(plan) => (plan, None),
+            Err(e @ PolicyError::Unparseable { .. }) => {
+                let spent = ms(t.elapsed());
+                let timings = StageTimings::sequential(prefilled.prefill_ms(), spent);
+                let steps = self.config.horizons.future_steps;
+                let embedding = prefilled.embedding().to_vec();
+                (fast_fallback(ctx, steps, embedding, timings), Some(e))
+            }
+            Err(e) => return Err(HybridError::Base(e)),
+        };
+        Ok(FastPlan {
+            plan,
+            ms: ms(t.elapsed()),
+            unparsed,
+        })
     }
 
     /// The slow route (`tier`: textual or latent): optionally the fast plan first, then the
@@ -278,8 +330,8 @@ impl HybridPolicy {
         };
         let mut fast = None;
         if eager {
-            let (plan, fast_ms) = self.decode_fast(prefilled)?;
-            timings.decode_fast_ms = Some(fast_ms);
+            let plan = self.decode_fast(ctx, prefilled)?;
+            timings.decode_fast_ms = Some(plan.ms);
             fast = Some(plan);
         }
 
@@ -304,16 +356,13 @@ impl HybridPolicy {
         let fast = match fast {
             Some(plan) => plan,
             None => {
-                let (plan, fast_ms) = self.late_fast_plan(ctx, prefilled, tier)?;
-                timings.decode_fast_ms = Some(fast_ms);
+                let plan = self.late_fast_plan(ctx, prefilled, tier)?;
+                timings.decode_fast_ms = Some(plan.ms);
                 plan
             }
         };
-        let fallback = Fallback {
-            reason,
-            detail: error.to_string(),
-        };
-        Ok((fast, Some(fallback)))
+        let fallback = fallback_of(&fast, Some((reason, &error)));
+        Ok((fast.plan, fallback))
     }
 
     /// The fast plan after a failed slow attempt. With a reasoner or the latent student the
@@ -329,12 +378,15 @@ impl HybridPolicy {
         tier: Tier,
     ) -> Result<FastPlan, HybridError> {
         if self.slow_path == SlowPath::Reasoner || tier == Tier::Latent {
-            return self.decode_fast(prefilled);
+            return self.decode_fast(ctx, prefilled);
         }
         let t = Instant::now();
         let mut fresh = self.base.prefill(ctx).map_err(HybridError::Base)?;
-        let (plan, _) = self.decode_fast(fresh.as_mut())?;
-        Ok((plan, ms(t.elapsed())))
+        let plan = self.decode_fast(ctx, fresh.as_mut())?;
+        Ok(FastPlan {
+            ms: ms(t.elapsed()),
+            ..plan
+        })
     }
 
     fn slow_call(

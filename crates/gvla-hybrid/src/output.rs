@@ -69,7 +69,8 @@ impl SlowPath {
     }
 }
 
-/// Why a slow (or latent) decision came back with the fast plan instead.
+/// Why a decision came back with a fallback plan: a slow (or latent) decision with the fast
+/// plan, or any decision with the constant-velocity plan where the fast text did not parse.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FallbackReason {
@@ -79,13 +80,18 @@ pub enum FallbackReason {
     Unparseable,
     /// The slow path failed for another reason (model error); the detail says which.
     SlowError,
+    /// The fast output did not parse either: the plan is the constant-velocity
+    /// extrapolation of the history (`gvla_policy::fast_fallback`); the detail gives the
+    /// fast error (after the slow one where the slow path ran).
+    FastUnparseable,
 }
 
 impl FallbackReason {
-    pub const ALL: [FallbackReason; 3] = [
+    pub const ALL: [FallbackReason; 4] = [
         FallbackReason::DeadlineExceeded,
         FallbackReason::Unparseable,
         FallbackReason::SlowError,
+        FallbackReason::FastUnparseable,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -93,6 +99,7 @@ impl FallbackReason {
             FallbackReason::DeadlineExceeded => "deadline_exceeded",
             FallbackReason::Unparseable => "unparseable",
             FallbackReason::SlowError => "slow_error",
+            FallbackReason::FastUnparseable => "fast_unparseable",
         }
     }
 }

@@ -110,6 +110,7 @@ fn unparseable_slow_text_falls_back_to_the_exact_fast_plan() {
                 max_reasoning_tokens: 0,
                 ..DecodeOptions::default()
             },
+            ..HybridConfig::default()
         };
         let h = shared(config);
         let mut fallbacks = 0;

@@ -130,6 +130,30 @@ pub fn constant_velocity(history: &[Waypoint], steps: usize) -> Vec<Waypoint> {
         .collect()
 }
 
+/// THE fast-fallback rule, the floor under `gvla_core::slow_or_fallback`: a fast output
+/// that does not parse (`PolicyError::Unparseable`, e.g. a checkpoint not fine-tuned for the
+/// driving text contract) has no plan of its own, so the decision takes the
+/// constant-velocity extrapolation of its history over `steps` waypoints. `embedding` stays
+/// the policy's h_last^(L) of the same prefill (the governor still scores the policy) and
+/// `timings` are the failed attempt's. Scoring applies it to the base columns
+/// (`base_parsed = false`), the hybrid runtime to its fast plan (`fast_unparseable`).
+pub fn fast_fallback(
+    ctx: &Context,
+    steps: usize,
+    embedding: Vec<f32>,
+    timings: StageTimings,
+) -> PlanOutput {
+    let waypoints = constant_velocity(ctx.history(), steps);
+    PlanOutput {
+        mode: Mode::Fast,
+        tokens: TokenCounts::default(),
+        waypoints,
+        reasoning: None,
+        embedding,
+        timings,
+    }
+}
+
 impl Policy for ConstantVelocity {
     fn info(&self) -> PolicyInfo {
         PolicyInfo {

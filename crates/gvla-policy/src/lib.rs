@@ -18,7 +18,9 @@ pub use api::{
     BatchPlan, DecodeOptions, Mode, PlanOutput, Policy, PolicyError, PolicyInfo, Prefilled,
     StageTimings, TokenCounts,
 };
-pub use baselines::{constant_velocity, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel};
+pub use baselines::{
+    constant_velocity, fast_fallback, ConstantVelocity, MeanTrajectory, MeanTrajectoryModel,
+};
 pub use bench::{bench_latency, bench_train, LatencyBench, ModeLatency, TrainBench};
 pub use inputs::{batch_tensors, prepare, Prepared};
 pub use latent::bench::{bench_tiers, eval_tiers, TierAde, TierAdeRow, TierLatency};

@@ -78,6 +78,10 @@ pub struct Args {
     /// Cap on chain-of-thought tokens of a slow decision.
     #[arg(long, default_value_t = 96)]
     pub max_reasoning_tokens: usize,
+    /// Single calls per mode timed for the latency model of batched rows (after one
+    /// warm-up call); with `--batch 1` every row carries its own measured times instead.
+    #[arg(long, default_value_t = 12, value_parser = crate::bounds::size(0, 10_000))]
+    pub calibration_calls: usize,
     /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
@@ -120,6 +124,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         mode,
         batch: args.batch,
         shard_size: args.shard_size,
+        calibration_calls: args.calibration_calls,
         ..ScoreOptions::default()
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;
@@ -262,21 +267,30 @@ fn write_table(
         std::fs::remove_dir_all(&parts).with_context(|| format!("removing {}", parts.display()))?;
     }
     println!("{}", serde_json::to_string_pretty(summary)?);
-    report_parse_rate(summary.slow_parse_rate);
+    report_parse_rate("fast", summary.fast_parse_rate, "the constant-velocity plan of the \
+         history (the fast-fallback rule), so their base columns measure that extrapolation, not the \
+         policy (its embedding is still the policy's h_last)");
+    report_parse_rate(
+        "slow",
+        summary.slow_parse_rate,
+        "the base plan, so their slow columns \
+         measure the fallback, not the reasoner",
+    );
     Ok(())
 }
 
-/// Below this share of parsed slow outputs the slow columns mostly hold the fallback.
+/// Below this share of parsed outputs a mode's columns mostly hold its fallback.
 const MIN_PARSE_RATE: f64 = 0.9;
 
-/// Prints the slow policy's parse rate; warns loudly (log and stderr) below 90%.
-fn report_parse_rate(rate: Option<f64>) {
+/// Prints one mode's parse rate; warns loudly (log and stderr) below 90%, saying what the
+/// other rows hold instead (`instead`).
+fn report_parse_rate(mode: &str, rate: Option<f64>, instead: &str) {
     let Some(rate) = rate else { return };
-    println!("slow outputs parsed: {:.1}%", rate * 100.0);
+    println!("{mode} outputs parsed: {:.1}%", rate * 100.0);
     if rate < MIN_PARSE_RATE {
         let msg = format!(
-            "only {:.1}% of the slow policy's outputs parsed (< {:.0}%): the other rows fall back \
-             to the base plan, so their slow columns measure the fallback, not the reasoner",
+            "only {:.1}% of the {mode} outputs parsed (< {:.0}%): the other rows fall back to \
+             {instead}",
             rate * 100.0,
             MIN_PARSE_RATE * 100.0
         );

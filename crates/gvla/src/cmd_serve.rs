@@ -170,6 +170,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             max_reasoning_tokens: args.max_reasoning_tokens,
             ..DecodeOptions::default()
         },
+        // The horizons the service parses requests with (`open_policy`'s).
+        horizons: ServerConfig::default().horizons,
     };
     if let Some(out) = &args.write_requests {
         return write_requests(&args, out);

@@ -34,7 +34,7 @@ enum Kind {
 }
 
 /// Every column the contract names, with its type; other columns are dropped (ignored).
-const COLUMNS: [(&str, Kind); 20] = [
+const COLUMNS: [(&str, Kind); 21] = [
     ("decision_id", Kind::Str),
     ("scene_id", Kind::Str),
     ("region", Kind::Str),
@@ -50,6 +50,7 @@ const COLUMNS: [(&str, Kind); 20] = [
     ("reasoning", Kind::Str),
     ("event", Kind::Str),
     ("slow_parsed", Kind::Bool),
+    ("base_parsed", Kind::Bool),
     ("latent_ade", Kind::F64),
     ("latent_latency_ms", Kind::F64),
     ("latent_waypoints", Kind::F64List),

@@ -20,6 +20,7 @@
 //! | `reasoning`       | utf8                  | yes   | the slow policy's chain of thought |
 //! | `event`           | utf8                  | yes   | generator event tag (reports only, never a router input) |
 //! | `slow_parsed`     | bool                  | yes   | whether the slow output parsed; false: the slow columns hold the fallback to the base plan; null where the slow policy never ran |
+//! | `base_parsed`     | bool                  | yes   | whether the fast output parsed; false: the base columns hold the constant-velocity fallback (`base_ade` its ADE, `embedding` still the policy's h_last); null where the scorer predates the flag |
 //! | `latent_ade`      | float64               | yes   | ADE of the latent tier π_z (issue 11), metres; null where it never ran |
 //! | `latent_latency_ms` | float64             | yes   | wall time of a complete latent call (prefill, M latent steps, one parallel readout), ms |
 //! | `latent_waypoints` | list<float64>        | yes   | the latent plan, same layout as `base_waypoints` |
@@ -93,6 +94,11 @@ pub struct ScoredDecision {
     /// policy never ran (or the table predates the column).
     #[serde(default)]
     pub slow_parsed: Option<bool>,
+    /// Whether the fast output parsed: `Some(false)` means the base plan is the
+    /// constant-velocity fallback of a fast text that broke the contract (the embedding is
+    /// still the policy's h_last); `None` in tables that predate the column.
+    #[serde(default)]
+    pub base_parsed: Option<bool>,
     /// ADE of the latent tier π_z, metres; `None` where it never ran (or an older table).
     #[serde(default)]
     pub latent_ade: Option<f64>,
@@ -126,8 +132,18 @@ impl ScoredDecision {
 /// Share of `rows` whose slow output parsed, over the rows where the slow policy ran
 /// (`slow_parsed` is set); `None` where no row carries the flag (e.g. an older table).
 pub fn slow_parse_rate(rows: &[ScoredDecision]) -> Option<f64> {
+    parse_rate(rows.iter().map(|r| r.slow_parsed))
+}
+
+/// Share of `rows` whose fast output parsed, over the rows that carry `base_parsed`;
+/// `None` where none does (an older table).
+pub fn fast_parse_rate(rows: &[ScoredDecision]) -> Option<f64> {
+    parse_rate(rows.iter().map(|r| r.base_parsed))
+}
+
+fn parse_rate(flags: impl Iterator<Item = Option<bool>>) -> Option<f64> {
     let (mut ran, mut parsed) = (0usize, 0usize);
-    for p in rows.iter().filter_map(|r| r.slow_parsed) {
+    for p in flags.flatten() {
         ran += 1;
         parsed += usize::from(p);
     }

@@ -135,6 +135,7 @@ struct Columns<'a> {
     reasoning: Option<StrCol<'a>>,
     event: Option<StrCol<'a>>,
     slow_parsed: Option<BoolCol<'a>>,
+    base_parsed: Option<BoolCol<'a>>,
     latent: Latent<'a>,
 }
 
@@ -244,6 +245,9 @@ impl<'a> Columns<'a> {
             slow_parsed: opt("slow_parsed")
                 .then(|| get(path, b, "slow_parsed").and_then(|a| bool_of(path, a, "slow_parsed")))
                 .transpose()?,
+            base_parsed: opt("base_parsed")
+                .then(|| get(path, b, "base_parsed").and_then(|a| bool_of(path, a, "base_parsed")))
+                .transpose()?,
             latent: Latent::parse(path, b)?,
         })
     }
@@ -304,6 +308,9 @@ impl<'a> Columns<'a> {
                     .and_then(|a| (!a.is_null(i)).then(|| a.value(i).to_string())),
                 slow_parsed: self
                     .slow_parsed
+                    .and_then(|a| (!a.is_null(i)).then(|| a.value(i))),
+                base_parsed: self
+                    .base_parsed
                     .and_then(|a| (!a.is_null(i)).then(|| a.value(i))),
                 ..ScoredDecision::default()
             });

@@ -27,6 +27,7 @@ pub(super) fn row(i: usize, d: usize) -> ScoredDecision {
         reasoning: (i == 2).then(|| "a pedestrian steps out; yield".into()),
         event: (i == 2).then(|| "pedestrian".into()),
         slow_parsed: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(5)),
+        base_parsed: (i != 3).then_some(i != 4),
         latent_ade: i.is_multiple_of(2).then_some(0.125 * i as f64),
         latent_latency_ms: i.is_multiple_of(2).then_some(12.5),
         latent_waypoints: (i == 2).then(|| vec![Waypoint::new(0.5, -0.25, 0.0); 24]),
@@ -234,13 +235,27 @@ fn slow_parsed_round_trips_and_old_tables_read_as_none() {
     // 3 of the 4 rows where the slow policy ran parsed.
     assert_eq!(slow_parse_rate(&back), Some(0.75));
     assert_eq!(slow_parse_rate(&back[..1]), None);
+    // The fast flag likewise: row 3 carries none, row 4 is the constant-velocity fallback.
+    let fast: Vec<Option<bool>> = back.iter().map(|r| r.base_parsed).collect();
+    assert_eq!(
+        fast,
+        [
+            Some(true),
+            Some(true),
+            Some(true),
+            None,
+            Some(false),
+            Some(true)
+        ]
+    );
+    assert_eq!(fast_parse_rate(&back), Some(0.8));
     // A table written before the column existed: every row reads as None.
     let old = dir.path().join("old.parquet");
     write_raw(&old, raw_cols(vec![vec![1.0], vec![2.0]], vec![1.0, 2.0]));
     assert!(read_scored(&old)
         .unwrap()
         .iter()
-        .all(|r| r.slow_parsed.is_none()));
+        .all(|r| r.slow_parsed.is_none() && r.base_parsed.is_none()));
     // The wrong type is named.
     let bad = dir.path().join("bad.parquet");
     let mut cols = raw_cols(vec![vec![1.0]], vec![1.0]);

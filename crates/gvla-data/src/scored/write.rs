@@ -100,6 +100,22 @@ fn latent_cols(rows: &[ScoredDecision]) -> Vec<(&'static str, ArrayRef, bool)> {
     ]
 }
 
+/// Whether the slow and the fast outputs parsed (`slow_parsed`, `base_parsed`).
+fn parsed_cols(rows: &[ScoredDecision]) -> [(&'static str, ArrayRef, bool); 2] {
+    [
+        (
+            "slow_parsed",
+            bool_col(rows.iter().map(|r| r.slow_parsed)),
+            true,
+        ),
+        (
+            "base_parsed",
+            bool_col(rows.iter().map(|r| r.base_parsed)),
+            true,
+        ),
+    ]
+}
+
 pub(super) fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_schema::ArrowError> {
     let mut cols: Vec<(&'static str, ArrayRef, bool)> = vec![
         (
@@ -168,12 +184,8 @@ pub(super) fn to_batch(rows: &[ScoredDecision]) -> Result<RecordBatch, arrow_sch
             string_col(rows.iter().map(|r| r.event.as_deref())),
             true,
         ),
-        (
-            "slow_parsed",
-            bool_col(rows.iter().map(|r| r.slow_parsed)),
-            true,
-        ),
     ];
+    cols.extend(parsed_cols(rows));
     cols.extend(latent_cols(rows));
     let schema = schema_of(&cols);
     RecordBatch::try_new(schema, cols.into_iter().map(|(_, a, _)| a).collect())

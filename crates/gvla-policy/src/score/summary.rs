@@ -17,6 +17,7 @@ pub(crate) fn finish_summary(rows: &[ScoredDecision], summary: &mut ScoreSummary
     let slow: Vec<f64> = rows.iter().filter_map(|r| r.slow_ade).collect();
     summary.slow_ade_mean = gvla_core::mean(&slow);
     summary.slow_parse_rate = gvla_data::slow_parse_rate(rows);
+    summary.fast_parse_rate = gvla_data::fast_parse_rate(rows);
     long_tail_summary(rows, summary);
 }
 
@@ -52,6 +53,10 @@ pub struct ScoreSummary {
     /// Share of the rows where the slow policy ran whose output parsed (the rest fall back
     /// to the base plan); `None` in fast-only runs.
     pub slow_parse_rate: Option<f64>,
+    /// Share of the rows where the fast policy ran whose output parsed (the rest carry the
+    /// constant-velocity fallback, `gvla_policy::fast_fallback`); `None` in slow-only runs.
+    #[serde(default)]
+    pub fast_parse_rate: Option<f64>,
     /// The table's own long tail: base ADE ≥ its 90th percentile (the oracle's subset).
     pub long_tail_threshold: Option<f64>,
     pub long_tail_n: usize,
