@@ -225,3 +225,25 @@ fn scored_table_with_latent_columns_round_trips_and_an_old_table_loads() {
     )
     .is_err());
 }
+
+/// Table 6's budget-forced teacher (`bench_tiers`' capped row): answer-only writes no word,
+/// the capped teacher at most its cap, then `ACT` and the H waypoints; every call parses,
+/// and a cap of 0 is answer-only (one mechanism).
+#[test]
+fn the_capped_teacher_stops_reasoning_at_its_budget() {
+    let f = fixture();
+    let teacher = gvla_policy::MicroVla::load(&f.reasoner_dir).unwrap();
+    let h = teacher.meta().horizons.future_steps as f64;
+    let (_, s) = student();
+    let opts = DecodeOptions::default();
+    let ctxs = &f.contexts[..3];
+    let zero = gvla_policy::bench_tiers(&teacher, s, ctxs, &opts, 0).unwrap();
+    assert_eq!(zero.teacher_answer_only.generated_tokens, 1.0 + h);
+    assert_eq!(zero.teacher_capped.generated_tokens, 1.0 + h);
+    let two = gvla_policy::bench_tiers(&teacher, s, ctxs, &opts, 2).unwrap();
+    assert_eq!(two.capped_tokens, 2);
+    let n = two.teacher_capped.generated_tokens;
+    assert!(n > 1.0 + h && n <= 3.0 + h, "{n}");
+    assert!(two.teacher_textual.generated_tokens > n);
+    assert_eq!(two.teacher_capped.unparseable, 0);
+}

@@ -134,7 +134,8 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
         .take(a.calls)
         .map(|d| decision_context(d, &h))
         .collect::<Result<Vec<_>, _>>()?;
-    let lat = gvla_policy::bench_tiers(&teacher, &student, &ctxs, &Default::default())?;
+    let m = student.latent_config().latents;
+    let lat = gvla_policy::bench_tiers(&teacher, &student, &ctxs, &Default::default(), m)?;
     let examples = explanations(Some(&teacher), &student, &val, &ctxs, 3);
     let out = serde_json::json!({
         "teacher": teacher.info().name, "student": student.info().name,

@@ -1,7 +1,9 @@
 //! Batched, lock-step autoregressive decoding with a KV cache and a grammar: under l_s a
 //! row writes words until ACT, then exactly H waypoint tokens; under l_b it writes the
 //! waypoint tokens directly. Rows that finish early feed PAD (their outputs are ignored),
-//! so every row sees the same positions as it would alone.
+//! so every row sees the same positions as it would alone. A row that reaches the reasoning
+//! cap without `ACT` breaks the grammar ([`AtCap::Error`]) or, budget-forced, gets `ACT`
+//! there ([`AtCap::ForceAct`]: the teacher capped at a number of textual tokens).
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
 use crate::model::net::{KvCache, MicroVlaNet};
@@ -17,6 +19,15 @@ pub(crate) enum Phase {
     Thought,
     Action,
     Done,
+}
+
+/// What a row does at the reasoning cap (`max_reasoning_tokens`) without having written `ACT`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum AtCap {
+    /// The row broke the grammar: `RowOut::error`, no plan.
+    Error,
+    /// `ACT` is forced in place of the next word, and the row goes on to its waypoints.
+    ForceAct,
 }
 
 /// What one row generated.
@@ -70,6 +81,19 @@ pub(crate) fn decode_rows(
     steps: usize,
     opts: &DecodeOptions,
 ) -> Result<Vec<RowOut>, PolicyError> {
+    decode_rows_at_cap(net, tok, cache, hidden, (start, AtCap::Error), steps, opts)
+}
+
+/// [`decode_rows`] with the reasoning cap's rule given: `(start, at_cap)`.
+pub(crate) fn decode_rows_at_cap(
+    net: &MicroVlaNet,
+    tok: &Tokenizer,
+    cache: &mut KvCache,
+    hidden: Tensor,
+    (start, at_cap): (Phase, AtCap),
+    steps: usize,
+    opts: &DecodeOptions,
+) -> Result<Vec<RowOut>, PolicyError> {
     let b = hidden.dim(0).map_err(model_err)?;
     let mut phase = vec![start; b];
     let mut out = vec![RowOut::default(); b];
@@ -104,6 +128,9 @@ pub(crate) fn decode_rows(
                     let t = pick(&rows[i], &thought_allowed, opts.temperature, &mut rngs[i]);
                     next[i] = t;
                     if t == ACT {
+                        phase[i] = Phase::Action;
+                    } else if out[i].thought.len() >= cap && at_cap == AtCap::ForceAct {
+                        next[i] = ACT;
                         phase[i] = Phase::Action;
                     } else if out[i].thought.len() >= cap {
                         out[i].error = Some(format!("no end of reasoning within {cap} tokens"));
