@@ -112,6 +112,13 @@ pub struct LatentTrainConfig {
     pub verb_weight: f64,
     /// Epochs of V_ψ alone after the student, on its final (frozen) latents.
     pub verb_epochs: usize,
+    /// Weight λ_p of L_verb's preference term (Eq. 4: τ⁺ over τ⁻ under the frozen V_ψ);
+    /// 0 = off. Where on, the student's last [`Self::pref_epochs`] epochs freeze V_ψ and
+    /// replace its LM loss by this term (the supplement's §B.2 schedule: 1 500 of 4 500
+    /// iterations).
+    pub pref_weight: f64,
+    /// β of the preference term (on length-normalised log-likelihoods).
+    pub pref_beta: f64,
 }
 
 impl Default for LatentTrainConfig {
@@ -137,6 +144,18 @@ impl LatentTrainConfig {
             verbalizer: Some(VerbalizerConfig::default()),
             verb_weight: 0.1,
             verb_epochs: 4,
+            pref_weight: 0.0,
+            pref_beta: 2.0,
+        }
+    }
+
+    /// Epochs of the preference phase at the end of the student's training: a third of
+    /// them (at least one) where the term is on and there is a verbalizer, else none.
+    pub fn pref_epochs(&self) -> usize {
+        if self.pref_weight > 0.0 && self.verbalizer.is_some() {
+            (self.train.epochs as f64 / 3.0).round().max(1.0) as usize
+        } else {
+            0
         }
     }
 

@@ -44,12 +44,19 @@ impl<'a> Optim<'a> {
         self.student.step
     }
 
-    /// One update of every group from one backward pass (each clipped on its own norm).
-    pub fn step(&mut self, grads: &GradStore, lr: f64, clip: f64) -> Result<(), PolicyError> {
+    /// One update from one backward pass (each group clipped on its own norm): the
+    /// student's group, and V_ψ's where `verb` (false: V_ψ frozen, the preference phase).
+    pub fn step(
+        &mut self,
+        grads: &GradStore,
+        lr: f64,
+        clip: f64,
+        verb: bool,
+    ) -> Result<(), PolicyError> {
         self.student
             .step(self.params, grads, lr, clip)
             .map_err(model_err)?;
-        if let Some((p, o)) = &mut self.verb {
+        if let (true, Some((p, o))) = (verb, &mut self.verb) {
             o.step(p, grads, lr, clip).map_err(model_err)?;
         }
         Ok(())

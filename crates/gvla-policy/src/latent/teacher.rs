@@ -2,7 +2,8 @@
 //! teacher rollouts by ADE (rollout 0 greedy, the others sampled; no GRPO update of the
 //! teacher: Eq. 3's τ⁺ without Eq. 1) — and the teacher's final hidden state at `ACT` (its
 //! `<answer>` token) on τ⁺, teacher-forced. A decision where no rollout parsed takes the
-//! labeller's chain of thought as τ⁺ (what the teacher was trained on).
+//! labeller's chain of thought as τ⁺ (what the teacher was trained on). τ⁻ is the worst
+//! parsed rollout by ADE, where it is worse than τ⁺ (L_verb's preference term).
 
 use crate::api::{model_err, DecodeOptions, Mode, PolicyError};
 use crate::inputs::Prepared;
@@ -21,6 +22,8 @@ pub(crate) struct TeacherTargets {
     pub answer: Vec<Vec<f32>>,
     /// τ⁺'s chain of thought, per decision (the verbalizer's target).
     pub cot: Vec<String>,
+    /// τ⁻'s chain of thought, where a parsed rollout has a higher ADE than τ⁺.
+    pub cot_neg: Vec<Option<String>>,
     pub stats: TeacherStats,
 }
 
@@ -36,19 +39,32 @@ pub struct TeacherStats {
     /// Mean ADE of the greedy rollout where it parsed, and on how many decisions.
     pub greedy_ade: Option<f64>,
     pub greedy_parsed: usize,
+    /// Decisions with a τ⁻ (a parsed rollout worse than τ⁺), and τ⁻'s mean plan ADE.
+    #[serde(default)]
+    pub with_negative: usize,
+    #[serde(default)]
+    pub worst_ade: Option<f64>,
 }
 
 /// A row's best rollout so far: its ADE and its thought tokens.
 type Best = Option<(f64, Vec<u32>)>;
 
-/// Rollouts of one chunk: the best per row, and the greedy rollout's ADE.
+/// Rollouts of one chunk, per row.
+struct Rollouts {
+    best: Vec<Best>,
+    worst: Vec<Best>,
+    greedy: Vec<Option<f64>>,
+}
+
+/// Rollouts of one chunk: the best and worst per row, and the greedy rollout's ADE.
 fn best_rollouts(
     teacher: &MicroVla,
     refs: &[&Prepared],
     future: &[Vec<Waypoint>],
     cfg: &LatentTrainConfig,
-) -> Result<(Vec<Best>, Vec<Option<f64>>), PolicyError> {
+) -> Result<Rollouts, PolicyError> {
     let mut best: Vec<Best> = vec![None; refs.len()];
+    let mut worst: Vec<Best> = vec![None; refs.len()];
     let mut greedy = vec![None; refs.len()];
     for n in 0..cfg.rollouts.max(1) {
         let opts = DecodeOptions {
@@ -71,9 +87,16 @@ fn best_rollouts(
             if best[i].as_ref().is_none_or(|(b, _)| a < *b) {
                 best[i] = Some((a, row.thought.clone()));
             }
+            if worst[i].as_ref().is_none_or(|(w, _)| a > *w) {
+                worst[i] = Some((a, row.thought.clone()));
+            }
         }
     }
-    Ok((best, greedy))
+    Ok(Rollouts {
+        best,
+        worst,
+        greedy,
+    })
 }
 
 /// The teacher's final hidden state at `ACT` after each thought, teacher-forced `[d]` each.
@@ -127,23 +150,39 @@ pub(crate) fn teacher_targets(
     let mut out = TeacherTargets {
         answer: Vec::with_capacity(decisions.len()),
         cot: Vec::with_capacity(decisions.len()),
+        cot_neg: Vec::with_capacity(decisions.len()),
         stats: TeacherStats {
             rollouts: cfg.rollouts.max(1),
             decisions: decisions.len(),
             ..TeacherStats::default()
         },
     };
-    let (mut best_sum, mut greedy_sum) = (0.0, 0.0);
+    let (mut best_sum, mut greedy_sum, mut worst_sum) = (0.0, 0.0, 0.0);
     let idx: Vec<usize> = (0..decisions.len()).collect();
     for chunk in idx.chunks(64) {
         let refs: Vec<&Prepared> = chunk.iter().map(|&i| &items[i]).collect();
         let future: Vec<Vec<Waypoint>> =
             chunk.iter().map(|&i| decisions[i].future.clone()).collect();
-        let (best, greedy) = best_rollouts(teacher, &refs, &future, cfg)?;
+        let Rollouts {
+            best,
+            worst,
+            greedy,
+        } = best_rollouts(teacher, &refs, &future, cfg)?;
         let mut thoughts = Vec::with_capacity(chunk.len());
         for g in greedy.iter().flatten() {
             out.stats.greedy_parsed += 1;
             greedy_sum += g;
+        }
+        for (b, w) in best.iter().zip(worst) {
+            let neg = match (b, w) {
+                (Some((ab, _)), Some((aw, t))) if aw > *ab => {
+                    out.stats.with_negative += 1;
+                    worst_sum += aw;
+                    Some(teacher.tok.decode_text(&t).unwrap_or_default())
+                }
+                _ => None,
+            };
+            out.cot_neg.push(neg);
         }
         for (&i, b) in chunk.iter().zip(best) {
             match b {
@@ -167,6 +206,9 @@ pub(crate) fn teacher_targets(
     let n = out.stats.from_rollouts;
     if n > 0 {
         out.stats.best_ade = Some(best_sum / n as f64);
+    }
+    if out.stats.with_negative > 0 {
+        out.stats.worst_ade = Some(worst_sum / out.stats.with_negative as f64);
     }
     let g = out.stats.greedy_parsed;
     if g > 0 {

@@ -1,6 +1,7 @@
 //! `train_latent`: the student π_z distilled from the textual reasoner (Algorithm 1 without
-//! the teacher's GRPO update and without L_verb's preference term): initialised from the
-//! teacher's weights, trained on L_ans + λ_d·L_distill + λ_v·L_lm, where
+//! the teacher's GRPO update): initialised from the teacher's weights, trained on
+//! L_ans + λ_d·L_distill + λ_v·L_lm, then (where `pref_weight` > 0) for its last
+//! `pref_epochs()` epochs on L_ans + λ_d·L_distill + λ_p·L_pref with V_ψ frozen, where
 //!
 //! - **L_ans** is the mean Euclidean waypoint error in metres of the parallel readout
 //!   (the ADE itself, smoothed at 0),
@@ -8,7 +9,10 @@
 //!   state at `ACT` (after its M latents) and the teacher's at `ACT` on τ⁺ (`teacher`), and
 //! - **L_lm** is the verbalizer's language-modelling loss on τ⁺ given the latents (the
 //!   supplement's warm-up of V_ψ; its gradient also shapes the latents). V_ψ then trains
-//!   alone on the final, frozen latents (`optim::fit_verbalizer`).
+//!   alone on the final, frozen latents (`optim::fit_verbalizer`);
+//! - **L_pref** is L_verb's preference term (Eq. 4, `Verbalizer::preference_loss`): τ⁺ over
+//!   τ⁻ (the best / worst parsed rollout by ADE) under the frozen V_ψ, on the decisions that
+//!   have a τ⁻; only the student moves.
 //!
 //! Seeded (init of the tier's parameters, batch order, rollouts) and deterministic.
 
@@ -46,9 +50,13 @@ pub struct LatentEpoch {
     /// Mean L_ans (metres) and L_distill over the epoch's batches.
     pub loss_ans: f64,
     pub loss_distill: f64,
-    /// Mean LM loss of the verbalizer on τ⁺ (0 without one).
+    /// Mean LM loss of the verbalizer on τ⁺ (0 without one); in a preference epoch, the
+    /// mean preference term L_pref instead.
     #[serde(default)]
     pub loss_verb: f64,
+    /// Whether this epoch was of the preference phase (V_ψ frozen, L_pref).
+    #[serde(default)]
+    pub preference: bool,
     /// Latent-tier validation ADE, metres.
     pub val_ade: f64,
     pub seconds: f64,
@@ -154,15 +162,45 @@ struct Epoch<'a> {
     items: &'a [Prepared],
     future: &'a [Vec<Waypoint>],
     answer: &'a [Vec<f32>],
-    /// V_ψ (where trained) and τ⁺'s word tokens per decision, its target.
+    /// V_ψ (where trained) and τ⁺'s word tokens per decision, its target; τ⁻'s where
+    /// a decision has one (the preference term's).
     verb: Option<&'a Verbalizer>,
     texts: &'a [Vec<u32>],
+    neg_texts: &'a [Option<Vec<u32>>],
     cfg: &'a LatentTrainConfig,
     total_steps: usize,
 }
 
-/// L_ans, L_distill and V_ψ's LM loss (zero without one) of one batch, graph kept.
-fn batch_loss(e: &Epoch<'_>, idx: &[usize]) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
+/// The preference term over the rows of `idx` that have a τ⁻ (zero where none does).
+fn pref_loss(
+    e: &Epoch<'_>,
+    v: &Verbalizer,
+    z: &Tensor,
+    idx: &[usize],
+) -> candle_core::Result<Tensor> {
+    let rows: Vec<usize> = (0..idx.len())
+        .filter(|&j| e.neg_texts[idx[j]].is_some())
+        .collect();
+    if rows.is_empty() {
+        return Tensor::new(0f32, &Device::Cpu);
+    }
+    let sel: Vec<u32> = rows.iter().map(|&j| j as u32).collect();
+    let z = z.index_select(&Tensor::from_vec(sel, rows.len(), &Device::Cpu)?, 0)?;
+    let pos: Vec<Vec<u32>> = rows.iter().map(|&j| e.texts[idx[j]].clone()).collect();
+    let neg: Vec<Vec<u32>> = rows
+        .iter()
+        .map(|&j| e.neg_texts[idx[j]].clone().unwrap_or_default())
+        .collect();
+    v.preference_loss(&z, &pos, &neg, e.cfg.pref_beta)
+}
+
+/// L_ans, L_distill and V_ψ's LM loss (zero without one; the preference term where `pref`)
+/// of one batch, graph kept.
+fn batch_loss(
+    e: &Epoch<'_>,
+    idx: &[usize],
+    pref: bool,
+) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
     let refs: Vec<&Prepared> = idx.iter().map(|&i| &e.items[i]).collect();
     let (b, k) = (idx.len(), e.lnet.cfg.queries);
     let (patches, history) = batch_tensors(&refs, e.lnet.net.config(), &Device::Cpu)?;
@@ -185,6 +223,7 @@ fn batch_loss(e: &Epoch<'_>, idx: &[usize]) -> candle_core::Result<(Tensor, Tens
     let target = Tensor::from_vec(target, (b, d), &Device::Cpu)?;
     let l_distill = (r.answer - target)?.sqr()?.mean_all()?;
     let l_verb = match e.verb {
+        Some(v) if pref => pref_loss(e, v, &z, idx)?,
         Some(v) => {
             let texts: Vec<Vec<u32>> = idx.iter().map(|&i| e.texts[i].clone()).collect();
             v.lm_loss(&z, &texts)?
@@ -202,11 +241,11 @@ struct EpochLoss {
     seen: usize,
 }
 
-/// One pass in this epoch's seeded order.
+/// One pass in this epoch's seeded order (`pref`: of the preference phase, V_ψ frozen).
 fn train_epoch(
     e: &Epoch<'_>,
     opt: &mut Optim<'_>,
-    epoch: usize,
+    (epoch, pref): (usize, bool),
     progress: &dyn Progress,
 ) -> Result<EpochLoss, PolicyError> {
     let t = &e.cfg.train;
@@ -221,13 +260,18 @@ fn train_epoch(
     );
     let (mut sa, mut sd, mut sv, mut seen) = (0.0, 0.0, 0.0, 0usize);
     for idx in order.chunks(bs) {
-        let (la, ld, lv) = batch_loss(e, idx).map_err(model_err)?;
+        let (la, ld, lv) = batch_loss(e, idx, pref).map_err(model_err)?;
         let f = |r: candle_core::Result<Tensor>| r.map_err(model_err);
         let loss = f(&la + f(&ld * e.cfg.distill_weight)?)?;
-        let loss = f(&loss + f(&lv * e.cfg.verb_weight)?)?;
+        let lambda_v = if pref {
+            e.cfg.pref_weight
+        } else {
+            e.cfg.verb_weight
+        };
+        let loss = f(&loss + f(&lv * lambda_v)?)?;
         let grads = loss.backward().map_err(model_err)?;
         let lr = t.lr_at(opt.steps(), e.total_steps);
-        opt.step(&grads, lr, t.grad_clip)?;
+        opt.step(&grads, lr, t.grad_clip, !pref)?;
         let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from).map_err(model_err);
         let (a, d, v) = (scalar(&la)?, scalar(&ld)?, scalar(&lv)?);
         sa += a * idx.len() as f64;
@@ -326,6 +370,17 @@ fn verbalizer_parse_rate(s: &LatentVla, items: &[Prepared]) -> Result<Option<f64
     Ok(Some(ok as f64 / items.len() as f64))
 }
 
+/// τ⁺'s and (where there is one) τ⁻'s word tokens per decision.
+type Texts = (Vec<Vec<u32>>, Vec<Option<Vec<u32>>>);
+
+fn encode_targets(teacher: &MicroVla, t: &crate::latent::teacher::TeacherTargets) -> Texts {
+    let enc = |c: &String| teacher.tok.encode_text(c);
+    (
+        t.cot.iter().map(enc).collect(),
+        t.cot_neg.iter().map(|c| c.as_ref().map(enc)).collect(),
+    )
+}
+
 /// The teacher, checked to be a trained reasoner.
 fn load_teacher(dir: &Path) -> Result<MicroVla, PolicyError> {
     let t = MicroVla::load(dir)?;
@@ -376,11 +431,7 @@ pub fn train_latent(
     lcfg.validate(&model).map_err(PolicyError::Input)?;
     let targets = teacher_targets(&teacher, train, items, cfg, labeller, progress)?;
     tracing::info!(stats = ?targets.stats, "tau+ of the training decisions");
-    let texts: Vec<Vec<u32>> = targets
-        .cot
-        .iter()
-        .map(|c| teacher.tok.encode_text(c))
-        .collect();
+    let (texts, neg_texts) = encode_targets(&teacher, &targets);
     let params = init_params(teacher_dir, &model, &lcfg, tc.seed)?;
     let mut report = LatentTrainReport {
         latents: lcfg.latents,
@@ -406,6 +457,7 @@ pub fn train_latent(
         answer: &targets.answer,
         verb: student.verb.as_ref(),
         texts: &texts,
+        neg_texts: &neg_texts,
         cfg,
         total_steps: items.len().div_ceil(tc.batch_size.max(1)) * tc.epochs,
     };
@@ -428,9 +480,11 @@ fn fit(
     progress: &dyn Progress,
 ) -> Result<(), PolicyError> {
     let tc = &e.cfg.train;
+    let pref_from = tc.epochs.saturating_sub(e.cfg.pref_epochs());
     for epoch in 0..tc.epochs {
         let t = Instant::now();
-        let l = train_epoch(e, opt, epoch, progress)?;
+        let pref = epoch >= pref_from && e.cfg.pref_epochs() > 0;
+        let l = train_epoch(e, opt, (epoch, pref), progress)?;
         let train_s = t.elapsed().as_secs_f64();
         let val_ade = latent_val_ade(student, &data.val_items, &data.val_future)?;
         tracing::info!(
@@ -447,6 +501,7 @@ fn fit(
             loss_ans: l.ans,
             loss_distill: l.distill,
             loss_verb: l.verb,
+            preference: pref,
             val_ade,
             seconds: t.elapsed().as_secs_f64(),
             samples_per_s: l.seen as f64 / train_s.max(1e-9),

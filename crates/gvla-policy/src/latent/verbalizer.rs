@@ -1,13 +1,15 @@
 //! The verbalizer V_ψ: a small decoder that **cross-attends** to the student's M latents
 //! and writes a chain of thought in the teacher's vocabulary (`SLOW` starts it, `ACT` ends
 //! it). Trained with language modelling on τ⁺ (the warm-up phase of the supplement's
-//! §B.2; the preference term of L_verb, τ⁺ over τ⁻, is not built). It is off the action
-//! path: a latent decision never waits for it; people read its text (`LatentVla::explain`).
+//! §B.2); then, frozen, it scores L_verb's preference term (τ⁺ over τ⁻,
+//! [`Verbalizer::preference_loss`]) whose gradient trains the student's latents. It is off
+//! the action path: a latent decision never waits for it; people read its text
+//! (`LatentVla::explain`).
 //!
 //! Each layer: causal self-attention over the words so far, cross-attention from them to
 //! the projected latents, GELU MLP (pre-LN, no biases, the backbone's fused ops).
 
-use crate::model::net::{causal_mask, weighted_cross_entropy};
+use crate::model::net::{causal_mask, token_nll};
 use crate::model::ops::{layer_norm, softmax_last_dim};
 use crate::model::params::Params;
 use crate::tokens::tokenizer::{Tokenizer, ACT, PAD, SLOW};
@@ -208,6 +210,37 @@ impl Verbalizer {
     /// Language-modelling loss of V_ψ on each row's chain of thought (word tokens) given its
     /// latents `z [B, M, d_z]`: inputs `SLOW w_1 … w_n`, targets `w_1 … w_n ACT`.
     pub fn lm_loss(&self, z: &Tensor, texts: &[Vec<u32>]) -> Result<Tensor> {
+        let (nll, w) = self.token_nll(z, texts)?;
+        (nll * &w)?.sum_all()?.broadcast_div(&w.sum_all()?)
+    }
+
+    /// Mean per-token log-likelihood `[B]` of each row's text given its latents (the
+    /// length-normalised log V_ψ(τ | z) of the preference term).
+    pub fn text_logprob(&self, z: &Tensor, texts: &[Vec<u32>]) -> Result<Tensor> {
+        let (nll, w) = self.token_nll(z, texts)?;
+        let n = w.sum(1)?;
+        (nll * &w)?.sum(1)?.neg()?.broadcast_div(&n)
+    }
+
+    /// L_verb's preference term (Eq. 4, V_ψ frozen by the caller): −log σ(β·(log V_ψ(τ⁺|z)
+    /// − log V_ψ(τ⁻|z))), length-normalised log-likelihoods, mean over the rows; its
+    /// gradient moves the latents `z` toward what explains the better rollout.
+    pub fn preference_loss(
+        &self,
+        z: &Tensor,
+        pos: &[Vec<u32>],
+        neg: &[Vec<u32>],
+        beta: f64,
+    ) -> Result<Tensor> {
+        let margin = ((self.text_logprob(z, pos)? - self.text_logprob(z, neg)?)? * beta)?;
+        // −log σ(x) = softplus(−x) = relu(−x) + log(1 + e^{−|x|}), stable for any x.
+        let x = margin.neg()?;
+        let soft = (x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        soft.mean_all()
+    }
+
+    /// Per-token NLL `[B, T]` of each row's text (targets `w_1 … w_n ACT`) and its mask.
+    fn token_nll(&self, z: &Tensor, texts: &[Vec<u32>]) -> Result<(Tensor, Tensor)> {
         let cap = self.cfg.max_tokens;
         let len = texts
             .iter()
@@ -236,8 +269,8 @@ impl Verbalizer {
         let h = self.hidden(z, &inp)?.reshape((b * len, self.cfg.d_model))?;
         let logits = h.matmul(&self.tok.t()?)?;
         let tgt = Tensor::from_vec(tgt, b * len, &Device::Cpu)?;
-        let w = Tensor::from_vec(w, b * len, &Device::Cpu)?;
-        weighted_cross_entropy(&logits, &tgt, &w)
+        let w = Tensor::from_vec(w, (b, len), &Device::Cpu)?;
+        Ok((token_nll(&logits, &tgt)?.reshape((b, len))?, w))
     }
 
     /// Greedy text for each row of `z [B, M, d_z]`: words until `ACT`. `Err(text so far)`
@@ -302,4 +335,66 @@ fn best_of(logits: &[f32], cands: impl Iterator<Item = u32>) -> u32 {
         }
     }
     best.1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    /// A random V_ψ over 12 tokens and latents z [2, 3, 8] as a variable.
+    fn tiny() -> (Verbalizer, Var) {
+        let cfg = VerbalizerConfig {
+            d_model: 16,
+            n_layers: 1,
+            n_heads: 2,
+            max_tokens: 8,
+        };
+        let p = Params::init(&cfg.param_specs(8, 3, 12), 7, &Device::Cpu).unwrap();
+        let v = Verbalizer::new(&cfg, &p).unwrap();
+        let z =
+            Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 8), &Device::Cpu).unwrap()).unwrap();
+        (v, z)
+    }
+
+    /// The preference term's gradient reaches the latents and matches finite differences,
+    /// and a step against it lowers the loss (V_ψ frozen: only z moves).
+    #[test]
+    fn preference_gradient_matches_finite_differences_and_descends() {
+        let (v, z) = tiny();
+        let pos = vec![vec![5, 6, 7], vec![8, 9]];
+        let neg = vec![vec![10, 11], vec![6, 6, 5, 11]];
+        let loss = |z: &Tensor| {
+            v.preference_loss(z, &pos, &neg, 2.0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap() as f64
+        };
+        let l0 = v.preference_loss(z.as_tensor(), &pos, &neg, 2.0).unwrap();
+        let g = l0.backward().unwrap();
+        let gz = g.get(z.as_tensor()).unwrap();
+        let gv: Vec<f32> = gz.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(gv.iter().any(|x| x.abs() > 1e-6), "no gradient reaches z");
+        let flat: Vec<f32> = z.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let at = |k: usize, e: f32| {
+            let mut f = flat.clone();
+            f[k] += e;
+            Tensor::from_vec(f, (2, 3, 8), &Device::Cpu).unwrap()
+        };
+        let eps = 1e-2f32;
+        for k in [0usize, 13, 29, 47] {
+            let fd = (loss(&at(k, eps)) - loss(&at(k, -eps))) / (2.0 * eps as f64);
+            let an = gv[k] as f64;
+            assert!(
+                (fd - an).abs() <= 1e-3 + 0.05 * an.abs().max(fd.abs()),
+                "coordinate {k}: finite difference {fd}, backward {an}"
+            );
+        }
+        let stepped = (z.as_tensor() - (gz * 0.5).unwrap()).unwrap();
+        assert!(loss(&stepped) < loss(z.as_tensor()));
+        // Equal texts: margin 0, loss log 2, whatever the latents.
+        let same = v.preference_loss(z.as_tensor(), &pos, &pos, 2.0).unwrap();
+        let same = same.to_scalar::<f32>().unwrap() as f64;
+        assert!((same - std::f64::consts::LN_2).abs() < 1e-5, "{same}");
+    }
 }

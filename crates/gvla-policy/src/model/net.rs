@@ -419,6 +419,15 @@ pub fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
     Tensor::from_vec(m, (t, total), dev)?.to_dtype(DType::F32)
 }
 
+/// Row-wise negative log-likelihood `[N]` of `targets [N]` (u32) under log-softmax `logits [N, V]`.
+pub fn token_nll(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let max = logits.max_keepdim(D::Minus1)?.detach();
+    let shifted = logits.broadcast_sub(&max)?;
+    let lse = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
+    let picked = shifted.gather(&targets.unsqueeze(1)?, 1)?;
+    (lse - picked)?.squeeze(1)
+}
+
 /// Row-wise log-softmax cross-entropy over `logits [N, V]` with `targets [N]` (u32) and
 /// per-row `weights [N]` (0 masks a row); returns the weighted mean.
 pub fn weighted_cross_entropy(
@@ -426,11 +435,7 @@ pub fn weighted_cross_entropy(
     targets: &Tensor,
     weights: &Tensor,
 ) -> Result<Tensor> {
-    let max = logits.max_keepdim(D::Minus1)?.detach();
-    let shifted = logits.broadcast_sub(&max)?;
-    let lse = shifted.exp()?.sum_keepdim(D::Minus1)?.log()?;
-    let picked = shifted.gather(&targets.unsqueeze(1)?, 1)?;
-    let nll = (lse - picked)?.squeeze(1)?;
+    let nll = token_nll(logits, targets)?;
     let total = weights.sum_all()?;
     (nll * weights)?.sum_all()?.broadcast_div(&total)
 }
