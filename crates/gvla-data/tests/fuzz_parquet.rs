@@ -51,6 +51,7 @@ fn scored_row(i: usize, d: usize) -> ScoredDecision {
         reasoning: (i == 2).then(|| "a pedestrian steps out; yield".into()),
         event: (i == 2).then(|| "pedestrian".into()),
         slow_parsed: (!i.is_multiple_of(3)).then_some(!i.is_multiple_of(5)),
+        base_parsed: i.is_multiple_of(4).then_some(!i.is_multiple_of(8)),
         latent_ade: some(i.is_multiple_of(2), 0.125 * i as f64),
         latent_latency_ms: some(i.is_multiple_of(2), 12.5),
         latent_waypoints: None,
