@@ -27,9 +27,9 @@ pub use lerobot::{
 };
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
-    read_scored, read_scored_meta, read_scored_shard, scored_table_files, slow_parse_rate,
-    validate_scored, write_scored, write_scored_shard, write_scored_with_meta, ScoredDecision,
-    ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
+    fast_parse_rate, read_scored, read_scored_meta, read_scored_shard, scored_table_files,
+    slow_parse_rate, validate_scored, write_scored, write_scored_shard, write_scored_with_meta,
+    ScoredDecision, ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
     POLICY_FINGERPRINT_KEY, SCORED_SCHEMA_VERSION, SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
 };
 pub use show::{fact_lines, show_decisions};
