@@ -20,6 +20,7 @@ fn hybrid(fast_plan: FastPlanPolicy) -> HybridPolicy {
             max_reasoning_tokens: 40,
             ..DecodeOptions::default()
         },
+        ..HybridConfig::default()
     };
     HybridPolicy::builder(f.shared.clone(), f.governor.clone())
         .config(config)
