@@ -4,7 +4,7 @@
 //! → eval → serve one request, where every fast and slow text is unparseable by design.
 
 // Test helpers outside #[test] functions panic on failure by design.
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used)] // Test helpers: a panic is a test failure.
 
 mod common;
 
