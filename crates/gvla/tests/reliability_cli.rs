@@ -1,6 +1,8 @@
 //! Reliability of the command line on hostile or unlucky use (issue 13): bounded size
 //! flags, a closed stdout pipe, a failed `eval` that leaves no governor behind, and a
-//! `score` resume that refuses foreign shards until `--fresh`.
+//! `score` resume that refuses foreign shards until `--fresh`; `score --shard k/n` parts
+//! that read as the unsharded table and a rerun that keeps a finished part (issue 16);
+//! `data export --format lerobot` and back.
 
 // Test helpers outside #[test] functions panic on failure by design.
 #![allow(clippy::unwrap_used)]
@@ -313,4 +315,89 @@ fn no_bad_invocation_panics_or_exits_101() {
         no_panic(&o);
         assert!(!o.status.success(), "{args:?} succeeded: {}", text(&o));
     }
+}
+
+#[test]
+fn two_score_shards_read_as_the_unsharded_table_and_a_rerun_keeps_a_part() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = gvla(&["sim", "--scenes", "4", "--out", "data", "--quiet"], d);
+    assert!(o.status.success(), "{}", text(&o));
+    let score = |out: &str, shard: Option<&str>| {
+        let mut args = vec![
+            "score",
+            "--policy",
+            "constant-velocity",
+            "--data",
+            "data",
+            "--out",
+            out,
+            "--no-progress",
+        ];
+        if let Some(s) = shard {
+            args.extend_from_slice(&["--shard", s]);
+        }
+        let o = gvla(&args, d);
+        no_panic(&o);
+        assert!(o.status.success(), "{}", text(&o));
+        text(&o)
+    };
+    score("whole.parquet", None);
+    score("parts", Some("0/2"));
+    score("parts", Some("1/2"));
+    let rerun = score("parts", Some("1/2"));
+    assert!(rerun.contains("already scored"), "{rerun}");
+    let rows = |p: &str| {
+        let mut r: Vec<_> = gvla_data::read_scored(&d.join(p))
+            .unwrap()
+            .into_iter()
+            .map(gvla_data::ScoredDecision::untimed)
+            .collect();
+        r.sort_by(|a, b| a.decision_id.cmp(&b.decision_id));
+        r
+    };
+    let (whole, parts) = (rows("whole.parquet"), rows("parts"));
+    assert_eq!(whole.len(), 4 * 13);
+    assert_eq!(parts, whole);
+    // One part alone is an incomplete table.
+    std::fs::remove_file(d.join("parts/part-00001-of-00002.parquet")).unwrap();
+    let e = gvla_data::read_scored(&d.join("parts"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("incomplete sharded table"), "{e}");
+}
+
+#[test]
+fn lerobot_export_and_import_through_the_cli_keep_the_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ok = |args: &[&str]| {
+        let o = gvla(args, d);
+        no_panic(&o);
+        assert!(o.status.success(), "{}", text(&o));
+    };
+    ok(&["sim", "--scenes", "2", "--out", "data", "--quiet"]);
+    ok(&[
+        "data", "export", "--format", "lerobot", "--data", "data", "--out", "lr",
+    ]);
+    ok(&[
+        "data", "import", "--format", "lerobot", "--from", "lr", "--out", "back",
+    ]);
+    let (a, b) = (
+        gvla_data::load_decisions(&d.join("data")).unwrap(),
+        gvla_data::load_decisions(&d.join("back")).unwrap(),
+    );
+    assert_eq!(a, b);
+    let o = gvla(
+        &[
+            "data", "import", "--format", "lerobot", "--from", "data", "--out", "x",
+        ],
+        d,
+    );
+    no_panic(&o);
+    assert!(
+        !o.status.success() && text(&o).contains("info.json"),
+        "{}",
+        text(&o)
+    );
 }

@@ -19,9 +19,12 @@ use crate::DataError;
 /// `source` is one Parquet file, a folder of part files or a glob of them (`source`
 /// module); the parts are read in name order and each is checked on its own (errors name
 /// the part file and its row), then together: one embedding length, each decision once,
-/// and, where the files say they are parts of a sharded table, every part present.
+/// and, where the files say they are parts of a sharded table, every part present (also
+/// when a folder or glob holds only one part: a lone part is an incomplete table; a part
+/// file named on its own is read as that part).
 pub fn read_scored(source: &Path) -> Result<Vec<ScoredDecision>, DataError> {
     let files = table_files(source)?;
+    let many = files.len() > 1 || !source.is_file();
     let mut rows: Vec<ScoredDecision> = Vec::new();
     let mut parts = Vec::with_capacity(files.len());
     for f in &files {
@@ -30,12 +33,12 @@ pub fn read_scored(source: &Path) -> Result<Vec<ScoredDecision>, DataError> {
         if let (Some(first), Some(r)) = (rows.first(), part.first()) {
             same_lengths(f, &files[0], first, r)?;
         }
-        if files.len() > 1 {
+        if many {
             parts.push((f.clone(), read_scored_meta(f)?.part));
         }
         rows.extend(part);
     }
-    if files.len() > 1 {
+    if many {
         check_parts(source, &parts)?;
         unique_ids(source, &rows)?;
     }
