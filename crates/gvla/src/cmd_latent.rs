@@ -46,7 +46,12 @@ pub fn train(c: &Common, teacher: &Path, latents: Option<usize>) -> anyhow::Resu
 
 /// `gvla score --mode latent`: the student `--policy` over the selected decisions, its
 /// columns merged into `--merge` (the table with the base columns), written to `--out`.
-pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> anyhow::Result<()> {
+pub fn score(
+    args: &cmd_score::Args,
+    decisions: &[Decision],
+    h: &Horizons,
+    long_tail: Option<LongTail>,
+) -> anyhow::Result<()> {
     let merge = args
         .merge
         .as_ref()
@@ -61,7 +66,7 @@ pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> an
         ..ScoreOptions::default()
     };
     opts.decode.max_reasoning_tokens = args.max_reasoning_tokens;
-    let s = gvla_policy::score_latent(
+    let mut s = gvla_policy::score_latent(
         &student,
         &mut rows,
         decisions,
@@ -70,6 +75,9 @@ pub fn score(args: &cmd_score::Args, decisions: &[Decision], h: &Horizons) -> an
         args.explain_max,
         &*crate::progress::progress(args.no_progress),
     )?;
+    if let Some(lt) = long_tail {
+        s.set_long_tail(&rows, lt);
+    }
     gvla_data::write_scored(&args.out, &rows)
         .with_context(|| format!("writing {}", args.out.display()))?;
     let summary = args.out.with_extension("latent_summary.json");
@@ -107,6 +115,38 @@ pub struct BenchArgs {
     pub val_frac: f64,
     #[arg(long, default_value_t = 0)]
     pub split_seed: u64,
+    /// Measure ADE and latency on this dataset's decisions (all its scenes, e.g. the
+    /// withheld region `de`) instead of `--data`'s validation scenes; the long tail stays
+    /// the one fitted on `--data`'s training scenes (one definition in every report).
+    #[arg(long)]
+    pub eval_data: Option<PathBuf>,
+}
+
+/// The decisions a bench measures: `--eval-data`'s (same horizons as `--data`), else
+/// `--data`'s validation scenes; at most `--val-max`.
+fn bench_decisions(
+    a: &BenchArgs,
+    h: &gvla_core::Horizons,
+    val: Vec<Decision>,
+) -> anyhow::Result<Vec<Decision>> {
+    let mut out = match &a.eval_data {
+        None => val,
+        Some(p) => {
+            let Dataset { meta, decisions } =
+                gvla_data::load_decisions(p).with_context(|| format!("loading {}", p.display()))?;
+            anyhow::ensure!(
+                meta.horizons == *h,
+                "{}: horizons {:?} differ from {}'s {:?}",
+                p.display(),
+                meta.horizons,
+                a.data.display(),
+                h
+            );
+            decisions
+        }
+    };
+    out.truncate(a.val_max.max(1));
+    Ok(out)
 }
 
 /// `gvla train bench-latent`: latency (same run, interleaved single calls) and ADE of
@@ -115,11 +155,11 @@ pub fn bench(a: &BenchArgs) -> anyhow::Result<()> {
     let Dataset { meta, decisions } = gvla_data::load_decisions(&a.data)
         .with_context(|| format!("loading {}", a.data.display()))?;
     let h = meta.horizons;
-    let (mut train, mut val) = split_by_scene(decisions, a.val_frac, a.split_seed);
+    let (mut train, val) = split_by_scene(decisions, a.val_frac, a.split_seed);
     if a.train_max > 0 {
         train.truncate(a.train_max);
     }
-    val.truncate(a.val_max.max(1));
+    let val = bench_decisions(a, &h, val)?;
     let (base, teacher) = (MicroVla::load(&a.base)?, MicroVla::load(&a.teacher)?);
     let student = LatentVla::load(&a.student)?;
     let long_tail = LongTail::fit(&gvla_policy::base_ades(&base, &train, None)?);

@@ -86,6 +86,12 @@ pub struct Args {
     /// warm-up call); with `--batch 1` every row carries its own measured times instead.
     #[arg(long, default_value_t = 12, value_parser = crate::bounds::size(0, 10_000))]
     pub calibration_calls: usize,
+    /// ε_90 of the training region (the base policy's 90th ADE percentile on its training
+    /// scenes, e.g. `epsilon_90` in governor.json): the summary then reports base vs slow
+    /// (or latent) ADE on that long tail. Without it the summary has no long-tail figures:
+    /// a table alone cannot know the training region's threshold.
+    #[arg(long)]
+    pub epsilon_90: Option<f64>,
     /// No progress bars.
     #[arg(long)]
     pub no_progress: bool,
@@ -104,13 +110,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.mode != ModeArg::Slow || args.merge.is_some(),
         "--mode slow needs --merge FAST.parquet (the base columns), or use --mode both"
     );
+    let long_tail = long_tail(&args)?;
     let (horizons, decisions) = selected(&args)?;
     if args.mode == ModeArg::Latent {
         anyhow::ensure!(
             args.shard.is_none(),
             "--shard does not apply to --mode latent"
         );
-        return crate::cmd_latent::score(&args, &decisions, &horizons);
+        return crate::cmd_latent::score(&args, &decisions, &horizons, long_tail);
     }
     let policy = load_policy(&args.policy, &horizons)?;
     let slow = args
@@ -139,12 +146,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let progress = crate::progress::progress(args.no_progress);
     let target = (decisions.as_slice(), &horizons, &opts);
-    let Some((out, meta, rows, summary)) = score(&args, (first, second), target, &*progress)?
+    let Some((out, meta, rows, mut summary)) = score(&args, (first, second), target, &*progress)?
     else {
         return Ok(());
     };
     let rows = merged(&args, rows)?;
+    if let Some(lt) = long_tail {
+        summary.set_long_tail(&rows, lt);
+    }
     write_table(&out, &meta, &rows, &summary)
+}
+
+/// `--epsilon-90`, checked: the training region's long tail, if given.
+pub(crate) fn long_tail(args: &Args) -> anyhow::Result<Option<gvla_core::LongTail>> {
+    args.epsilon_90
+        .map(|e| {
+            anyhow::ensure!(
+                e.is_finite() && e >= 0.0,
+                "--epsilon-90 {e}: must be a finite ADE in metres, >= 0"
+            );
+            Ok(gvla_core::LongTail::new(e))
+        })
+        .transpose()
 }
 
 /// What one scoring run produced: the table (or part) path, its metadata, rows, summary.

@@ -33,7 +33,8 @@ pub struct LatentScoreSummary {
     pub latent_latency: LatencyModel,
     pub latent_ade_mean: Option<f64>,
     pub base_ade_mean: Option<f64>,
-    /// The table's own long tail (base ADE ≥ its ε_90, [`LongTail`]): mean base and latent ADE.
+    /// The training region's long tail ([`LatentScoreSummary::set_long_tail`]; `None` / 0
+    /// where the run was not given ε_90): mean base and latent ADE.
     pub long_tail_threshold: Option<f64>,
     pub long_tail_n: usize,
     pub long_tail_base_ade: Option<f64>,
@@ -157,13 +158,20 @@ fn summarise(rows: &[ScoredDecision], s: &mut LatentScoreSummary) {
     let mean = |v: Vec<f64>| gvla_core::mean(&v);
     s.latent_ade_mean = mean(done.iter().filter_map(|r| r.latent_ade).collect());
     s.base_ade_mean = mean(done.iter().map(|r| r.base_ade).collect());
-    let base: Vec<f64> = done.iter().map(|r| r.base_ade).collect();
-    let Some(lt) = LongTail::fit(&base) else {
-        return;
-    };
-    let tail: Vec<&&ScoredDecision> = done.iter().filter(|r| lt.contains(r.base_ade)).collect();
-    s.long_tail_threshold = Some(lt.epsilon_90);
-    s.long_tail_n = tail.len();
-    s.long_tail_base_ade = mean(tail.iter().map(|r| r.base_ade).collect());
-    s.long_tail_latent_ade = mean(tail.iter().filter_map(|r| r.latent_ade).collect());
+}
+
+impl LatentScoreSummary {
+    /// Base vs latent ADE on `long_tail`, the training region's (the one definition: see
+    /// [`crate::ScoreSummary::set_long_tail`]), over the rows that carry latent columns.
+    pub fn set_long_tail(&mut self, rows: &[ScoredDecision], long_tail: LongTail) {
+        let mean = |v: Vec<f64>| gvla_core::mean(&v);
+        let tail: Vec<&ScoredDecision> = rows
+            .iter()
+            .filter(|r| r.latent_ade.is_some() && long_tail.contains(r.base_ade))
+            .collect();
+        self.long_tail_threshold = Some(long_tail.epsilon_90);
+        self.long_tail_n = tail.len();
+        self.long_tail_base_ade = mean(tail.iter().map(|r| r.base_ade).collect());
+        self.long_tail_latent_ade = mean(tail.iter().filter_map(|r| r.latent_ade).collect());
+    }
 }

@@ -1,5 +1,6 @@
-//! The summary of a scoring run (counts, latency calibration, the table's own long tail),
-//! and the merge of a slow-only table into a fast one.
+//! The summary of a scoring run (counts, latency calibration, and, where the caller gives
+//! the training region's ε_90, base vs slow ADE on the long tail), and the merge of a
+//! slow-only table into a fast one.
 
 use crate::api::PolicyError;
 use crate::score::latency::LatencyModel;
@@ -18,25 +19,26 @@ pub(crate) fn finish_summary(rows: &[ScoredDecision], summary: &mut ScoreSummary
     summary.slow_ade_mean = gvla_core::mean(&slow);
     summary.slow_parse_rate = gvla_data::slow_parse_rate(rows);
     summary.fast_parse_rate = gvla_data::fast_parse_rate(rows);
-    long_tail_summary(rows, summary);
 }
 
-/// Base vs slow ADE on this table's own long tail ([`LongTail`] fitted on this table).
-fn long_tail_summary(rows: &[ScoredDecision], s: &mut ScoreSummary) {
-    let base: Vec<f64> = rows.iter().map(|r| r.base_ade).collect();
-    let Some(long_tail) = LongTail::fit(&base) else {
-        return;
-    };
-    let tail: Vec<&ScoredDecision> = rows
-        .iter()
-        .filter(|r| long_tail.contains(r.base_ade))
-        .collect();
-    s.long_tail_threshold = Some(long_tail.epsilon_90);
-    s.long_tail_n = tail.len();
-    s.long_tail_base_ade = gvla_core::mean(&tail.iter().map(|r| r.base_ade).collect::<Vec<_>>());
-    let slow: Vec<f64> = tail.iter().filter_map(|r| r.slow_ade).collect();
-    if slow.len() == tail.len() {
-        s.long_tail_slow_ade = gvla_core::mean(&slow);
+impl ScoreSummary {
+    /// Base vs slow ADE of `rows` (this summary's table) on `long_tail`, the training
+    /// region's ([`LongTail`]: ε_90 of the base ADE on the training scenes, the one
+    /// definition every report uses). A scored table alone cannot know it — a `de` table's
+    /// own 90th percentile is a different, shifted quantity — so the caller supplies it.
+    pub fn set_long_tail(&mut self, rows: &[ScoredDecision], long_tail: LongTail) {
+        let tail: Vec<&ScoredDecision> = rows
+            .iter()
+            .filter(|r| long_tail.contains(r.base_ade))
+            .collect();
+        self.long_tail_threshold = Some(long_tail.epsilon_90);
+        self.long_tail_n = tail.len();
+        self.long_tail_base_ade =
+            gvla_core::mean(&tail.iter().map(|r| r.base_ade).collect::<Vec<_>>());
+        let slow: Vec<f64> = tail.iter().filter_map(|r| r.slow_ade).collect();
+        self.long_tail_slow_ade = (slow.len() == tail.len())
+            .then(|| gvla_core::mean(&slow))
+            .flatten();
     }
 }
 
@@ -57,7 +59,8 @@ pub struct ScoreSummary {
     /// constant-velocity fallback, `gvla_policy::fast_fallback`); `None` in slow-only runs.
     #[serde(default)]
     pub fast_parse_rate: Option<f64>,
-    /// The table's own long tail: base ADE ≥ its 90th percentile (the oracle's subset).
+    /// The training region's long tail (base ADE ≥ its ε_90, [`ScoreSummary::set_long_tail`]);
+    /// `None` / 0 where the run was not given ε_90 (`gvla score --epsilon-90`).
     pub long_tail_threshold: Option<f64>,
     pub long_tail_n: usize,
     pub long_tail_base_ade: Option<f64>,

@@ -161,3 +161,27 @@ fn baselines_score_through_the_default_batch_path() {
     )
     .is_err());
 }
+
+/// The summary's long tail is the one it is given (the training region's ε_90), not the
+/// scored table's own 90th percentile, and without one it reports none.
+#[test]
+fn the_summary_long_tail_is_the_training_regions() {
+    let rows: Vec<gvla_data::ScoredDecision> = (0..20)
+        .map(|i| gvla_data::ScoredDecision {
+            decision_id: format!("de-{i}"),
+            base_ade: 1.0 + i as f64,
+            slow_ade: Some(0.5 + i as f64),
+            ..Default::default()
+        })
+        .collect();
+    let mut s = crate::ScoreSummary::default();
+    crate::score::summary::finish_summary(&rows, &mut s);
+    assert_eq!((s.long_tail_threshold, s.long_tail_n), (None, 0));
+    // ε_90 of a training region where this table's decisions are harder: 10 of 20 in it,
+    // where the table's own 90th percentile would hold 2.
+    s.set_long_tail(&rows, gvla_core::LongTail::new(10.5));
+    assert_eq!(s.long_tail_threshold, Some(10.5));
+    assert_eq!(s.long_tail_n, 10);
+    assert_eq!(s.long_tail_base_ade, Some(15.5));
+    assert_eq!(s.long_tail_slow_ade, Some(15.0));
+}

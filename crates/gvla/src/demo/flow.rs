@@ -113,7 +113,7 @@ impl Ctx<'_> {
                     &us_ds.decisions,
                     us_ds.horizons(),
                     self.fast_opts,
-                    self.progress,
+                    (self.progress, None),
                 )
             },
         )
@@ -153,9 +153,9 @@ impl Ctx<'_> {
     pub fn score_eval(
         &self,
         st: &mut Stages,
-        us: &Done<DatasetMeta>,
-        de: &Done<DatasetMeta>,
+        (us, de): (&Done<DatasetMeta>, &Done<DatasetMeta>),
         reasoner: &Done<(TrainReport, LongTailReport)>,
+        long_tail: gvla_core::LongTail,
     ) -> Result<Done<Vec<ScoreSummary>>> {
         let l = self.l;
         let eval_shards: Vec<PathBuf> = ["us_val", "de"]
@@ -204,12 +204,13 @@ impl Ctx<'_> {
                         ds,
                         h,
                         both,
-                        self.progress,
+                        (self.progress, Some(long_tail)),
                     )?);
                     let baselines: [(&str, &dyn Policy); 2] = [("cv", &cv), ("mean_traj", &mt)];
                     for (suffix, p) in baselines {
                         let out = format!("{name}_{suffix}");
-                        score_into(l, &out, p, None, ds, h, fast_o, self.progress)?;
+                        let lt = (self.progress, Some(long_tail));
+                        score_into(l, &out, p, None, ds, h, fast_o, lt)?;
                     }
                 }
                 Ok(summaries)

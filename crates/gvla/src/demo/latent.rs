@@ -68,12 +68,15 @@ impl Ctx<'_> {
         st: &mut Stages,
         us: &Done<DatasetMeta>,
         latent: &Done<Option<LatentTrainReport>>,
-        score_eval: &Done<Vec<gvla_policy::ScoreSummary>>,
+        (score_eval, long_tail): (&Done<Vec<gvla_policy::ScoreSummary>>, gvla_core::LongTail),
     ) -> Result<Done<Vec<LatentScoreSummary>>> {
         let l = self.l;
         let deps = (
             &latent.fingerprint,
             &score_eval.fingerprint,
+            // In the key so a run cached before the summary used the `us` training scenes'
+            // long tail (it fitted each table's own) rescores the latent tier.
+            long_tail.epsilon_90,
             self.cfg.de_score_batch,
             self.both_opts,
             self.cfg.latent_explain_max,
@@ -97,7 +100,7 @@ impl Ctx<'_> {
                 };
                 let mut rows = read_scored(&l.scored(name))?;
                 let bars = crate::progress::progress(!self.progress);
-                out.push(score_latent(
+                let mut s = score_latent(
                     &student,
                     &mut rows,
                     decisions,
@@ -105,7 +108,9 @@ impl Ctx<'_> {
                     &opts,
                     self.cfg.latent_explain_max,
                     &*bars,
-                )?);
+                )?;
+                s.set_long_tail(&rows, long_tail);
+                out.push(s);
                 write_scored(&l.scored(&format!("{name}_z")), &rows)?;
             }
             Ok(out)

@@ -63,7 +63,8 @@ fn ids(ds: &[Decision]) -> std::collections::HashSet<String> {
 }
 
 /// Scores `ds` (of a dataset with horizons `h`) with `fast` (and `slow`, in `Both` mode) into
-/// `name.parquet`, resumable by shard.
+/// `name.parquet`, resumable by shard; the summary's long-tail figures on `long_tail` (the
+/// `us` training scenes' ε_90) where it is known.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn score_into(
     l: &Layout,
@@ -73,11 +74,14 @@ pub(super) fn score_into(
     ds: &[Decision],
     h: &Horizons,
     opts: &ScoreOptions,
-    progress: bool,
+    (progress, long_tail): (bool, Option<LongTail>),
 ) -> Result<gvla_policy::ScoreSummary> {
     std::fs::create_dir_all(l.root.join("scored"))?;
     let bars = crate::progress::progress(!progress);
-    let (rows, s) = score_decisions(fast, slow, ds, h, opts, Some(&l.shards(name)), &*bars)?;
+    let (rows, mut s) = score_decisions(fast, slow, ds, h, opts, Some(&l.shards(name)), &*bars)?;
+    if let Some(lt) = long_tail {
+        s.set_long_tail(&rows, lt);
+    }
     write_scored(&l.scored(name), &rows)?;
     Ok(s)
 }
@@ -117,8 +121,9 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     })?;
     let reasoner = cx.train_reasoner(&mut st, &curate)?;
     let latent = cx.train_latent(&mut st, &reasoner)?;
-    let score_eval = cx.score_eval(&mut st, &us, &de, &reasoner)?;
-    let score_z = cx.score_latent(&mut st, &us, &latent, &score_eval)?;
+    let long_tail = LongTail::new(curate.summary.epsilon_90);
+    let score_eval = cx.score_eval(&mut st, (&us, &de), &reasoner, long_tail)?;
+    let score_z = cx.score_latent(&mut st, &us, &latent, (&score_eval, long_tail))?;
     let crossfit = cx.crossfit(&mut st, &us, &score_us)?;
     let gov = cx.train_governor(&mut st, &crossfit, &curate)?;
     let cal = cx.calibrate(&mut st, &gov, &score_eval)?;
