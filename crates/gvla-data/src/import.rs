@@ -18,7 +18,7 @@ mod frames;
 pub use frames::{MAX_FRAME_BYTES, MAX_TABLE_BYTES};
 
 use crate::decision::{decode_image, encode_png};
-use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo, SCHEMA_VERSION};
+use crate::{write_dataset, DataError, DatasetMeta, Decision, ImportInfo};
 use frames::{csv_err, read_scene_file, Frame};
 use gvla_core::{sample_decisions, Horizons, Maneuver, Pose, PoseLog, SceneFacts};
 use serde::{Deserialize, Serialize};
@@ -242,7 +242,7 @@ fn import_scene(
     dir: &Path,
     name: &str,
     cfg: &ImportConfig,
-) -> Result<(String, Option<serde_json::Value>, Vec<Decision>), DataError> {
+) -> Result<(Option<serde_json::Value>, Vec<Decision>), DataError> {
     let meta_path = dir.join("meta.json");
     let meta: SceneMeta = match read_scene_file(dir, "meta.json")? {
         Some(text) => serde_json::from_str(&text).map_err(|e| DataError::Json {
@@ -290,7 +290,7 @@ fn import_scene(
             image_png: load_frame(&frames_csv, f, cfg)?,
         });
     }
-    Ok((region, meta.tags, out))
+    Ok((meta.tags, out))
 }
 
 /// Imports every scene folder of `from` (sorted by name) into a dataset at `out`.
@@ -335,38 +335,23 @@ pub fn import_logs(from: &Path, out: &Path, cfg: &ImportConfig) -> Result<Datase
         ));
     }
     let mut decisions = Vec::new();
-    let mut regions = std::collections::BTreeSet::new();
     let mut tags = BTreeMap::new();
     for (name, dir) in &scenes {
-        let (region, t, d) = import_scene(dir, name, cfg)?;
-        regions.insert(region);
+        // Each decision carries its scene's region (every scene has one at least, or
+        // import_scene fails); DatasetMeta::imported takes the region and counts from them.
+        let (t, d) = import_scene(dir, name, cfg)?;
         if let Some(t) = t {
             tags.insert(name.clone(), t);
         }
         decisions.extend(d);
     }
-    let region = if regions.len() == 1 {
-        regions.into_iter().next().unwrap_or_default()
-    } else {
-        "mixed".into()
+    let import = ImportInfo {
+        from: from.display().to_string(),
+        default_region: cfg.default_region.clone(),
+        scene_tags: tags,
     };
-    let meta = DatasetMeta {
-        schema_version: SCHEMA_VERSION,
-        source: "import".into(),
-        region,
-        horizons: cfg.horizons.clone(),
-        image_width: cfg.image_width,
-        image_height: cfg.image_height,
-        seed: None,
-        scenes: scenes.len(),
-        decisions: decisions.len(),
-        generator: None,
-        import: Some(ImportInfo {
-            from: from.display().to_string(),
-            default_region: cfg.default_region.clone(),
-            scene_tags: tags,
-        }),
-    };
+    let size = (cfg.image_width, cfg.image_height);
+    let meta = DatasetMeta::imported("import", cfg.horizons.clone(), size, &decisions, import);
     write_dataset(out, &meta, &decisions)?;
     Ok(meta)
 }

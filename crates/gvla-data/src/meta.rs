@@ -87,6 +87,38 @@ pub struct DatasetMeta {
 }
 
 impl DatasetMeta {
+    /// The meta of a dataset imported from elsewhere (`source`: `import`, `lerobot`, …):
+    /// its region is the decisions' one region, else `mixed`; counts from the decisions.
+    pub fn imported(
+        source: &str,
+        horizons: Horizons,
+        (image_width, image_height): (u32, u32),
+        decisions: &[crate::Decision],
+        import: ImportInfo,
+    ) -> Self {
+        let regions: std::collections::BTreeSet<&str> =
+            decisions.iter().map(|d| d.region.as_str()).collect();
+        let scenes: std::collections::BTreeSet<&str> =
+            decisions.iter().map(|d| d.scene_id.as_str()).collect();
+        let region = match regions.len() {
+            1 => regions.into_iter().next().unwrap_or_default().into(),
+            _ => "mixed".into(),
+        };
+        Self {
+            schema_version: SCHEMA_VERSION,
+            source: source.into(),
+            region,
+            horizons,
+            image_width,
+            image_height,
+            seed: None,
+            scenes: scenes.len(),
+            decisions: decisions.len(),
+            generator: None,
+            import: Some(import),
+        }
+    }
+
     /// Reads and checks `meta.json` (schema version first, so an old or foreign file gets a
     /// version error rather than a confusing field error).
     pub fn read(path: &Path) -> Result<Self, DataError> {

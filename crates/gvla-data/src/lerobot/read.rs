@@ -11,10 +11,7 @@ use super::{
 };
 use crate::scored::{as_f64, as_f64_lists, as_utf8};
 use crate::table::unflatten_waypoints;
-use crate::{
-    write_dataset, DataError, Dataset, DatasetMeta, Decision, ImportConfig, ImportInfo,
-    SCHEMA_VERSION,
-};
+use crate::{write_dataset, DataError, Dataset, DatasetMeta, Decision, ImportConfig, ImportInfo};
 use arrow_array::cast::AsArray;
 use arrow_array::types::Int64Type;
 use arrow_array::{Array, ArrayRef, Float64Array, ListArray, RecordBatch, StringArray};
@@ -81,30 +78,12 @@ fn foreign_meta(
     (width, height): (u32, u32),
     decisions: &[Decision],
 ) -> DatasetMeta {
-    let regions: std::collections::BTreeSet<&str> =
-        decisions.iter().map(|d| d.region.as_str()).collect();
-    let scenes: std::collections::BTreeSet<&str> =
-        decisions.iter().map(|d| d.scene_id.as_str()).collect();
-    DatasetMeta {
-        schema_version: SCHEMA_VERSION,
-        source: "lerobot".into(),
-        region: match regions.len() {
-            1 => regions.into_iter().next().unwrap_or_default().into(),
-            _ => "mixed".into(),
-        },
-        horizons,
-        image_width: width,
-        image_height: height,
-        seed: None,
-        scenes: scenes.len(),
-        decisions: decisions.len(),
-        generator: None,
-        import: Some(ImportInfo {
-            from: from.display().to_string(),
-            default_region: cfg.default_region.clone(),
-            scene_tags: Default::default(),
-        }),
-    }
+    let import = ImportInfo {
+        from: from.display().to_string(),
+        default_region: cfg.default_region.clone(),
+        scene_tags: Default::default(),
+    };
+    DatasetMeta::imported("lerobot", horizons, (width, height), decisions, import)
 }
 
 fn info_err(from: &Path, message: String) -> DataError {
