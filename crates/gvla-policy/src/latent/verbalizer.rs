@@ -10,7 +10,7 @@
 //! the projected latents, GELU MLP (pre-LN, no biases, the backbone's fused ops).
 
 use crate::model::net::{causal_mask, token_nll};
-use crate::model::ops::{layer_norm, softmax_last_dim};
+use crate::model::ops::{gelu, layer_norm, softmax_last_dim};
 use crate::model::params::Params;
 use crate::tokens::tokenizer::{Tokenizer, ACT, PAD, SLOW};
 use candle_core::{Device, Result, Tensor};
@@ -202,7 +202,7 @@ impl Verbalizer {
                     .cproj
                     .forward(&attend(&blk.q.forward(&c)?, &k, &v, nh, None)?)?)?;
             let m = Self::norm(&x, &blk.ln3)?;
-            x = (&x + blk.fc_proj.forward(&blk.fc.forward(&m)?.gelu()?)?)?;
+            x = (&x + blk.fc_proj.forward(&gelu(&blk.fc.forward(&m)?)?)?)?;
         }
         Self::norm(&x, &self.ln_f)
     }

@@ -2,7 +2,7 @@
 //! history tokens and text/action tokens, with a KV cache for decoding. No linear biases,
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
-use crate::model::ops::{layer_norm, softmax_last_dim};
+use crate::model::ops::{gelu, layer_norm, softmax_last_dim};
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
@@ -293,7 +293,7 @@ impl MicroVlaNet {
             let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
             h = (h + blk.proj.forward(&y)?)?;
             let m_in = self.norm(&h, &blk.ln2)?;
-            let m = blk.fc_proj.forward(&blk.fc.forward(&m_in)?.gelu()?)?;
+            let m = blk.fc_proj.forward(&gelu(&blk.fc.forward(&m_in)?)?)?;
             h = (h + m)?;
         }
         self.norm(&h, &self.ln_f)

@@ -2,6 +2,14 @@
 //! custom ops. candle 0.11's own fast versions have no backward (gradients silently come
 //! back `None`), and the versions composed from primitives cost 4–5× the forward in
 //! backward; these compute forward and backward in one pass over each row.
+//!
+//! And GELU (tanh approximation): candle's own `gelu()` has a backward, but composes it
+//! from 13 tensor passes (`powf`, `tanh`, affine and binary maps), each allocating a
+//! buffer; the profile of a training step put those passes and their page clearing among
+//! the largest costs after the matmuls (BENCHMARKS.md). [`gelu`] runs the same f32
+//! operations in the same order in one pass, so its output and gradient are bit-identical
+//! to candle's (a test checks every bit): trained weights, and so every reported number,
+//! do not move.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -174,6 +182,92 @@ impl CustomOp2 for LayerNormBwd {
     }
 }
 
+/// candle 0.11's f32 constant in its GELU forward.
+#[allow(clippy::excessive_precision)]
+const SQRT_TWO_OVER_PI_F32: f32 = 0.79788456080286535587989211986876373;
+
+/// GELU, tanh approximation; forward as candle's `UnaryOp::Gelu` for f32.
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "gvla-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        let f = |v: f32| {
+            0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI_F32 * v * (1.0 + 0.044715 * v * v)))
+        };
+        let out: Vec<f32> = if x.len() >= PAR_MIN_ELEMS {
+            x.par_iter().map(|&v| f(v)).collect()
+        } else {
+            x.iter().map(|&v| f(v)).collect()
+        };
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.contiguous()?;
+        Ok(Some(arg.apply_op2_no_bwd(&g, &GeluBwd)?))
+    }
+}
+
+/// The gradient of [`Gelu`], element by element exactly as candle 0.11's backprop computes
+/// `UnaryOp::Gelu`: `t = tanh(0.0356774·x³ + 0.797885·x)`, `grad · (0.5·t + (0.0535161·x³ +
+/// 0.398942·x)·(1 − t²) + 0.5)`, each tensor op's rounding kept (an affine `a·v + b` is one
+/// f32 multiply then one add; `powf` as candle calls it).
+struct GeluBwd;
+
+fn gelu_grad(x: f32, g: f32) -> f32 {
+    // Affine ops take their f64 constants as f32 and add their (here zero) offset.
+    let affine = |v: f32, mul: f64, add: f64| v * (mul as f32) + (add as f32);
+    // black_box: with a literal exponent the compiler may rewrite `powf(v, 2.0)` as `v * v`,
+    // which is not libm's powf in every last bit (candle's exponent is a runtime value).
+    let (three, two) = (std::hint::black_box(3.0f32), std::hint::black_box(2.0f32));
+    let cube = x.powf(three);
+    let t = (affine(cube, 0.0356774, 0.0) + affine(x, 0.797885, 0.0)).tanh();
+    let left = affine(t, 0.5, 0.0);
+    let slope = affine(cube, 0.0535161, 0.0) + affine(x, 0.398942, 0.0);
+    let one_minus = affine(t.powf(two), -1.0, 1.0);
+    g * affine(left + slope * one_minus, 1.0, 0.5)
+}
+
+impl CustomOp2 for GeluBwd {
+    fn name(&self) -> &'static str {
+        "gvla-gelu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        if x.len() != g.len() {
+            candle_core::bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
+        }
+        let out: Vec<f32> = if x.len() >= PAR_MIN_ELEMS {
+            x.par_iter()
+                .zip(g)
+                .map(|(&a, &b)| gelu_grad(a, b))
+                .collect()
+        } else {
+            x.iter().zip(g).map(|(&a, &b)| gelu_grad(a, b)).collect()
+        };
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// GELU (tanh approximation), differentiable; bit-identical to candle's `Tensor::gelu` in
+/// value and gradient for f32 (module docs).
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Gelu)
+}
+
 /// Softmax over the last dimension, differentiable.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
@@ -242,6 +336,33 @@ mod tests {
                     > 1e-3
             );
         }
+    }
+
+    /// Value and gradient equal candle's `gelu()` in every bit, on inputs spanning the
+    /// tails, zero and both signs (so the fused op cannot move a trained weight).
+    #[test]
+    fn fused_gelu_is_bit_identical_to_candles() {
+        let dev = Device::Cpu;
+        let mut v: Vec<f32> = Tensor::randn(0f32, 3.0, 40_000, &dev)
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        v.extend([0.0, -0.0, 1e-30, -1e-30, 8.0, -8.0, 20.0, -20.0]);
+        let n = v.len();
+        let x = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
+        let w = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let (yf, yc) = (gelu(x.as_tensor()).unwrap(), x.as_tensor().gelu().unwrap());
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|f| f.to_bits())
+                .collect()
+        };
+        assert_eq!(bits(&yf), bits(&yc));
+        let gf = (yf * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gc = (yc * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_eq!(bits(gf.get(&x).unwrap()), bits(gc.get(&x).unwrap()));
     }
 
     #[test]

@@ -15,6 +15,7 @@
 //! one runs exactly the arithmetic of a batch of sixteen.
 
 use super::{KvCache, MicroVlaNet};
+use crate::model::ops::gelu;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
 
@@ -195,7 +196,7 @@ impl MicroVlaNet {
             let y = Tensor::from_vec(y, (padded, d), dev)?;
             h = (h + blk.proj.forward(&y)?)?;
             let m_in = self.norm(&h, &blk.ln2)?;
-            h = (h + blk.fc_proj.forward(&blk.fc.forward(&m_in)?.gelu()?)?)?;
+            h = (h + blk.fc_proj.forward(&gelu(&blk.fc.forward(&m_in)?)?)?)?;
         }
         for row in rows.iter_mut() {
             row.len += 1;
