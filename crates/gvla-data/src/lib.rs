@@ -27,9 +27,10 @@ pub use lerobot::{
 };
 pub use meta::{DatasetMeta, ImportInfo, Region, DECISIONS_FILE, META_FILE, SCHEMA_VERSION};
 pub use scored::{
-    fast_parse_rate, read_scored, read_scored_meta, read_scored_shard, scored_table_files,
-    slow_parse_rate, validate_scored, write_scored, write_scored_shard, write_scored_with_meta,
-    ScoredDecision, ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
+    fast_parse_rate, for_each_scored_batch, read_scored, read_scored_columns, read_scored_meta,
+    read_scored_shard, scored_table_files, slow_parse_rate, validate_scored, write_scored,
+    write_scored_chunks, write_scored_shard, write_scored_with_meta, ScoredColumns, ScoredDecision,
+    ScoredError, ScoredMeta, BF16_DTYPE_KEY, DATASET_FINGERPRINT_KEY, PART_KEY,
     POLICY_FINGERPRINT_KEY, SCORED_SCHEMA_VERSION, SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
 };
 pub use show::{fact_lines, show_decisions};

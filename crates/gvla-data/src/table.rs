@@ -11,7 +11,7 @@ use arrow_array::{Array, Float64Array, RecordBatch};
 use arrow_schema::SchemaRef;
 use gvla_core::Waypoint;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
-use parquet::arrow::ArrowWriter;
+use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
@@ -101,6 +101,17 @@ impl TableFormat {
     /// Opens `path`, checks its version key, and returns its Arrow schema and a reader of
     /// batches of `rows_per_batch` rows.
     pub fn open(&self, path: &Path) -> Result<(SchemaRef, Batches), DataError> {
+        self.open_projected(path, &|_| true)
+    }
+
+    /// [`Self::open`] decoding only the top-level columns whose names `keep` accepts (the
+    /// others' pages are never read or decompressed); the schema returned is the file's
+    /// whole schema, so a caller still checks the columns it did not decode are there.
+    pub fn open_projected(
+        &self,
+        path: &Path,
+        keep: &dyn Fn(&str) -> bool,
+    ) -> Result<(SchemaRef, Batches), DataError> {
         let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
         let pq = |source| DataError::Parquet {
             path: path.into(),
@@ -112,7 +123,12 @@ impl TableFormat {
         let kv = builder.metadata().file_metadata().key_value_metadata();
         self.check_version(path, kv)?;
         let schema = builder.schema().clone();
+        let roots: Vec<usize> = (0..schema.fields().len())
+            .filter(|&i| keep(schema.field(i).name()))
+            .collect();
+        let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
         let reader = builder
+            .with_projection(mask)
             .with_batch_size(self.rows_per_batch)
             .build()
             .map_err(pq)?;

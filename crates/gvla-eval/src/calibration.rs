@@ -22,6 +22,7 @@ use gvla_governor::{
 };
 
 use crate::strategy::{outcome, LatencyRule, StrategyKey};
+use crate::stream::{Embeddings, Table};
 use crate::{EvalConfig, EvalError};
 
 /// Tables the governor's α can be calibrated on besides its stored calibration; rows of
@@ -113,18 +114,19 @@ impl<'a> ModeScores<'a> {
         governor: &dyn Router,
         data: &CalibrationData<'a>,
         epsilon_90: f64,
+        emb: &Embeddings,
     ) -> Result<Self, EvalError> {
-        let scored = |rows: &[ScoredDecision], key| {
-            let s = governor.score_rows(rows).map_err(gov_err(key))?;
+        let scored = |rows: &[ScoredDecision], table, key| {
+            let s = emb.score(governor, rows, table).map_err(gov_err(key))?;
             Ok::<_, EvalError>((s, labels(rows, epsilon_90)))
         };
         let us_val = match data.us_val {
-            Some(val) => Some(scored(val, StrategyKey::GovernorUsValFpr)?),
+            Some(val) => Some(scored(val, Table::UsVal, StrategyKey::GovernorUsValFpr)?),
             None => None,
         };
         let de_cal = match data.de_cal {
             Some(cal) => {
-                let (s, y) = scored(cal, StrategyKey::GovernorDeRate)?;
+                let (s, y) = scored(cal, Table::DeCal, StrategyKey::GovernorDeRate)?;
                 Some((cal, s, y))
             }
             None => None,

@@ -4,12 +4,10 @@
 
 use std::time::Instant;
 
-use gvla_core::NoProgress;
 use gvla_data::{fast_parse_rate, slow_parse_rate, ScoredDecision};
 use gvla_governor::{
     epsilon_90, labels, rates_at, roc_curve, Aesop, AesopConfig, Calibration, FitRouter, Governor,
-    GovernorError, Mahalanobis, MahalanobisConfig, MahalanobisStats, RankedScores, Roc, Router,
-    RouterInput,
+    GovernorError, MahalanobisConfig, MahalanobisStats, RankedScores, Roc, Router, RouterInput,
 };
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -20,6 +18,7 @@ use crate::calibration::{check_disjoint, governor_calibration, CalibrationData, 
 use crate::cost::router_cost_ms;
 use crate::report::{EvalReport, ScatterPoint, TableSize};
 use crate::strategy::{strategy_metrics, LatencyRule, RouterMetrics, StrategyKey, StrategyMetrics};
+use crate::stream::{Embeddings, Table};
 use crate::tiers::{latent_only, three_tier, ThreeTierInputs};
 use crate::{EvalConfig, EvalError};
 
@@ -69,7 +68,7 @@ fn check_inputs(
     train: &[ScoredDecision],
     test: &[ScoredDecision],
     cal: &CalibrationData,
-    d: usize,
+    d: Option<usize>,
 ) -> Result<(), EvalError> {
     if train.is_empty() {
         return Err(EvalError::Empty { what: "training" });
@@ -90,7 +89,8 @@ fn check_inputs(
             tables.push((name, t));
         }
     }
-    check_dims(&tables, d)
+    // Streamed rows carry no embeddings: their passes check the length instead.
+    d.map_or(Ok(()), |d| check_dims(&tables, d))
 }
 
 /// Routes exactly round(rate·n) decisions, chosen by a seeded shuffle.
@@ -166,6 +166,7 @@ struct Inputs<'a> {
     y_test: Vec<bool>,
     random_rate: f64,
     cfg: &'a EvalConfig,
+    emb: &'a Embeddings<'a>,
 }
 
 impl Inputs<'_> {
@@ -182,7 +183,8 @@ impl Inputs<'_> {
         if !self.cfg.measure_router_cost {
             return Ok(0.0);
         }
-        router_cost_ms(router, self.test, self.cfg.router_cost_samples)
+        let rows = self.emb.cost_rows(self.test);
+        router_cost_ms(router, &rows, self.cfg.router_cost_samples)
     }
 }
 
@@ -201,14 +203,15 @@ impl<'a> GovernorRows<'a> {
         data: &CalibrationData<'a>,
         epsilon_90: f64,
     ) -> Result<Self, EvalError> {
-        let test_scores = router
-            .score_rows(inp.test)
+        let test_scores = inp
+            .emb
+            .score(router, inp.test, Table::Test)
             .map_err(router_err(StrategyKey::GovernorStored))?;
         Ok(Self {
             router,
             test_scores,
             cost_ms: inp.cost_ms(router)?,
-            modes: ModeScores::new(router, data, epsilon_90)?,
+            modes: ModeScores::new(router, data, epsilon_90, inp.emb)?,
         })
     }
 }
@@ -243,7 +246,10 @@ fn detector_row(
     router: &dyn Router,
     inp: &Inputs,
 ) -> Result<StrategyMetrics, EvalError> {
-    let scores = router.score_rows(inp.test).map_err(router_err(key))?;
+    let scores = inp
+        .emb
+        .score(router, inp.test, Table::Test)
+        .map_err(router_err(key))?;
     let cost = inp.cost_ms(router)?;
     scored_row(
         key,
@@ -284,7 +290,10 @@ fn detector(
         let mcfg = MahalanobisConfig {
             target_fpr: cfg.target_fpr,
         };
-        let m = Mahalanobis::fit(inp.train, &inp.y_train, &mcfg, &NoProgress).map_err(e)?;
+        let m = inp
+            .emb
+            .fit_mahalanobis(inp.train, &inp.y_train, &mcfg)
+            .map_err(e)?;
         *maha_stats = Some(m.stats());
         return detector_row(key, &m, inp);
     }
@@ -295,6 +304,15 @@ fn detector(
         target_fpr: cfg.target_fpr,
         input: aesop_input(inp.train, inp.test),
     };
+    if inp.emb.is_streamed() && acfg.input == RouterInput::Embedding {
+        return Err(EvalError::Config {
+            field: "stream",
+            problem: "AESOP reads `embedding` here (the tables have no `scene_embedding` on \
+                      every row), which the streamed evaluation does not read in memory; \
+                      evaluate without streaming"
+                .into(),
+        });
+    }
     let a = Aesop::fit(inp.train, &inp.y_train, &acfg, &NoProgress).map_err(e)?;
     detector_row(key, &a, inp)
 }
@@ -388,9 +406,30 @@ pub fn evaluate(
     calibration: &CalibrationData,
     cfg: &EvalConfig,
 ) -> Result<EvalReport, EvalError> {
+    evaluate_with(
+        train,
+        test,
+        governor,
+        calibration,
+        cfg,
+        &Embeddings::in_rows(),
+    )
+}
+
+/// [`evaluate`] with the routers' inputs reached through `emb` (in the rows, or streamed
+/// from disk: `crate::stream`).
+pub(crate) fn evaluate_with(
+    train: &[ScoredDecision],
+    test: &[ScoredDecision],
+    governor: &Governor,
+    calibration: &CalibrationData,
+    cfg: &EvalConfig,
+    emb: &Embeddings,
+) -> Result<EvalReport, EvalError> {
     let t0 = Instant::now();
     check_config(cfg)?;
-    check_inputs(train, test, calibration, governor.dim())?;
+    let d = (!emb.is_streamed()).then(|| governor.dim());
+    check_inputs(train, test, calibration, d)?;
     let eps = epsilon_90(train).map_err(|source| EvalError::Router {
         strategy: "oracle".into(),
         source,
@@ -412,6 +451,7 @@ pub fn evaluate(
         y_test,
         random_rate: cfg.random_rate.unwrap_or(oracle_rate),
         cfg,
+        emb,
     };
     let gov = GovernorRows::new(governor, &inp, calibration, eps)?;
     let (mut rows, mut maha_stats) = (Vec::new(), None);

@@ -9,6 +9,7 @@ mod evaluate;
 mod plots;
 mod report;
 mod strategy;
+mod stream;
 mod table;
 mod tiers;
 
@@ -23,4 +24,5 @@ pub use strategy::{
     strategy_metrics, tier_metrics, Interval, LatencyRule, RouterMetrics, StrategyKey,
     StrategyMetrics,
 };
+pub use stream::{evaluate_streamed, EmbeddingSources};
 pub use tiers::{calibrate_matched, has_latent, tier_rows};

@@ -151,6 +151,10 @@ impl Governor {
     pub fn meta(&self) -> &GovernorMeta {
         &self.meta
     }
+    /// The input standardisation (per-feature mean, std) fitted on the training split.
+    pub fn norm(&self) -> (&[f32], &[f32]) {
+        (&self.mean, &self.std)
+    }
     /// Embedding length d the governor expects.
     pub fn dim(&self) -> usize {
         self.meta.d

@@ -15,6 +15,7 @@ mod synthetic;
 mod tiers;
 mod train;
 mod train_data;
+mod train_stream;
 mod vars;
 
 pub use aesop::{Aesop, AesopConfig};
@@ -28,15 +29,18 @@ pub use governor::{
     MAX_EMBEDDING_DIM, MAX_HIDDEN,
 };
 pub use labels::{epsilon_90, labels};
-pub use mahalanobis::{Mahalanobis, MahalanobisConfig, MahalanobisStats};
+pub use mahalanobis::{
+    EmbeddingPasses, Mahalanobis, MahalanobisConfig, MahalanobisStats, GRAM_CHUNK,
+};
 pub use roc::{auroc, average_precision, rates_at, roc_curve, RankedScores, Rates, Roc};
 pub use router::{
     load_router, FitRouter, Router, RouterInput, RouterKind, GOVERNOR_META, ROUTER_META,
     ROUTER_WEIGHTS,
 };
-pub use synthetic::{synthetic_scored, SyntheticConfig};
+pub use synthetic::{synthetic_scored, SyntheticConfig, SyntheticStream};
 pub use tiers::{
     calibrate_tier_budget, calibrate_tier_rates, Tier, TierCalibration, TierMethod, TierRow,
     TierShares, TierThresholds,
 };
 pub use train::{train_governor, untrained_governor};
+pub use train_stream::{train_governor_streamed, StreamConfig, StreamSource};

@@ -66,56 +66,77 @@ pub struct MahalanobisStats {
     pub shrinkage: f64,
 }
 
-fn check_rows(rows: &[&[f32]]) -> Result<usize, GovernorError> {
-    let d = rows
-        .first()
-        .map(|r| r.len())
-        .ok_or_else(|| GovernorError::Empty {
-            what: "Mahalanobis training embeddings".into(),
-        })?;
-    if let Some((row, r)) = rows.iter().enumerate().find(|(_, r)| r.len() != d) {
-        return Err(GovernorError::Dimension {
-            row,
-            decision_id: String::new(),
-            len: r.len(),
-            expected: d,
-        });
-    }
-    Ok(d)
-}
+/// A re-readable source of embeddings: each call `pass(f)` hands `f` every row in table
+/// order, in consecutive chunks (a table on disk read batch by batch, or rows in memory).
+pub type EmbeddingPasses<'a> = dyn FnMut(&mut dyn FnMut(&[&[f32]]) -> Result<(), GovernorError>) -> Result<(), GovernorError>
+    + 'a;
+
+/// Rows per Gram-accumulation chunk; chunks handed in by a pass are split at multiples of
+/// it, so passes whose chunks are multiples of it sum the same partial Grams.
+pub const GRAM_CHUNK: usize = 2048;
 
 impl Mahalanobis {
     /// Fits the mean and the Ledoit–Wolf shrunk covariance of `rows` (n ≥ 2); α is left
     /// above every score until calibrated ([`FitRouter::fit`] calibrates it).
     pub fn from_embeddings(rows: &[&[f32]]) -> Result<Self, GovernorError> {
-        let d = check_rows(rows)?;
-        let n = rows.len();
+        Self::from_passes(&mut |f| rows.chunks(2 * GRAM_CHUNK).try_for_each(&mut *f))
+    }
+
+    /// [`Self::from_embeddings`] of rows read in two passes (the mean, then the centred
+    /// Gram matrix), so they need not be in memory at once. Where every chunk but the last
+    /// is a multiple of [`GRAM_CHUNK`] rows, the result is bit for bit that of
+    /// [`Self::from_embeddings`] on the same rows.
+    pub fn from_passes(pass: &mut EmbeddingPasses) -> Result<Self, GovernorError> {
+        let (mut mean, mut n) = (Vec::<f64>::new(), 0usize);
+        pass(&mut |chunk| {
+            for r in chunk {
+                if n == 0 {
+                    mean = vec![0.0; r.len()];
+                }
+                if r.len() != mean.len() {
+                    return Err(GovernorError::Dimension {
+                        row: n,
+                        decision_id: String::new(),
+                        len: r.len(),
+                        expected: mean.len(),
+                    });
+                }
+                mean.iter_mut()
+                    .zip(r.iter())
+                    .for_each(|(m, &x)| *m += f64::from(x));
+                n += 1;
+            }
+            Ok(())
+        })?;
+        if n == 0 || mean.is_empty() {
+            return Err(GovernorError::Empty {
+                what: "Mahalanobis training embeddings".into(),
+            });
+        }
         if n < 2 {
             return Err(GovernorError::Empty {
                 what: "Mahalanobis needs at least 2 training embeddings".into(),
             });
         }
-        let mut mean = vec![0.0f64; d];
-        for r in rows {
-            for (m, &x) in mean.iter_mut().zip(r.iter()) {
-                *m += f64::from(x);
-            }
-        }
+        let d = mean.len();
         mean.iter_mut().for_each(|m| *m /= n as f64);
         // Centred rows go to the Gram accumulator chunk by chunk: the n×d f64 copy of the
         // data is never held at once (1 GB at n = 50 000, d = 2560).
         let mut acc = Tensor::zeros((d, d), DType::F64, &Device::Cpu)?;
         let mut sum_sq_norm2 = 0.0; // Σ_i ||x_i||⁴, the `beta_` term of Ledoit–Wolf
-        for chunk in rows.chunks(2048) {
-            let mut xc = Vec::with_capacity(chunk.len() * d);
-            for r in chunk {
-                let start = xc.len();
-                xc.extend(r.iter().zip(&mean).map(|(&x, m)| f64::from(x) - m));
-                let sq: f64 = xc[start..].iter().map(|v| v * v).sum();
-                sum_sq_norm2 += sq * sq;
+        pass(&mut |rows| {
+            for chunk in rows.chunks(GRAM_CHUNK) {
+                let mut xc = Vec::with_capacity(chunk.len() * d);
+                for r in chunk {
+                    let start = xc.len();
+                    xc.extend(r.iter().zip(&mean).map(|(&x, m)| f64::from(x) - m));
+                    let sq: f64 = xc[start..].iter().map(|v| v * v).sum();
+                    sum_sq_norm2 += sq * sq;
+                }
+                acc = (&acc + gram(&xc, d)?)?;
             }
-            acc = (acc + gram(&xc, d)?)?;
-        }
+            Ok(())
+        })?;
         let emp = (acc / n as f64)?.flatten_all()?.to_vec1::<f64>()?;
         let (cov, shrinkage) = ledoit_wolf(&emp, d, n, sum_sq_norm2);
         let l = cholesky(&cov, d).ok_or_else(|| GovernorError::Empty {
@@ -130,6 +151,23 @@ impl Mahalanobis {
         })
     }
 
+    /// α at `cfg.target_fpr` on the training region's own (in-sample) scores, as
+    /// [`FitRouter::fit`] calibrates it.
+    pub fn calibrated_in_sample(
+        mut self,
+        train_scores: &[f64],
+        labels: &[bool],
+        cfg: &MahalanobisConfig,
+    ) -> Result<Self, GovernorError> {
+        self.calibration = calibrate_fpr(
+            train_scores,
+            labels,
+            cfg.target_fpr,
+            "training region (in-sample)",
+        )?;
+        Ok(self)
+    }
+
     pub fn stats(&self) -> MahalanobisStats {
         self.stats
     }
@@ -138,7 +176,7 @@ impl Mahalanobis {
     pub fn score_batch(&self, rows: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
         let w = Tensor::from_slice(&self.whiten_t, (self.d, self.d), &Device::Cpu)?;
         let mut out = Vec::with_capacity(rows.len());
-        for chunk in rows.chunks(2048) {
+        for chunk in rows.chunks(GRAM_CHUNK) {
             let mut xc = Vec::with_capacity(chunk.len() * self.d);
             for r in chunk {
                 if r.len() != self.d {
@@ -196,15 +234,9 @@ impl FitRouter for Mahalanobis {
     ) -> Result<Self, GovernorError> {
         check_labels(train, labels)?;
         let rows = RouterInput::Embedding.rows(train, None)?;
-        let mut m = Self::from_embeddings(&rows)?;
+        let m = Self::from_embeddings(&rows)?;
         let train_scores = Mahalanobis::score_batch(&m, &rows)?;
-        m.calibration = calibrate_fpr(
-            &train_scores,
-            labels,
-            cfg.target_fpr,
-            "training region (in-sample)",
-        )?;
-        Ok(m)
+        m.calibrated_in_sample(&train_scores, labels, cfg)
     }
 }
 

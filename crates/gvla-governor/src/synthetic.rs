@@ -75,76 +75,142 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-fn region(
-    cfg: &SyntheticConfig,
-    w: &World,
-    name: &str,
-    n: usize,
+/// Decisions `range` of one region (scene latent `c` carried between calls: a scene may
+/// straddle two chunks).
+struct Region<'a> {
+    cfg: &'a SyntheticConfig,
+    w: &'a World,
+    name: &'a str,
     shifted: bool,
-    rng: &mut ChaCha8Rng,
-) -> Vec<ScoredDecision> {
-    let (d, q) = (cfg.d, cfg.scene_dim);
-    let per = cfg.decisions_per_scene.max(1);
-    let mut out = Vec::with_capacity(n);
-    let mut c = vec![0.0; q];
-    for i in 0..n {
-        let (scene, k) = (i / per, i % per);
-        if k == 0 {
-            let spread = if shifted { 1.3 } else { 1.0 };
-            c.iter_mut().for_each(|v| *v = spread * normal(rng));
+}
+
+impl Region<'_> {
+    fn rows(
+        &self,
+        range: std::ops::Range<usize>,
+        c: &mut [f64],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<ScoredDecision> {
+        let (cfg, w, name, shifted) = (self.cfg, self.w, self.name, self.shifted);
+        let (d, q) = (cfg.d, cfg.scene_dim);
+        let per = cfg.decisions_per_scene.max(1);
+        let mut out = Vec::with_capacity(range.len());
+        for i in range {
+            let (scene, k) = (i / per, i % per);
+            if k == 0 {
+                let spread = if shifted { 1.3 } else { 1.0 };
+                c.iter_mut().for_each(|v| *v = spread * normal(rng));
+            }
+            let x: Vec<f64> = (0..d)
+                .map(|j| {
+                    let s = if shifted {
+                        cfg.shift * w.shift_dir[j]
+                    } else {
+                        0.0
+                    };
+                    dot(&w.a[j * q..(j + 1) * q], c) + normal(rng) + s
+                })
+                .collect();
+            let g = 1.5 * dot(&w.u1, &x).max(0.0) + 0.75 * dot(&w.u2, &x).abs();
+            let base_ade = (0.3 + 0.5 * cfg.signal * g + 0.35 * normal(rng)).exp();
+            let base_latency_ms = (3530.0 + 150.0 * normal(rng)).max(1.0);
+            out.push(ScoredDecision {
+                decision_id: format!("{name}-s{scene:06}-{k:02}"),
+                scene_id: format!("{name}-s{scene:06}"),
+                region: name.to_string(),
+                base_ade,
+                slow_ade: Some(0.6 * base_ade + 1.2 + 0.3 * normal(rng).abs()),
+                base_latency_ms,
+                slow_latency_ms: Some((4630.0 + 580.0 * normal(rng)).max(1.0)),
+                embedding: x.iter().map(|&v| v as f32).collect(),
+                scene_embedding: Some(c.iter().map(|&v| (v + 0.1 * normal(rng)) as f32).collect()),
+                base_prefill_ms: Some(0.62 * base_latency_ms),
+                event: Some("synthetic".into()),
+                ..Default::default()
+            });
         }
-        let x: Vec<f64> = (0..d)
-            .map(|j| {
-                let s = if shifted {
-                    cfg.shift * w.shift_dir[j]
-                } else {
-                    0.0
-                };
-                dot(&w.a[j * q..(j + 1) * q], &c) + normal(rng) + s
-            })
-            .collect();
-        let g = 1.5 * dot(&w.u1, &x).max(0.0) + 0.75 * dot(&w.u2, &x).abs();
-        let base_ade = (0.3 + 0.5 * cfg.signal * g + 0.35 * normal(rng)).exp();
-        let base_latency_ms = (3530.0 + 150.0 * normal(rng)).max(1.0);
-        out.push(ScoredDecision {
-            decision_id: format!("{name}-s{scene:06}-{k:02}"),
-            scene_id: format!("{name}-s{scene:06}"),
-            region: name.to_string(),
-            base_ade,
-            slow_ade: Some(0.6 * base_ade + 1.2 + 0.3 * normal(rng).abs()),
-            base_latency_ms,
-            slow_latency_ms: Some((4630.0 + 580.0 * normal(rng)).max(1.0)),
-            embedding: x.iter().map(|&v| v as f32).collect(),
-            scene_embedding: Some(c.iter().map(|&v| (v + 0.1 * normal(rng)) as f32).collect()),
-            base_prefill_ms: Some(0.62 * base_latency_ms),
-            event: Some("synthetic".into()),
-            ..Default::default()
-        });
+        out
     }
-    out
+}
+
+/// The synthetic pair generated chunk by chunk, for tables larger than memory (`gvla
+/// governor synth`): the training region's chunks, then the test region's, draw the same
+/// random numbers in the same order as [`synthetic_scored`], so the rows are identical.
+pub struct SyntheticStream {
+    cfg: SyntheticConfig,
+    w: World,
+    rng: ChaCha8Rng,
+    c: Vec<f64>,
+    /// Decisions of the training and the test region generated so far.
+    done: [usize; 2],
+}
+
+impl SyntheticStream {
+    pub fn new(cfg: &SyntheticConfig) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let (d, q) = (cfg.d.max(3), cfg.scene_dim.max(1));
+        let scale = 1.0 / (q as f64).sqrt();
+        let a = (0..d * q).map(|_| scale * normal(&mut rng)).collect();
+        let u1 = unit(&mut rng, d, &[]);
+        let u2 = unit(&mut rng, d, std::slice::from_ref(&u1));
+        let shift_dir = unit(&mut rng, d, &[u1.clone(), u2.clone()]);
+        let w = World {
+            a,
+            u1,
+            u2,
+            shift_dir,
+        };
+        let cfg = SyntheticConfig {
+            d,
+            scene_dim: q,
+            ..cfg.clone()
+        };
+        Self {
+            c: vec![0.0; q],
+            cfg,
+            w,
+            rng,
+            done: [0, 0],
+        }
+    }
+
+    /// The next at most `max` decisions of the training region `us`; empty once all
+    /// `n_train` are out.
+    pub fn next_train(&mut self, max: usize) -> Vec<ScoredDecision> {
+        self.next(0, max)
+    }
+
+    /// The next at most `max` decisions of the withheld region `de`; empty once all
+    /// `n_test` are out. The training region comes first in the random stream: what is
+    /// left of it is drawn (and dropped) first.
+    pub fn next_test(&mut self, max: usize) -> Vec<ScoredDecision> {
+        while !self.next_train(4096).is_empty() {}
+        self.next(1, max)
+    }
+
+    fn next(&mut self, which: usize, max: usize) -> Vec<ScoredDecision> {
+        let n = [self.cfg.n_train, self.cfg.n_test][which];
+        let start = self.done[which];
+        let end = (start + max).min(n);
+        if start == 0 && end > 0 {
+            self.c.iter_mut().for_each(|v| *v = 0.0);
+        }
+        let region = Region {
+            cfg: &self.cfg,
+            w: &self.w,
+            name: ["us", "de"][which],
+            shifted: which == 1,
+        };
+        let rows = region.rows(start..end, &mut self.c, &mut self.rng);
+        self.done[which] = end;
+        rows
+    }
 }
 
 /// (training region `us`, withheld shifted region `de`), deterministic in `cfg.seed`.
 pub fn synthetic_scored(cfg: &SyntheticConfig) -> (Vec<ScoredDecision>, Vec<ScoredDecision>) {
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let (d, q) = (cfg.d.max(3), cfg.scene_dim.max(1));
-    let scale = 1.0 / (q as f64).sqrt();
-    let a = (0..d * q).map(|_| scale * normal(&mut rng)).collect();
-    let u1 = unit(&mut rng, d, &[]);
-    let u2 = unit(&mut rng, d, std::slice::from_ref(&u1));
-    let shift_dir = unit(&mut rng, d, &[u1.clone(), u2.clone()]);
-    let w = World {
-        a,
-        u1,
-        u2,
-        shift_dir,
-    };
-    let cfg = SyntheticConfig {
-        d,
-        scene_dim: q,
-        ..cfg.clone()
-    };
-    let train = region(&cfg, &w, "us", cfg.n_train, false, &mut rng);
-    let test = region(&cfg, &w, "de", cfg.n_test, true, &mut rng);
+    let mut s = SyntheticStream::new(cfg);
+    let train = s.next_train(cfg.n_train);
+    let test = s.next_test(cfg.n_test);
     (train, test)
 }

@@ -22,7 +22,7 @@ use crate::train_data::{Split, TrainData};
 use crate::vars::{probabilities, Vars};
 use crate::{calibrate_fpr, Calibration, GovernorError, MAX_EMBEDDING_DIM, MAX_HIDDEN};
 
-fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
+pub(crate) fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
     let bad = |field, problem: &str| {
         Err(GovernorError::Config {
             field,
@@ -48,7 +48,7 @@ fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
 /// for these matrix sizes the split costs more than it gains — measured 3× slower at
 /// d = 2560 and 15× at d = 64 on the shared 2-core machine (BENCHMARKS.md). Results are
 /// identical.
-fn on_one_thread<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+pub(crate) fn on_one_thread<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
         Ok(pool) => pool.install(f),
         Err(_) => f(),
@@ -119,40 +119,91 @@ fn resolve_epsilon_90(
     }
 }
 
-/// The best weights by validation AUROC, and the epochs that led there.
-struct Fit {
+/// The best weights by validation AUROC, their validation scores, and the epochs that
+/// led there.
+pub(crate) struct Fit {
     best: MlpTensors,
     best_auc: f64,
     best_epoch: usize,
+    best_scores: Vec<f64>,
     history: Vec<EpochLog>,
 }
 
-/// Mean loss of one epoch of AdamW over the shuffled training rows.
-fn run_epoch(
+/// Where an epoch's rows come from: the in-memory tensors ([`InMemory`]) or passes over a
+/// table on disk (`train_stream`). The epoch loop, early stopping and calibration are the
+/// same for both.
+pub(crate) trait EpochData {
+    /// One epoch of AdamW steps over the training rows in an order drawn from `rng`; the
+    /// mean minibatch loss.
+    fn train_epoch(
+        &mut self,
+        vars: &Vars,
+        opt: &mut AdamW,
+        rng: &mut ChaCha8Rng,
+        batch_size: usize,
+    ) -> Result<f64, GovernorError>;
+    /// The network `snap`'s probabilities on the validation rows, in table order.
+    fn val_scores(&mut self, snap: &MlpTensors) -> Result<Vec<f64>, GovernorError>;
+    /// The validation rows' labels, in table order.
+    fn y_val(&self) -> &[bool];
+}
+
+/// Loss sum and number of AdamW minibatches over `order` (row indices into `x`, `y`, `w`).
+pub(crate) fn run_minibatches(
     vars: &Vars,
     opt: &mut AdamW,
-    data: &TrainData,
+    (x, y, w): (&Tensor, &Tensor, &Tensor),
     order: &[u32],
     batch_size: usize,
-) -> Result<f64, GovernorError> {
+) -> Result<(f64, usize), GovernorError> {
     let (mut sum, mut batches) = (0.0f64, 0usize);
     for b in order.chunks(batch_size) {
         let idx = Tensor::from_slice(b, b.len(), &Device::Cpu)?;
         let loss = vars.loss(
-            &data.x_tr.index_select(&idx, 0)?,
-            &data.y_tr.index_select(&idx, 0)?,
-            &data.w_tr.index_select(&idx, 0)?,
+            &x.index_select(&idx, 0)?,
+            &y.index_select(&idx, 0)?,
+            &w.index_select(&idx, 0)?,
         )?;
         opt.backward_step(&loss)?;
         sum += f64::from(loss.to_scalar::<f32>()?);
         batches += 1;
     }
-    Ok(sum / batches.max(1) as f64)
+    Ok((sum, batches))
+}
+
+/// The whole training split in memory, reshuffled globally every epoch.
+struct InMemory<'a> {
+    data: &'a TrainData,
+    order: Vec<u32>,
+}
+
+impl EpochData for InMemory<'_> {
+    fn train_epoch(
+        &mut self,
+        vars: &Vars,
+        opt: &mut AdamW,
+        rng: &mut ChaCha8Rng,
+        batch_size: usize,
+    ) -> Result<f64, GovernorError> {
+        self.order.shuffle(rng);
+        let d = self.data;
+        let xyw = (&d.x_tr, &d.y_tr, &d.w_tr);
+        let (sum, batches) = run_minibatches(vars, opt, xyw, &self.order, batch_size)?;
+        Ok(sum / batches.max(1) as f64)
+    }
+
+    fn val_scores(&mut self, snap: &MlpTensors) -> Result<Vec<f64>, GovernorError> {
+        probabilities(snap, &self.data.x_va)
+    }
+
+    fn y_val(&self) -> &[bool] {
+        &self.data.y_va
+    }
 }
 
 /// Epochs until `cfg.epochs` or `cfg.patience` epochs without a better validation AUROC.
-fn run_epochs(
-    data: &TrainData,
+pub(crate) fn run_epochs(
+    data: &mut dyn EpochData,
     cfg: &GovernorConfig,
     d: usize,
     progress: &dyn Progress,
@@ -170,14 +221,14 @@ fn run_epochs(
         best: vars.snapshot()?,
         best_auc: f64::NEG_INFINITY,
         best_epoch: 0,
+        best_scores: Vec::new(),
         history: Vec::new(),
     };
-    let mut order: Vec<u32> = (0..data.n_tr as u32).collect();
     for epoch in 1..=cfg.epochs {
-        order.shuffle(&mut rng);
-        let train_loss = run_epoch(&vars, &mut opt, data, &order, cfg.batch_size)?;
+        let train_loss = data.train_epoch(&vars, &mut opt, &mut rng, cfg.batch_size)?;
         let snap = vars.snapshot()?;
-        let val_auroc = auroc(&probabilities(&snap, &data.x_va)?, &data.y_va)?;
+        let scores = data.val_scores(&snap)?;
+        let val_auroc = auroc(&scores, data.y_val())?;
         fit.history.push(EpochLog {
             epoch,
             train_loss,
@@ -187,11 +238,90 @@ fn run_epochs(
         task.advance(1);
         if val_auroc > fit.best_auc {
             (fit.best, fit.best_auc, fit.best_epoch) = (snap, val_auroc, epoch);
+            fit.best_scores = scores;
         } else if epoch - fit.best_epoch >= cfg.patience {
             break;
         }
     }
+    if fit.best_epoch == 0 {
+        // No epoch beat -∞ (a NaN AUROC): α comes from the initial weights' scores.
+        fit.best_scores = data.val_scores(&fit.best)?;
+    }
     Ok(fit)
+}
+
+/// What both training paths found before the epochs: the rows' ε_90, labels and split
+/// (computed from per-decision scalars only) and the embedding length.
+pub(crate) struct Prepared {
+    pub eps: f64,
+    pub y: Vec<bool>,
+    pub split: Split,
+    pub d: usize,
+}
+
+impl Prepared {
+    /// ε_90, the eq.-10 labels (or the given ones) and the scene split of `rows`, whose
+    /// embeddings have length `d` (the rows need not carry them).
+    pub fn new(
+        rows: &[ScoredDecision],
+        given_labels: Option<&[bool]>,
+        cfg: &GovernorConfig,
+        d: usize,
+    ) -> Result<Self, GovernorError> {
+        check_config(cfg)?;
+        let eps = resolve_epsilon_90(rows, cfg)?;
+        let y = given_labels.map_or_else(|| labels(rows, eps), <[bool]>::to_vec);
+        let split = Split::new(rows, &y, cfg)?;
+        Ok(Self { eps, y, split, d })
+    }
+}
+
+/// The trained governor and its report, from the best epoch, with α calibrated on the
+/// best weights' validation scores; `norm` is (pos_weight, mean, std).
+pub(crate) fn finish(
+    rows: &[ScoredDecision],
+    prep: &Prepared,
+    fit: Fit,
+    norm: (f64, Vec<f32>, Vec<f32>),
+    cfg: &GovernorConfig,
+    t0: Instant,
+) -> Result<(Governor, TrainReport), GovernorError> {
+    let (split, y_va) = (&prep.split, &prep.split.va);
+    let y_va: Vec<bool> = y_va.iter().map(|&i| prep.y[i]).collect();
+    let calibration = calibrate_fpr(
+        &fit.best_scores,
+        &y_va,
+        cfg.target_fpr,
+        "validation split of the training table",
+    )?;
+    let report = TrainReport {
+        n_train: split.tr.len(),
+        n_val: split.va.len(),
+        train_scenes: Split::scenes(rows, &split.tr),
+        val_scenes: Split::scenes(rows, &split.va),
+        train_positives: split.p_tr,
+        val_positives: split.p_va,
+        pos_weight: norm.0,
+        epsilon_90: prep.eps,
+        best_epoch: fit.best_epoch,
+        best_val_auroc: fit.best_auc,
+        epochs_run: fit.history.len(),
+        seconds: t0.elapsed().as_secs_f64(),
+        history: fit.history,
+    };
+    let meta = GovernorMeta {
+        format: meta_format(),
+        d: prep.d,
+        hidden: cfg.hidden,
+        epsilon_90: prep.eps,
+        calibration,
+        config: cfg.clone(),
+        training: report.clone(),
+        provenance: None,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    let governor = Governor::from_parts(meta, fit.best, norm.1, norm.2)?;
+    Ok((governor, report))
 }
 
 fn train_inner(
@@ -203,46 +333,15 @@ fn train_inner(
     let t0 = Instant::now();
     check_config(cfg)?;
     let d = embedding_dim(train)?;
-    let eps = resolve_epsilon_90(train, cfg)?;
-    let y_all = given_labels.map_or_else(|| labels(train, eps), <[bool]>::to_vec);
-    let split = Split::new(train, &y_all, cfg)?;
-    let data = TrainData::new(train, &y_all, &split, cfg, d)?;
-    let fit = run_epochs(&data, cfg, d, progress)?;
-    let val_scores = probabilities(&fit.best, &data.x_va)?;
-    let calibration = calibrate_fpr(
-        &val_scores,
-        &data.y_va,
-        cfg.target_fpr,
-        "validation split of the training table",
-    )?;
-    let report = TrainReport {
-        n_train: split.tr.len(),
-        n_val: split.va.len(),
-        train_scenes: Split::scenes(train, &split.tr),
-        val_scenes: Split::scenes(train, &split.va),
-        train_positives: split.p_tr,
-        val_positives: split.p_va,
-        pos_weight: data.pos_weight,
-        epsilon_90: eps,
-        best_epoch: fit.best_epoch,
-        best_val_auroc: fit.best_auc,
-        epochs_run: fit.history.len(),
-        seconds: t0.elapsed().as_secs_f64(),
-        history: fit.history,
+    let prep = Prepared::new(train, given_labels, cfg, d)?;
+    let data = TrainData::new(train, &prep.y, &prep.split, cfg, d)?;
+    let mut epochs = InMemory {
+        data: &data,
+        order: (0..data.n_tr as u32).collect(),
     };
-    let meta = GovernorMeta {
-        format: meta_format(),
-        d,
-        hidden: cfg.hidden,
-        epsilon_90: eps,
-        calibration,
-        config: cfg.clone(),
-        training: report.clone(),
-        provenance: None,
-        version: env!("CARGO_PKG_VERSION").to_string(),
-    };
-    let governor = Governor::from_parts(meta, fit.best, data.mean, data.std)?;
-    Ok((governor, report))
+    let fit = run_epochs(&mut epochs, cfg, d, progress)?;
+    let norm = (data.pos_weight, data.mean.clone(), data.std.clone());
+    finish(train, &prep, fit, norm, cfg, t0)
 }
 
 /// A randomly initialised, untrained governor of the given shape (threshold 0.5): for

@@ -47,29 +47,73 @@ pub(crate) fn split_scenes_shuffled(
     Ok((tr, va))
 }
 
-/// Per-feature mean and standard deviation (population, floor 1e-6 → 1 for constants).
+/// Per-feature mean and standard deviation (population, floor 1e-6 → 1 for constants),
+/// accumulated in two passes over the training rows in table order: one home for the
+/// in-memory fit ([`fit_norm`]) and the streamed one (`train_stream`), which add the same
+/// numbers in the same order and so give the same bits.
+pub(crate) struct Moments {
+    m: Vec<f64>,
+    s2: Vec<f64>,
+}
+
+impl Moments {
+    pub fn new(d: usize) -> Self {
+        Self {
+            m: vec![0.0; d],
+            s2: vec![0.0; d],
+        }
+    }
+
+    /// First pass: one training row into the sum.
+    pub fn add_to_mean(&mut self, x: &[f32]) {
+        for (m, &v) in self.m.iter_mut().zip(x) {
+            *m += f64::from(v);
+        }
+    }
+
+    /// Between the passes: the sum of `n` rows becomes their mean.
+    pub fn divide_mean(&mut self, n: usize) {
+        let n = n.max(1) as f64;
+        self.m.iter_mut().for_each(|v| *v /= n);
+    }
+
+    /// Second pass: one training row into the sum of squared deviations.
+    pub fn add_to_var(&mut self, x: &[f32]) {
+        for ((s, &v), m) in self.s2.iter_mut().zip(x).zip(&self.m) {
+            *s += (f64::from(v) - m).powi(2);
+        }
+    }
+
+    /// (mean, std) of the `n` rows, as f32.
+    pub fn finish(&self, n: usize) -> (Vec<f32>, Vec<f32>) {
+        let n = n.max(1) as f64;
+        let std = self
+            .s2
+            .iter()
+            .map(|v| (v / n).sqrt())
+            .map(|s| if s > 1e-6 { s } else { 1.0 });
+        (
+            self.m.iter().map(|&v| v as f32).collect(),
+            std.map(|v| v as f32).collect(),
+        )
+    }
+}
+
 fn fit_norm(rows: &[ScoredDecision], idx: &[usize], d: usize) -> (Vec<f32>, Vec<f32>) {
-    let (mut m, mut s2) = (vec![0.0f64; d], vec![0.0f64; d]);
-    for &i in idx {
-        for (j, &x) in rows[i].embedding.iter().enumerate() {
-            m[j] += f64::from(x);
-        }
-    }
-    let n = idx.len().max(1) as f64;
-    m.iter_mut().for_each(|v| *v /= n);
-    for &i in idx {
-        for (j, &x) in rows[i].embedding.iter().enumerate() {
-            s2[j] += (f64::from(x) - m[j]).powi(2);
-        }
-    }
-    let std = s2
-        .iter()
-        .map(|v| (v / n).sqrt())
-        .map(|s| if s > 1e-6 { s } else { 1.0 });
-    (
-        m.iter().map(|&v| v as f32).collect(),
-        std.map(|v| v as f32).collect(),
-    )
+    let mut mo = Moments::new(d);
+    idx.iter().for_each(|&i| mo.add_to_mean(&rows[i].embedding));
+    mo.divide_mean(idx.len());
+    idx.iter().for_each(|&i| mo.add_to_var(&rows[i].embedding));
+    mo.finish(idx.len())
+}
+
+/// Appends `(x - mean) / std` to `out` (the network's input).
+pub(crate) fn standardise_into(out: &mut Vec<f32>, x: &[f32], mean: &[f32], std: &[f32]) {
+    out.extend(
+        x.iter()
+            .zip(mean.iter().zip(std))
+            .map(|(v, (m, s))| (v - m) / s),
+    );
 }
 
 fn standardised(
@@ -81,15 +125,25 @@ fn standardised(
     let d = mean.len();
     let mut x = Vec::with_capacity(idx.len() * d);
     for &i in idx {
-        x.extend(
-            rows[i]
-                .embedding
-                .iter()
-                .zip(mean.iter().zip(std))
-                .map(|(v, (m, s))| (v - m) / s),
-        );
+        standardise_into(&mut x, &rows[i].embedding, mean, std);
     }
     Ok(Tensor::from_slice(&x, (idx.len(), d), &Device::Cpu)?)
+}
+
+/// The loss weight of a row with label `y` (positives weighted by `pos_weight`).
+pub(crate) fn loss_weight(y: bool, pos_weight: f64) -> f32 {
+    if y {
+        pos_weight as f32
+    } else {
+        1.0
+    }
+}
+
+/// The positive weight of eq.-10 BCE: configured, else negatives / positives of the
+/// training split.
+pub(crate) fn pos_weight(cfg: &GovernorConfig, split: &Split) -> f64 {
+    cfg.pos_weight
+        .unwrap_or((split.tr.len() - split.p_tr) as f64 / split.p_tr as f64)
 }
 
 /// The scene-level split and its positives; both sides must hold both classes.
@@ -154,18 +208,13 @@ impl TrainData {
         d: usize,
     ) -> Result<Self, GovernorError> {
         let (tr, va) = (&split.tr, &split.va);
-        let pos_weight = cfg
-            .pos_weight
-            .unwrap_or((tr.len() - split.p_tr) as f64 / split.p_tr as f64);
+        let pos_weight = pos_weight(cfg, split);
         let (mean, std) = fit_norm(train, tr, d);
         let x_tr = standardised(train, tr, &mean, &std)?;
         let x_va = standardised(train, va, &mean, &std)?;
         let y_va: Vec<bool> = va.iter().map(|&i| y[i]).collect();
         let y_tr: Vec<f32> = tr.iter().map(|&i| f32::from(u8::from(y[i]))).collect();
-        let w_tr: Vec<f32> = y_tr
-            .iter()
-            .map(|&y| if y > 0.5 { pos_weight as f32 } else { 1.0 })
-            .collect();
+        let w_tr: Vec<f32> = tr.iter().map(|&i| loss_weight(y[i], pos_weight)).collect();
         Ok(Self {
             n_tr: tr.len(),
             pos_weight,

@@ -2,13 +2,18 @@
 //! synthetic table pair, for benchmarks), written as table.md, table.csv, metrics.json and
 //! pictures.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use gvla_data::{read_scored, ScoredDecision};
-use gvla_eval::{evaluate, CalibrationData, EvalConfig, RoutedLatency};
-use gvla_governor::{synthetic_scored, train_governor, Governor, GovernorConfig, SyntheticConfig};
+use gvla_data::{read_scored_columns, ScoredColumns, ScoredDecision};
+use gvla_eval::{
+    evaluate, evaluate_streamed, CalibrationData, EmbeddingSources, EvalConfig, RoutedLatency,
+};
+use gvla_governor::{
+    synthetic_scored, train_governor, train_governor_streamed, Governor, GovernorConfig,
+    StreamConfig, StreamSource, SyntheticConfig, TrainReport,
+};
 
 #[derive(clap::Args, Debug, Clone)]
 pub struct Args {
@@ -66,6 +71,13 @@ pub struct Args {
     /// Embedding length of the --synthetic pair (1..=16384).
     #[arg(long, default_value_t = 2560, value_parser = crate::bounds::dim())]
     pub synthetic_d: usize,
+    /// For tables larger than memory: read every table without its `embedding` column and
+    /// read the embeddings from disk, one record batch at a time, only where a router
+    /// needs them (and train the governor the same way, unless --governor). The same
+    /// metrics.json as without, bit for bit; slower (several passes over the files). Not
+    /// with --synthetic (docs/eval.md).
+    #[arg(long, default_value_t = false, conflicts_with = "synthetic")]
+    pub stream: bool,
     /// No progress bars or summary on stderr.
     #[arg(long, default_value_t = false)]
     pub quiet: bool,
@@ -121,7 +133,43 @@ fn tables(a: &Args) -> anyhow::Result<(Vec<ScoredDecision>, Vec<ScoredDecision>)
     let (Some(tr), Some(te)) = (&a.train, &a.test) else {
         anyhow::bail!("--train and --test are required without --synthetic");
     };
-    Ok((read_scored(tr)?, read_scored(te)?))
+    Ok((read_table(tr, a.stream)?, read_table(te, a.stream)?))
+}
+
+/// A table with its embeddings, or, streaming, without them (`--stream`).
+fn read_table(p: &Path, stream: bool) -> anyhow::Result<Vec<ScoredDecision>> {
+    let columns = if stream {
+        ScoredColumns::NoEmbedding
+    } else {
+        ScoredColumns::All
+    };
+    read_scored_columns(p, columns).with_context(|| format!("reading {}", p.display()))
+}
+
+/// The governor of --governor, or one trained on the training table with default
+/// settings (streamed with --stream), with its report.
+fn governor(a: &Args, train: &[ScoredDecision]) -> anyhow::Result<(Governor, Option<TrainReport>)> {
+    if let Some(p) = &a.governor {
+        return Ok((Governor::load(p)?, None));
+    }
+    let bars = crate::progress::progress(a.quiet);
+    let cfg = GovernorConfig::default();
+    let (mut g, rep) = match (&a.train, a.stream) {
+        (Some(p), true) => {
+            let src = StreamSource {
+                path: p,
+                keep: &|_| true,
+            };
+            train_governor_streamed(src, &cfg, &StreamConfig::default(), &*bars)?
+        }
+        _ => train_governor(train, &cfg, &*bars)?,
+    };
+    g.set_provenance(match (a.synthetic, &a.train) {
+        (Some(n), _) => format!("gvla eval --synthetic {n} --synthetic-d {}", a.synthetic_d),
+        (None, Some(p)) => format!("gvla eval --train {}", p.display()),
+        (None, None) => "gvla eval".into(),
+    });
+    Ok((g, Some(rep)))
 }
 
 /// Peak resident memory of this process (Linux VmHWM), MiB.
@@ -141,34 +189,29 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     // only after the evaluation succeeded: a failed run leaves no governor behind that
     // looks like the output of a finished one.
     let read = |p: &Option<PathBuf>| -> anyhow::Result<Option<Vec<ScoredDecision>>> {
-        p.as_ref()
-            .map(|p| read_scored(p).with_context(|| format!("reading {}", p.display())))
-            .transpose()
+        p.as_deref().map(|p| read_table(p, a.stream)).transpose()
     };
     let (us_val, de_cal) = (read(&a.us_val)?, read(&a.de_cal)?);
     let t1 = Instant::now();
-    let (governor, trained) = match &a.governor {
-        Some(p) => (Governor::load(p)?, None),
-        None => {
-            let bars = crate::progress::progress(a.quiet);
-            let (mut g, rep) = train_governor(&train, &GovernorConfig::default(), &*bars)?;
-            g.set_provenance(match (a.synthetic, &a.train) {
-                (Some(n), _) => {
-                    format!("gvla eval --synthetic {n} --synthetic-d {}", a.synthetic_d)
-                }
-                (None, Some(p)) => format!("gvla eval --train {}", p.display()),
-                (None, None) => "gvla eval".into(),
-            });
-            (g, Some(rep))
-        }
-    };
+    let (governor, trained) = governor(&a, &train)?;
     let t_gov = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     let data = CalibrationData {
         us_val: us_val.as_deref(),
         de_cal: de_cal.as_deref(),
     };
-    let report = evaluate(&train, &test, &governor, &data, &cfg)?;
+    let report = match (&a.train, &a.test, a.stream) {
+        (Some(tr), Some(te), true) => {
+            let sources = EmbeddingSources {
+                train: tr,
+                test: te,
+                us_val: a.us_val.as_deref(),
+                de_cal: a.de_cal.as_deref(),
+            };
+            evaluate_streamed(&train, &test, &governor, &data, sources, &cfg)?
+        }
+        _ => evaluate(&train, &test, &governor, &data, &cfg)?,
+    };
     let t_eval = t2.elapsed().as_secs_f64();
     let t3 = Instant::now();
     if let Some(rep) = trained {

@@ -6,10 +6,11 @@ use std::time::Instant;
 use crate::cmd_eval::RoutedLatencyArg;
 use anyhow::Context;
 use clap::Subcommand;
-use gvla_data::{read_scored, write_scored};
+use gvla_data::{read_scored, write_scored_chunks, ScoredDecision, ScoredMeta};
 use gvla_governor::{
-    synthetic_scored, train_governor, untrained_governor, CalibrationTarget, Governor,
-    GovernorConfig, SyntheticConfig,
+    train_governor, train_governor_streamed, untrained_governor, CalibrationTarget, Governor,
+    GovernorConfig, GovernorError, StreamConfig, StreamSource, SyntheticConfig, SyntheticStream,
+    TrainReport,
 };
 
 #[derive(clap::Args, Debug, Clone)]
@@ -56,6 +57,15 @@ pub struct TrainArgs {
     /// FPR on the held-out training scenes the stored α is calibrated to (default 0.05).
     #[arg(long)]
     pub target_fpr: Option<f64>,
+    /// For a table larger than memory: read it in record batches — one pass for the
+    /// labels and split (no embeddings decoded), two for the standardisation, two per epoch
+    /// — shuffling the training rows within a buffer of --buffer-rows rows instead of all
+    /// at once (docs/governor.md). Same ε_90, split and standardisation as without.
+    #[arg(long, default_value_t = false)]
+    pub stream: bool,
+    /// Training rows shuffled together with --stream (the bound on the rows held).
+    #[arg(long, default_value_t = 65_536, value_parser = clap::value_parser!(u64).range(1..=16_777_216))]
+    pub buffer_rows: u64,
     /// Only train on rows of this region (default: all rows of the table).
     #[arg(long)]
     pub region: Option<String>,
@@ -189,16 +199,20 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     cfg.seed = a.seed.unwrap_or(cfg.seed);
     cfg.lr = a.lr.unwrap_or(cfg.lr);
     cfg.target_fpr = a.target_fpr.unwrap_or(cfg.target_fpr);
-    let mut rows = read_scored(&a.scored)?;
-    if let Some(r) = &a.region {
-        rows.retain(|x| &x.region == r);
-        anyhow::ensure!(
-            !rows.is_empty(),
-            "{}: no rows of region `{r}`",
-            a.scored.display()
-        );
-    }
-    let (mut g, rep) = train_governor(&rows, &cfg, &*crate::progress::progress(a.quiet))?;
+    let (mut g, rep) = if a.stream {
+        train_streamed(&a, &cfg)?
+    } else {
+        let mut rows = read_scored(&a.scored)?;
+        if let Some(r) = &a.region {
+            rows.retain(|x| &x.region == r);
+            anyhow::ensure!(
+                !rows.is_empty(),
+                "{}: no rows of region `{r}`",
+                a.scored.display()
+            );
+        }
+        train_governor(&rows, &cfg, &*crate::progress::progress(a.quiet))?
+    };
     let region = a
         .region
         .as_deref()
@@ -221,6 +235,27 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// `gvla governor train --stream`: the table read in record batches.
+fn train_streamed(a: &TrainArgs, cfg: &GovernorConfig) -> anyhow::Result<(Governor, TrainReport)> {
+    let region = a.region.clone();
+    let keep = move |r: &ScoredDecision| region.as_ref().is_none_or(|g| &r.region == g);
+    let src = StreamSource {
+        path: &a.scored,
+        keep: &keep,
+    };
+    let stream = StreamConfig {
+        buffer_rows: usize::try_from(a.buffer_rows)?,
+    };
+    let bars = crate::progress::progress(a.quiet);
+    match train_governor_streamed(src, cfg, &stream, &*bars) {
+        Err(GovernorError::Empty { what }) if what == "training table" => {
+            let r = a.region.as_deref().unwrap_or("any");
+            anyhow::bail!("{}: no rows of region `{r}`", a.scored.display())
+        }
+        other => Ok(other?),
+    }
 }
 
 fn mode_of(a: &CalibrateArgs) -> CalibrateMode {
@@ -354,16 +389,22 @@ fn synth(a: SynthArgs) -> anyhow::Result<()> {
         seed: a.seed,
         ..Default::default()
     };
-    let (train, test) = synthetic_scored(&cfg);
+    // Generated and written chunk by chunk (one record batch of rows held at a time), so
+    // a table larger than memory can be written; the rows equal `synthetic_scored`'s.
+    let mut stream = SyntheticStream::new(&cfg);
     std::fs::create_dir_all(&a.out)?;
-    write_scored(&a.out.join("train.parquet"), &train)?;
-    write_scored(&a.out.join("test.parquet"), &test)?;
+    let no_meta = ScoredMeta::default();
+    let chunk = 4096;
+    let train_chunks =
+        std::iter::from_fn(|| Some(stream.next_train(chunk)).filter(|c| !c.is_empty()));
+    let n_train = write_scored_chunks(&a.out.join("train.parquet"), train_chunks, &no_meta)?;
+    let test_chunks =
+        std::iter::from_fn(|| Some(stream.next_test(chunk)).filter(|c| !c.is_empty()));
+    let n_test = write_scored_chunks(&a.out.join("test.parquet"), test_chunks, &no_meta)?;
     let cfg_path = a.out.join("synthetic.json");
     gvla_data::write_atomic(&cfg_path, &serde_json::to_vec_pretty(&cfg)?)?;
     println!(
-        "wrote {} train + {} test decisions (d = {}) to {}",
-        train.len(),
-        test.len(),
+        "wrote {n_train} train + {n_test} test decisions (d = {}) to {}",
         cfg.d,
         a.out.display()
     );

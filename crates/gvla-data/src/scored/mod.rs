@@ -45,6 +45,7 @@ mod convert;
 mod meta;
 mod read;
 mod source;
+mod stream;
 mod write;
 
 pub use convert::DTYPE_KEY as BF16_DTYPE_KEY;
@@ -53,9 +54,10 @@ pub use meta::{
     read_scored_meta, ScoredMeta, DATASET_FINGERPRINT_KEY, PART_KEY, POLICY_FINGERPRINT_KEY,
     SCORE_OPTIONS_KEY, SLOW_POLICY_FINGERPRINT_KEY,
 };
-pub use read::{read_scored, read_scored_shard};
+pub use read::read_scored_shard;
 pub use source::table_files as scored_table_files;
-pub use write::{write_scored, write_scored_shard, write_scored_with_meta};
+pub use stream::{for_each_scored_batch, read_scored, read_scored_columns, ScoredColumns};
+pub use write::{write_scored, write_scored_chunks, write_scored_shard, write_scored_with_meta};
 
 use crate::table::{Codec, MissingVersion, TableFormat};
 use crate::DataError;
@@ -220,29 +222,60 @@ pub(crate) const FORMAT: TableFormat = TableFormat {
 
 /// Checks every row against the contract (module docs); `path` only names the file in errors.
 pub fn validate_scored(path: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
-    let mut emb_len: Option<(usize, usize)> = None;
-    let mut scene_len: Option<(usize, usize)> = None;
-    for (row, r) in rows.iter().enumerate() {
-        let bad = |column: &'static str, problem: String| ScoredError::BadValue {
-            path: path.to_path_buf(),
-            column,
-            row,
-            decision_id: r.decision_id.clone(),
-            problem,
-        };
-        check_ade("base_ade", Some(r.base_ade)).map_err(|p| bad("base_ade", p))?;
-        check_ade("slow_ade", r.slow_ade).map_err(|p| bad("slow_ade", p))?;
-        check_ms(Some(r.base_latency_ms)).map_err(|p| bad("base_latency_ms", p))?;
-        check_ms(r.slow_latency_ms).map_err(|p| bad("slow_latency_ms", p))?;
-        check_ms(r.base_prefill_ms).map_err(|p| bad("base_prefill_ms", p))?;
-        check_ade("latent_ade", r.latent_ade).map_err(|p| bad("latent_ade", p))?;
-        check_ms(r.latent_latency_ms).map_err(|p| bad("latent_latency_ms", p))?;
-        check_embedding(path, row, r, "embedding", &r.embedding, &mut emb_len)?;
-        if let Some(s) = &r.scene_embedding {
-            check_embedding(path, row, r, "scene_embedding", s, &mut scene_len)?;
+    RowCheck::new(true).check(path, 0, rows)
+}
+
+/// The row contract applied batch by batch: the embedding lengths seen so far carry over
+/// from one batch to the next, so a file checked in batches fails where the whole file
+/// checked at once fails, with the same message.
+pub(crate) struct RowCheck {
+    /// Whether the rows carry `embedding` (a pass that did not decode it skips its checks).
+    embedding: bool,
+    emb_len: Option<(usize, usize)>,
+    scene_len: Option<(usize, usize)>,
+}
+
+impl RowCheck {
+    pub(crate) fn new(embedding: bool) -> Self {
+        Self {
+            embedding,
+            emb_len: None,
+            scene_len: None,
         }
     }
-    Ok(())
+
+    /// Checks `rows`, the file's rows from `row0` on.
+    pub(crate) fn check(
+        &mut self,
+        path: &Path,
+        row0: usize,
+        rows: &[ScoredDecision],
+    ) -> Result<(), DataError> {
+        for (i, r) in rows.iter().enumerate() {
+            let row = row0 + i;
+            let bad = |column: &'static str, problem: String| ScoredError::BadValue {
+                path: path.to_path_buf(),
+                column,
+                row,
+                decision_id: r.decision_id.clone(),
+                problem,
+            };
+            check_ade("base_ade", Some(r.base_ade)).map_err(|p| bad("base_ade", p))?;
+            check_ade("slow_ade", r.slow_ade).map_err(|p| bad("slow_ade", p))?;
+            check_ms(Some(r.base_latency_ms)).map_err(|p| bad("base_latency_ms", p))?;
+            check_ms(r.slow_latency_ms).map_err(|p| bad("slow_latency_ms", p))?;
+            check_ms(r.base_prefill_ms).map_err(|p| bad("base_prefill_ms", p))?;
+            check_ade("latent_ade", r.latent_ade).map_err(|p| bad("latent_ade", p))?;
+            check_ms(r.latent_latency_ms).map_err(|p| bad("latent_latency_ms", p))?;
+            if self.embedding {
+                check_embedding(path, row, r, "embedding", &r.embedding, &mut self.emb_len)?;
+            }
+            if let Some(s) = &r.scene_embedding {
+                check_embedding(path, row, r, "scene_embedding", s, &mut self.scene_len)?;
+            }
+        }
+        Ok(())
+    }
 }
 
 fn check_ade(name: &str, v: Option<f64>) -> Result<(), String> {

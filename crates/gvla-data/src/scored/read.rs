@@ -9,111 +9,52 @@ use arrow_schema::DataType;
 use gvla_core::Waypoint;
 
 use super::convert::normalize;
-use super::meta::{check_parts, read_scored_meta};
-use super::source::table_files;
-use super::{validate_scored, ScoredDecision, ScoredError, FORMAT, REQUIRED};
+use super::stream::ScoredColumns;
+use super::{ScoredDecision, ScoredError, FORMAT, REQUIRED};
 use crate::table::unflatten_waypoints;
 use crate::DataError;
-
-/// Reads a scored-decisions table and checks it against the contract (module docs).
-/// `source` is one Parquet file, a folder of part files or a glob of them (`source`
-/// module); the parts are read in name order and each is checked on its own (errors name
-/// the part file and its row), then together: one embedding length, each decision once,
-/// and, where the files say they are parts of a sharded table, every part present (also
-/// when a folder or glob holds only one part: a lone part is an incomplete table; a part
-/// file named on its own is read as that part).
-pub fn read_scored(source: &Path) -> Result<Vec<ScoredDecision>, DataError> {
-    let files = table_files(source)?;
-    let many = files.len() > 1 || !source.is_file();
-    let mut rows: Vec<ScoredDecision> = Vec::new();
-    let mut parts = Vec::with_capacity(files.len());
-    for f in &files {
-        let part = read_scored_shard(f)?;
-        validate_scored(f, &part)?;
-        if let (Some(first), Some(r)) = (rows.first(), part.first()) {
-            same_lengths(f, &files[0], first, r)?;
-        }
-        if many {
-            parts.push((f.clone(), read_scored_meta(f)?.part));
-        }
-        rows.extend(part);
-    }
-    if many {
-        check_parts(source, &parts)?;
-        unique_ids(source, &rows)?;
-    }
-    Ok(rows)
-}
-
-/// The embedding lengths of a part's first row `r` against the table's first row.
-fn same_lengths(
-    f: &Path,
-    first_file: &Path,
-    first: &ScoredDecision,
-    r: &ScoredDecision,
-) -> Result<(), DataError> {
-    let len = |e: Option<&Vec<f32>>| e.map(Vec::len);
-    let pairs = [
-        (
-            "embedding",
-            Some(first.embedding.len()),
-            Some(r.embedding.len()),
-        ),
-        (
-            "scene_embedding",
-            len(first.scene_embedding.as_ref()),
-            len(r.scene_embedding.as_ref()),
-        ),
-    ];
-    for (column, a, b) in pairs {
-        if let (Some(a), Some(b)) = (a, b) {
-            if a != b {
-                return Err(DataError::schema(
-                    f,
-                    format!(
-                        "column `{column}` has length {b}, but {} has {a} (one length in \
-                         every part)",
-                        first_file.display()
-                    ),
-                ));
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Refuses a multi-file table in which a decision appears twice.
-fn unique_ids(source: &Path, rows: &[ScoredDecision]) -> Result<(), DataError> {
-    let mut seen = std::collections::HashSet::with_capacity(rows.len());
-    match rows.iter().find(|r| !seen.insert(r.decision_id.as_str())) {
-        Some(r) => Err(DataError::schema(
-            source,
-            format!("decision `{}` is in more than one part file", r.decision_id),
-        )),
-        None => Ok(()),
-    }
-}
 
 /// Reads a file of [`super::write_scored_shard`]: the table's columns and types, without
 /// the row contract (partial rows of a resumable scoring run).
 pub fn read_scored_shard(path: &Path) -> Result<Vec<ScoredDecision>, DataError> {
-    let (schema, batches) = FORMAT.open(path)?;
+    let mut rows = Vec::new();
+    scan_file(path, ScoredColumns::All, &mut |_, batch| {
+        rows.extend(batch);
+        Ok::<(), DataError>(())
+    })?;
+    Ok(rows)
+}
+
+/// The rows of one file, record batch by record batch, converted to the table's types
+/// with only `columns` decoded, without the row contract: `each(row0, rows)` gets the
+/// rows from file row `row0` on. The one place a scored file's columns are parsed.
+pub(super) fn scan_file<E: From<DataError>>(
+    path: &Path,
+    columns: ScoredColumns,
+    each: &mut dyn FnMut(usize, Vec<ScoredDecision>) -> Result<(), E>,
+) -> Result<(), E> {
+    let (schema, batches) = FORMAT.open_projected(path, &|c| columns.decodes(c))?;
     for column in REQUIRED {
         if schema.field_with_name(column).is_err() {
-            return Err(ScoredError::MissingColumn {
+            let e = ScoredError::MissingColumn {
                 path: path.to_path_buf(),
                 column,
-            }
-            .into());
+            };
+            return Err(DataError::from(e).into());
         }
     }
-    let mut rows = Vec::new();
+    let mut row0 = 0;
     for batch in batches {
-        let batch = normalize(path, &batch?, rows.len())?;
-        let cols = Columns::parse(path, &batch)?;
-        cols.append_rows(path, rows.len(), &mut rows)?;
+        let batch = normalize(path, &batch?, row0)?;
+        let cols = Columns::parse(path, &batch, columns).map_err(DataError::from)?;
+        let mut rows = Vec::with_capacity(batch.num_rows());
+        cols.append_rows(path, row0, &mut rows)
+            .map_err(DataError::from)?;
+        let n = rows.len();
+        each(row0, rows)?;
+        row0 += n;
     }
-    Ok(rows)
+    Ok(())
 }
 
 type StrCol<'a> = &'a arrow_array::StringArray;
@@ -130,7 +71,8 @@ struct Columns<'a> {
     slow_ade: F64Col<'a>,
     base_latency_ms: F64Col<'a>,
     slow_latency_ms: F64Col<'a>,
-    embedding: ListCol<'a>,
+    /// `None` where the pass does not decode it ([`ScoredColumns::NoEmbedding`]).
+    embedding: Option<ListCol<'a>>,
     scene_embedding: Option<ListCol<'a>>,
     base_prefill_ms: Option<F64Col<'a>>,
     base_waypoints: Option<ListCol<'a>>,
@@ -212,7 +154,7 @@ fn list_of<'a>(
 }
 
 impl<'a> Columns<'a> {
-    fn parse(path: &Path, b: &'a RecordBatch) -> Result<Self, ScoredError> {
+    fn parse(path: &Path, b: &'a RecordBatch, columns: ScoredColumns) -> Result<Self, ScoredError> {
         let s = |c| get(path, b, c).and_then(|a| str_of(path, a, c));
         let f = |c| get(path, b, c).and_then(|a| f64_of(path, a, c));
         let l32 = |c| {
@@ -230,7 +172,9 @@ impl<'a> Columns<'a> {
             slow_ade: f("slow_ade")?,
             base_latency_ms: f("base_latency_ms")?,
             slow_latency_ms: f("slow_latency_ms")?,
-            embedding: l32("embedding")?,
+            embedding: (columns == ScoredColumns::All)
+                .then(|| l32("embedding"))
+                .transpose()?,
             scene_embedding: opt("scene_embedding")
                 .then(|| l32("scene_embedding"))
                 .transpose()?,
@@ -276,7 +220,10 @@ impl<'a> Columns<'a> {
             let req_f = |a: F64Col, c| (!a.is_null(i)).then(|| a.value(i)).ok_or(null(c));
             let opt_f = |a: F64Col| (!a.is_null(i)).then(|| a.value(i));
             let decision_id = req_s(self.decision_id, "decision_id")?;
-            let embedding = f32_list(self.embedding, i).ok_or(null("embedding"))?;
+            let embedding = match self.embedding {
+                Some(l) => f32_list(l, i).ok_or(null("embedding"))?,
+                None => Vec::new(),
+            };
             out.push(ScoredDecision {
                 scene_id: req_s(self.scene_id, "scene_id")?,
                 region: req_s(self.region, "region")?,

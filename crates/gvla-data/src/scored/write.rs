@@ -1,6 +1,6 @@
 //! Writing a scored-decisions table (the contract is in the parent module's docs).
 
-use super::{validate_scored, ScoredDecision, ScoredMeta, FORMAT};
+use super::{validate_scored, RowCheck, ScoredDecision, ScoredMeta, FORMAT};
 use crate::table::append_waypoints;
 use crate::DataError;
 use arrow_array::builder::{
@@ -229,4 +229,35 @@ fn write_rows(
         .chunks(FORMAT.rows_per_batch)
         .map(|chunk| to_batch(chunk).map_err(arrow));
     FORMAT.write(path, schema, batches, kv)
+}
+
+/// [`write_scored_with_meta`] of rows that arrive in chunks, for a table larger than
+/// memory: each chunk is checked against the row contract as it comes (row numbers and
+/// embedding lengths carry over from chunk to chunk) and written in record batches, so
+/// only one chunk is held; atomic as well (an error leaves nothing at `path`). Returns the
+/// number of rows written.
+pub fn write_scored_chunks<I>(path: &Path, chunks: I, meta: &ScoredMeta) -> Result<usize, DataError>
+where
+    I: IntoIterator<Item = Vec<ScoredDecision>>,
+{
+    let arrow = |source| DataError::Arrow {
+        path: path.into(),
+        source,
+    };
+    let schema = to_batch(&[]).map_err(arrow)?.schema();
+    let mut check = RowCheck::new(true);
+    let mut n = 0usize;
+    let batches = chunks.into_iter().flat_map(|chunk| {
+        let checked = check.check(path, n, &chunk);
+        n += chunk.len();
+        match checked {
+            Err(e) => vec![Err(e)],
+            Ok(()) => chunk
+                .chunks(FORMAT.rows_per_batch)
+                .map(|c| to_batch(c).map_err(arrow))
+                .collect(),
+        }
+    });
+    FORMAT.write(path, schema, batches, &meta.to_kv())?;
+    Ok(n)
 }
