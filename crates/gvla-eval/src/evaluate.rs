@@ -4,6 +4,8 @@
 
 use std::time::Instant;
 
+use gvla_core::NoProgress;
+
 use gvla_data::{fast_parse_rate, slow_parse_rate, ScoredDecision};
 use gvla_governor::{
     epsilon_90, labels, rates_at, roc_curve, Aesop, AesopConfig, Calibration, FitRouter, Governor,
