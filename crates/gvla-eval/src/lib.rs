@@ -2,6 +2,7 @@
 
 mod bootstrap;
 mod calibration;
+mod checks;
 mod config;
 mod cost;
 mod error;

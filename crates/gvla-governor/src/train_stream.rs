@@ -206,7 +206,8 @@ impl Buffer {
             return Ok((0.0, 0));
         }
         let dev = &Device::Cpu;
-        let x = Tensor::from_slice(&self.x, (n, self.d), dev)?;
+        // The tensor takes the buffer's storage (no second copy of buffer × d floats).
+        let x = Tensor::from_vec(std::mem::take(&mut self.x), (n, self.d), dev)?;
         let y = Tensor::from_slice(&self.y, n, dev)?;
         let w = Tensor::from_slice(&self.w, n, dev)?;
         if order.len() != n {
@@ -214,7 +215,8 @@ impl Buffer {
         }
         order.shuffle(rng);
         let out = run_minibatches(vars, opt, (&x, &y, &w), order, batch_size)?;
-        self.x.clear();
+        drop(x);
+        self.x.reserve_exact(n * self.d);
         self.y.clear();
         self.w.clear();
         Ok(out)

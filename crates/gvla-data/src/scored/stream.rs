@@ -7,7 +7,7 @@
 //! whole-table [`read_scored`] is this pass collected into one vector.
 
 use std::collections::HashSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use super::meta::{check_parts, read_scored_meta};
 use super::read::scan_file;
@@ -131,7 +131,7 @@ impl Ids {
 /// The embedding lengths of a part's first row `r` against the table's first row.
 fn same_lengths(
     f: &Path,
-    first_file: &PathBuf,
+    first_file: &Path,
     first: &ScoredDecision,
     r: &ScoredDecision,
 ) -> Result<(), DataError> {
