@@ -2,6 +2,7 @@
 
 mod bootstrap;
 mod calibration;
+mod checks;
 mod config;
 mod cost;
 mod error;
@@ -9,6 +10,7 @@ mod evaluate;
 mod plots;
 mod report;
 mod strategy;
+mod stream;
 mod table;
 mod tiers;
 
@@ -23,4 +25,5 @@ pub use strategy::{
     strategy_metrics, tier_metrics, Interval, LatencyRule, RouterMetrics, StrategyKey,
     StrategyMetrics,
 };
+pub use stream::{evaluate_streamed, EmbeddingSources};
 pub use tiers::{calibrate_matched, has_latent, tier_rows};
