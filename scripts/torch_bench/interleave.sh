@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Training step, ours (candle) against PyTorch on the same architecture, interleaved
+# round by round so both see the same machine state. Prints one JSON line per run with
+# the size, the round and the load average just before it (issue 14: "every run listed").
+#
+#   scripts/torch_bench/interleave.sh [ROUNDS] [STEPS] > runs.jsonl
+#
+# Needs target/release/gvla (cargo build --release -p gvla) and torch (pip install torch).
+# Sizes: `full` (the full preset: width 96, 3 layers, sequence 48) and `big` (width 128,
+# 4 layers, sequence 160: 16 image + 8 history + 136 tokens). Threads 2 and 1 for both.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+ROUNDS=${1:-5}
+STEPS=${2:-15}
+G=target/release/gvla
+TORCH=scripts/torch_bench/bench_train.py
+COMMON=(--image-tokens 16 --patch-dim 432 --batch 32 --vocab 196 --steps "$STEPS")
+
+# The gvla bench prints pretty JSON; one line per run keeps the output JSON Lines.
+one_line() { python3 -c 'import json,sys; print(json.dumps(json.load(sys.stdin)))'; }
+
+load() { cut -d' ' -f1 /proc/loadavg; }
+
+# emit SIZE ROUND FRAMEWORK THREADS CMD...: runs CMD, prefixes its JSON line.
+emit() {
+    local size=$1 round=$2 fw=$3 thr=$4
+    shift 4
+    local l
+    l=$(load)
+    local out
+    out=$("$@" | tail -n 1)
+    echo "{\"size\":\"$size\",\"round\":$round,\"fw\":\"$fw\",\"threads\":$thr,\"load_before\":$l,\"run\":$out}"
+}
+
+ours_full() { RAYON_NUM_THREADS=$1 "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 | one_line; }
+ours_big() {
+    RAYON_NUM_THREADS=$1 "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 \
+        --tokens 136 --model '{"d_model":128,"n_layers":4}' | one_line
+}
+torch_full() { python3 "$TORCH" --d-model 96 --layers 3 --tokens 24 --threads "$1" "${COMMON[@]}"; }
+torch_big() { python3 "$TORCH" --d-model 128 --layers 4 --tokens 136 --threads "$1" "${COMMON[@]}"; }
+
+for r in $(seq 1 "$ROUNDS"); do
+    for size in full big; do
+        for thr in 2 1; do
+            # Alternate who goes first so neither always runs on a warmer machine.
+            if [ $((r % 2)) -eq 1 ]; then
+                emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
+                emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
+            else
+                emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
+                emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
+            fi
+        done
+    done
+done
+echo "{\"load_after\":$(load)}"
