@@ -185,6 +185,9 @@ pub struct MicroVlaNet {
     pos_embed: Tensor,
     ln_f: Tensor,
     blocks: Vec<Block>,
+    /// The fewest rows a row step's matmuls run on, measured on first use
+    /// (`rows::MicroVlaNet::min_rows`).
+    min_rows: std::sync::OnceLock<usize>,
 }
 
 /// Final-layer hidden states (after the last layer norm) and logits for every position.
@@ -218,6 +221,7 @@ impl MicroVlaNet {
             pos_embed: p.get("pos_embed")?,
             ln_f: p.get("ln_f.weight")?,
             blocks,
+            min_rows: std::sync::OnceLock::new(),
         })
     }
 

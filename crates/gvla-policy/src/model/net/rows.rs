@@ -6,13 +6,16 @@
 //! summation order, so a row decoded alone and the same row decoded among others give
 //! bit-identical states.
 //!
-//! **Why the padding to [`MIN_ROWS`]**: the gemm behind candle's CPU matmul computes each
-//! output row with the same kernel and summation order once M is large enough, but takes
-//! other kernels for small M (measured on this CPU: an output row of an M = 1 product
-//! differs in its last bits from the same row inside an M = 64 product for every shape
-//! tried; at the `full` preset's shapes M ≥ 3 agree, at the `tiny` preset's M ≥ 12). A
-//! step over fewer rows is therefore padded with zero rows to `MIN_ROWS`, so a batch of
-//! one runs exactly the arithmetic of a batch of sixteen.
+//! **Why the padding**: the gemm behind candle's CPU matmul computes each output row with
+//! the same kernel and summation order once M is large enough, but takes other kernels for
+//! small M (measured on this CPU: an output row of an M = 1 product differs in its last
+//! bits from the same row inside an M = 64 product for every shape tried; at the `full`
+//! preset's shapes M ≥ 3 agree, at the `tiny` preset's M ≥ 12). A step over fewer rows is
+//! therefore padded with zero rows to the network's [`MicroVlaNet::min_rows`], so a batch of
+//! one runs exactly the arithmetic of a larger batch. That count is measured, not fixed: a
+//! fixed 16 (the `tiny` preset's need, rounded up) made every batch-1 decode step of the
+//! `full` preset run 16-row products, 1.29× the single-call decode time of the unbatched
+//! decoder (BENCHMARKS.md, "Single-call latency of the row decoder").
 
 use super::{KvCache, MicroVlaNet};
 use crate::model::ops::gelu;
@@ -79,17 +82,46 @@ impl KvCache {
     }
 }
 
-/// The fewest rows a batched matmul of a step runs on (see the module doc).
-pub const MIN_ROWS: usize = 16;
+/// Rows of the reference product of [`MicroVlaNet::min_rows`]: every count from the
+/// measured minimum up to this one is checked against it.
+const PROBE_ROWS: usize = 64;
 
-/// `x [B, d]` with zero rows appended up to [`MIN_ROWS`].
-fn pad_rows(x: Tensor) -> Result<Tensor> {
+/// `x [B, d]` with zero rows appended up to `min` rows.
+fn pad_rows(x: Tensor, min: usize) -> Result<Tensor> {
     let (b, d) = x.dims2()?;
-    if b >= MIN_ROWS {
+    if b >= min {
         return Ok(x);
     }
-    let zeros = Tensor::zeros((MIN_ROWS - b, d), x.dtype(), x.device())?;
+    let zeros = Tensor::zeros((min - b, d), x.dtype(), x.device())?;
     Tensor::cat(&[&x, &zeros], 0)
+}
+
+/// A fixed probe value in [−1, 1) for element `i` (a multiplicative hash: no seed is needed,
+/// the probe only has to make different summation orders visible in the last bits).
+fn probe_value(i: usize) -> f32 {
+    let h = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+    h as f32 / (1u64 << 23) as f32 - 1.0
+}
+
+/// The smallest M such that for every M′ in M..=[`PROBE_ROWS`] the product `f` of the first
+/// M′ probe rows (width `k`) gives each row the bits it has in the `PROBE_ROWS`-row product.
+fn agreeing_rows(k: usize, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<usize> {
+    let probe: Vec<f32> = (0..PROBE_ROWS * k).map(probe_value).collect();
+    let x = Tensor::from_vec(probe, (PROBE_ROWS, k), &Device::Cpu)?;
+    let reference: Vec<Vec<f32>> = f(&x)?.to_vec2()?;
+    let mut m = PROBE_ROWS;
+    while m > 1 {
+        let part: Vec<Vec<f32>> = f(&x.narrow(0, 0, m - 1)?.contiguous()?)?.to_vec2()?;
+        let same = part
+            .iter()
+            .zip(&reference)
+            .all(|(a, b)| a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()));
+        if !same {
+            break;
+        }
+        m -= 1;
+    }
+    Ok(m)
 }
 
 /// Lanes of the fixed-order dot product (a multiple of every SIMD width in use).
@@ -148,6 +180,28 @@ fn attend(q: &[f32], keys: &[f32], values: &[f32], nh: usize, scale: f32, out: &
 }
 
 impl MicroVlaNet {
+    /// The fewest rows a step's matmuls run on: the largest [`agreeing_rows`] over the
+    /// products of a step (each distinct weight shape of the blocks, and the logits),
+    /// measured once per network on this CPU. Decoding pads to it, so every row's
+    /// arithmetic is the same at any batch size.
+    pub fn min_rows(&self) -> Result<usize> {
+        if let Some(&m) = self.min_rows.get() {
+            return Ok(m);
+        }
+        let mut seen: Vec<(usize, usize)> = Vec::new();
+        let mut m = agreeing_rows(self.cfg.d_model, |x| self.logits(x))?;
+        for blk in &self.blocks {
+            for lin in [&blk.qkv, &blk.proj, &blk.fc, &blk.fc_proj] {
+                let shape = lin.weight().dims2()?;
+                if !seen.contains(&shape) {
+                    seen.push(shape);
+                    m = m.max(agreeing_rows(shape.1, |x| lin.forward(x))?);
+                }
+            }
+        }
+        Ok(*self.min_rows.get_or_init(|| m))
+    }
+
     /// Appends one token per row (`tokens[i]` at position `pos[i]`) to each row's cache
     /// and returns the rows' new final hidden states `[B, d]`. Rows may differ in length.
     pub fn step_rows(
@@ -177,7 +231,7 @@ impl MicroVlaNet {
         let pe = self
             .pos_embed
             .index_select(&Tensor::from_vec(pos.to_vec(), b, dev)?, 0)?;
-        let mut h = pad_rows((x + pe)?)?;
+        let mut h = pad_rows((x + pe)?, self.min_rows()?)?;
         let padded = h.dim(0)?;
         for (li, blk) in self.blocks.iter().enumerate() {
             let a_in = self.norm(&h, &blk.ln1)?;
@@ -205,9 +259,54 @@ impl MicroVlaNet {
     }
 
     /// Logits `[B, V]` of final states `[B, d]`, with the row arithmetic of a batch of
-    /// any size (padded to [`MIN_ROWS`], see the module doc).
+    /// any size (padded to [`MicroVlaNet::min_rows`], see the module doc).
     pub fn row_logits(&self, hidden: &Tensor) -> Result<Tensor> {
         let b = hidden.dim(0)?;
-        self.logits(&pad_rows(hidden.clone())?)?.narrow(0, 0, b)
+        self.logits(&pad_rows(hidden.clone(), self.min_rows()?)?)?
+            .narrow(0, 0, b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::net::ModelConfig;
+    use crate::model::params::Params;
+    use crate::train::config::TrainConfig;
+
+    /// At the measured padding, a row stepped alone has every bit it has among 1..=20
+    /// other rows (at two presets' shapes: their gemm kernels differ).
+    #[test]
+    fn a_row_alone_equals_the_row_in_any_batch_at_the_measured_padding() {
+        for preset in ["full", "tiny"] {
+            let cfg: ModelConfig = TrainConfig::preset(preset).unwrap().model;
+            let params = Params::init(&cfg.param_specs(), 3, &Device::Cpu).unwrap();
+            let net = MicroVlaNet::new(&cfg, &params).unwrap();
+            let m = net.min_rows().unwrap();
+            assert!((1..=PROBE_ROWS).contains(&m), "{preset}: min rows {m}");
+            let alone = {
+                let mut kv = RowKv::default();
+                let h = net.step_rows(&[5], &[0], &mut [&mut kv]).unwrap();
+                h.to_vec2::<f32>().unwrap().remove(0)
+            };
+            for b in 2..=21 {
+                let mut kvs: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
+                let tokens: Vec<u32> = (0..b as u32)
+                    .map(|i| if i == 0 { 5 } else { 7 + i })
+                    .collect();
+                let pos = vec![0u32; b];
+                let mut refs: Vec<&mut RowKv> = kvs.iter_mut().collect();
+                let h = net.step_rows(&tokens, &pos, &mut refs).unwrap();
+                let first = h.to_vec2::<f32>().unwrap().remove(0);
+                let same = first
+                    .iter()
+                    .zip(&alone)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{preset}: row 0 of a batch of {b} differs from the row alone"
+                );
+            }
+        }
     }
 }
