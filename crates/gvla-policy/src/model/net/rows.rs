@@ -14,7 +14,7 @@
 //! therefore padded with zero rows to the network's [`MicroVlaNet::min_rows`], so a batch of
 //! one runs exactly the arithmetic of a larger batch. That count is measured, not fixed: a
 //! fixed 16 (the `tiny` preset's need, rounded up) made every batch-1 decode step of the
-//! `full` preset run 16-row products, 1.29× the single-call decode time of the unbatched
+//! `full` preset run 16-row products, 1.3× the single-call decode time of the unbatched
 //! decoder (BENCHMARKS.md, "Single-call latency of the row decoder").
 
 use super::{KvCache, MicroVlaNet};
