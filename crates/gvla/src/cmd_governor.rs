@@ -204,7 +204,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     } else {
         let mut rows = read_scored(&a.scored)?;
         if let Some(r) = &a.region {
-            rows.retain(|x| &x.region == r);
+            rows.retain(|x| in_region(x, &a.region));
             anyhow::ensure!(
                 !rows.is_empty(),
                 "{}: no rows of region `{r}`",
@@ -237,10 +237,14 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Whether `--region` keeps row `r` (every row without it), in memory and streamed.
+fn in_region(r: &ScoredDecision, region: &Option<String>) -> bool {
+    region.as_ref().is_none_or(|g| &r.region == g)
+}
+
 /// `gvla governor train --stream`: the table read in record batches.
 fn train_streamed(a: &TrainArgs, cfg: &GovernorConfig) -> anyhow::Result<(Governor, TrainReport)> {
-    let region = a.region.clone();
-    let keep = move |r: &ScoredDecision| region.as_ref().is_none_or(|g| &r.region == g);
+    let keep = |r: &ScoredDecision| in_region(r, &a.region);
     let src = StreamSource {
         path: &a.scored,
         keep: &keep,

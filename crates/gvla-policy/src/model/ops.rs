@@ -40,6 +40,16 @@ fn map_rows(out: &mut [f32], d: usize, f: impl Fn(usize, &mut [f32]) + Sync + Se
     }
 }
 
+/// `f(i)` for every element index `i < n`, in parallel for large tensors (element by
+/// element, so the values do not depend on the split).
+fn map_elems(n: usize, f: impl Fn(usize) -> f32 + Sync + Send) -> Vec<f32> {
+    if n >= PAR_MIN_ELEMS {
+        (0..n).into_par_iter().map(f).collect()
+    } else {
+        (0..n).map(f).collect()
+    }
+}
+
 struct Softmax;
 
 impl CustomOp1 for Softmax {
@@ -199,11 +209,7 @@ impl CustomOp1 for Gelu {
         let f = |v: f32| {
             0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI_F32 * v * (1.0 + 0.044715 * v * v)))
         };
-        let out: Vec<f32> = if x.len() >= PAR_MIN_ELEMS {
-            x.par_iter().map(|&v| f(v)).collect()
-        } else {
-            x.iter().map(|&v| f(v)).collect()
-        };
+        let out = map_elems(x.len(), |i| f(x[i]));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -250,14 +256,7 @@ impl CustomOp2 for GeluBwd {
         if x.len() != g.len() {
             candle_core::bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
         }
-        let out: Vec<f32> = if x.len() >= PAR_MIN_ELEMS {
-            x.par_iter()
-                .zip(g)
-                .map(|(&a, &b)| gelu_grad(a, b))
-                .collect()
-        } else {
-            x.iter().zip(g).map(|(&a, &b)| gelu_grad(a, b)).collect()
-        };
+        let out = map_elems(x.len(), |i| gelu_grad(x[i], g[i]));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
