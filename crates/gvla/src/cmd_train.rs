@@ -32,7 +32,7 @@ pub struct Common {
     /// A JSON training config overriding the preset (fields default to the preset's).
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Epochs (overrides the preset and --config).
+    /// Exactly this many epochs (overrides the preset and --config, min_steps included).
     #[arg(long)]
     pub epochs: Option<usize>,
     /// Seed of initialisation and batch order (overrides the preset and --config).
@@ -138,7 +138,7 @@ fn overlay<T: serde::de::DeserializeOwned + serde::Serialize>(
 pub(crate) fn train_cfg(c: &Common, base: TrainConfig) -> anyhow::Result<TrainConfig> {
     let mut cfg = overlay(base, &c.config)?;
     if let Some(e) = c.epochs {
-        cfg.epochs = e;
+        (cfg.epochs, cfg.min_steps) = (e, 0);
     }
     if let Some(s) = c.seed {
         cfg.seed = s;

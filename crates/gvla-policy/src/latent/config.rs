@@ -133,6 +133,8 @@ impl LatentTrainConfig {
             train: TrainConfig {
                 preset: "full".into(),
                 epochs: 4,
+                // The student's measured runs made exactly `epochs` passes.
+                min_steps: 0,
                 lr: 1e-3,
                 warmup_steps: 30,
                 ..TrainConfig::full()

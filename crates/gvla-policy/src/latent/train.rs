@@ -419,6 +419,11 @@ pub fn train_latent(
         usize::MAX
     };
     let train = &train[..train.len().min(cap)];
+    let resolved = LatentTrainConfig {
+        train: tc.resolved(train.len()),
+        ..cfg.clone()
+    };
+    let (cfg, tc) = (&resolved, &resolved.train);
     let val = &val[..val.len().min(tc.val_max.max(1))];
     let data = Data::prepare(train, val, &model, &horizons)?;
     let (items, future) = (&data.items, &data.future);

@@ -107,7 +107,7 @@ pub(crate) fn train_base_until(
     model.history_tokens = horizons.past_steps() - 1;
     let cfg = TrainConfig {
         model,
-        ..cfg.clone()
+        ..cfg.resolved(train.len())
     };
     let items = prepare_decisions(train, &cfg.model, &horizons)?;
     let val_items = prepare_decisions(val, &cfg.model, &horizons)?;

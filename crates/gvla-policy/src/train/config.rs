@@ -11,6 +11,11 @@ pub struct TrainConfig {
     pub preset: String,
     pub model: ModelConfig,
     pub epochs: usize,
+    /// Train at least this many optimiser steps: where `epochs` passes over a small
+    /// dataset take fewer, the run makes ⌈min_steps / steps per epoch⌉ passes instead
+    /// (0: exactly `epochs`). Resolved into `epochs` before training ([`Self::resolved`]),
+    /// so the saved `train_config.json` names the passes that ran.
+    pub min_steps: usize,
     pub batch_size: usize,
     pub lr: f64,
     /// Cosine decay ends at `lr · min_lr_frac`.
@@ -41,6 +46,11 @@ impl TrainConfig {
             preset: "full".into(),
             model: ModelConfig::default(),
             epochs: 3,
+            // The least any full-preset run takes (the reasoner's ≈ 390 steps, each
+            // cross-fit fold's ≈ 410), so the full demo's runs keep their 3 epochs; a
+            // ~1.2 k-decision set gets 8 passes instead of 3 — in 3 (≈ 115 steps) the
+            // quick preset's seed-3 π_b stayed at constant velocity.
+            min_steps: 300,
             batch_size: 32,
             lr: 2e-3,
             min_lr_frac: 0.05,
@@ -86,6 +96,7 @@ impl TrainConfig {
                 ..ModelConfig::default()
             },
             epochs: 2,
+            min_steps: 0,
             batch_size: 8,
             warmup_steps: 5,
             val_max: 16,
@@ -99,6 +110,16 @@ impl TrainConfig {
             "quick" => Some(Self::quick()),
             "tiny" => Some(Self::tiny()),
             _ => None,
+        }
+    }
+
+    /// This config with `epochs` raised to meet `min_steps` on `examples` training
+    /// examples (and `min_steps` kept, so resolving twice changes nothing).
+    pub fn resolved(&self, examples: usize) -> Self {
+        let per_epoch = examples.div_ceil(self.batch_size.max(1)).max(1);
+        Self {
+            epochs: self.epochs.max(self.min_steps.div_ceil(per_epoch)),
+            ..self.clone()
         }
     }
 
@@ -161,6 +182,25 @@ mod tests {
     use crate::api::DecodeOptions;
     use crate::score::run::ScoreOptions;
     use crate::train::reasoner::ReasonerConfig;
+
+    #[test]
+    fn min_steps_raises_the_epochs_of_small_sets_only() {
+        let full = TrainConfig::full();
+        // 8 749 decisions (the full demo's π_b): 274 steps per epoch, 3 epochs kept.
+        assert_eq!(full.resolved(8749).epochs, 3);
+        // 4 166 reasoner examples: 131 steps × 3 = 393 ≥ 300.
+        assert_eq!(full.resolved(4166).epochs, 3);
+        // 1 222 decisions: 39 steps per epoch → 8 passes (312 steps).
+        let small = full.resolved(1222);
+        assert_eq!(small.epochs, 8);
+        assert_eq!(small.resolved(1222), small);
+        assert_eq!(TrainConfig::tiny().resolved(16).epochs, 2);
+        let exact = TrainConfig {
+            min_steps: 0,
+            ..full
+        };
+        assert_eq!(exact.resolved(1).epochs, 3);
+    }
 
     #[test]
     fn configs_reject_unknown_keys_and_old_files_still_load() {

@@ -234,6 +234,7 @@ pub fn train_reasoner(
     let (tok, book) = (base.tokenizer().clone(), base.codebook().clone());
     let (examples, mix) = reasoner_mix(cfg, tcfg.seed, train, &ades, thr, &tok, &book, labeller);
     tracing::info!("reasoner mix: {mix}");
+    let tcfg = tcfg.resolved(examples.len());
     let (val, val_base) = validation_subset(&base, val, thr, tcfg.val_max.max(1))?;
     let val = val.as_slice();
     let items = prepare_decisions(train, &tcfg.model, &horizons)?;
