@@ -8,6 +8,7 @@
 # Needs target/release/gvla (cargo build --release -p gvla) and torch (pip install torch).
 # Sizes: `full` (the full preset: width 96, 3 layers, sequence 48) and `big` (width 128,
 # 4 layers, sequence 160: 16 image + 8 history + 136 tokens). Threads 2 and 1 for both.
+# FAST=1 adds a third run per slot, ours with the libm-free GELU (`"fast_gelu": true`).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-5}
@@ -32,10 +33,15 @@ emit() {
     echo "{\"size\":\"$size\",\"round\":$round,\"fw\":\"$fw\",\"threads\":$thr,\"load_before\":$l,\"run\":$out}"
 }
 
-ours_full() { RAYON_NUM_THREADS=$1 "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 | one_line; }
-ours_big() {
+FAST=${FAST:-0}
+ours_full() { ours_at "$1" 24 '{}'; }
+ours_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4}'; }
+candle_fast_full() { ours_at "$1" 24 '{"fast_gelu":true}'; }
+candle_fast_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fast_gelu":true}'; }
+# ours_at THREADS TOKENS MODEL_JSON
+ours_at() {
     RAYON_NUM_THREADS=$1 "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 \
-        --tokens 136 --model '{"d_model":128,"n_layers":4}' | one_line
+        --tokens "$2" --model "$3" | one_line
 }
 torch_full() { python3 "$TORCH" --d-model 96 --layers 3 --tokens 24 --threads "$1" "${COMMON[@]}"; }
 torch_big() { python3 "$TORCH" --d-model 128 --layers 4 --tokens 136 --threads "$1" "${COMMON[@]}"; }
@@ -46,9 +52,11 @@ for r in $(seq 1 "$ROUNDS"); do
             # Alternate who goes first so neither always runs on a warmer machine.
             if [ $((r % 2)) -eq 1 ]; then
                 emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
+                [ "$FAST" = 1 ] && emit "$size" "$r" candle-fast "$thr" "candle_fast_$size" "$thr"
                 emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
             else
                 emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
+                [ "$FAST" = 1 ] && emit "$size" "$r" candle-fast "$thr" "candle_fast_$size" "$thr"
                 emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
             fi
         done

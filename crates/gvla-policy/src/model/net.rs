@@ -2,7 +2,7 @@
 //! history tokens and text/action tokens, with a KV cache for decoding. No linear biases,
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
-use crate::model::ops::{gelu, layer_norm, softmax_last_dim};
+use crate::model::ops::{fast_gelu, gelu, layer_norm, softmax_last_dim};
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
@@ -33,6 +33,11 @@ pub struct ModelConfig {
     /// sequential layout of checkpoints saved before this field existed.
     #[serde(default = "legacy_action_positions")]
     pub action_positions: usize,
+    /// The MLP's GELU without libm (`ops::fast_gelu`: vectorised, a few ulps from the
+    /// exact op); off by default, so the README's tables reproduce bit for bit. Left out of
+    /// `config.json` when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fast_gelu: bool,
 }
 
 fn legacy_action_positions() -> usize {
@@ -54,6 +59,7 @@ impl Default for ModelConfig {
             max_seq: 192,
             ln_eps: 1e-5,
             action_positions: 24,
+            fast_gelu: false,
         }
     }
 }
@@ -233,6 +239,15 @@ impl MicroVlaNet {
         layer_norm(x, self.cfg.ln_eps)?.broadcast_mul(gain)
     }
 
+    /// The MLP's activation: the exact GELU, or the libm-free one where configured.
+    fn act(&self, x: &Tensor) -> Result<Tensor> {
+        if self.cfg.fast_gelu {
+            fast_gelu(x)
+        } else {
+            gelu(x)
+        }
+    }
+
     /// Embeds the prompt prefix: `patches [B, P, patch_dim]`, `history [B, Hh, F]`.
     fn embed_prefix(&self, patches: &Tensor, history: &Tensor) -> Result<Tensor> {
         let img = self.patch_embed.forward(patches)?;
@@ -297,7 +312,7 @@ impl MicroVlaNet {
             let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
             h = (h + blk.proj.forward(&y)?)?;
             let m_in = self.norm(&h, &blk.ln2)?;
-            let m = blk.fc_proj.forward(&gelu(&blk.fc.forward(&m_in)?)?)?;
+            let m = blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?;
             h = (h + m)?;
         }
         self.norm(&h, &self.ln_f)

@@ -9,10 +9,14 @@
 //! the largest costs after the matmuls (BENCHMARKS.md). [`gelu`] runs the same f32
 //! operations in the same order in one pass, so its output and gradient are bit-identical
 //! to candle's (a test checks every bit): trained weights, and so every reported number,
-//! do not move.
+//! do not move. [`fast_gelu`] is the same function without libm (vectorised, a few ulps
+//! off), for models whose `ModelConfig::fast_gelu` is set.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
+
+mod fast_gelu;
+pub use fast_gelu::fast_gelu;
 
 /// Rows shorter than this are processed on one thread (spawning costs more than it saves).
 const PAR_MIN_ELEMS: usize = 1 << 14;

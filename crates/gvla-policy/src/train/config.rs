@@ -210,6 +210,17 @@ mod tests {
             "vocab_size": 268, "max_seq": 192, "ln_eps": 1e-5}"#;
         let m: ModelConfig = serde_json::from_str(old).unwrap();
         assert_eq!(m.action_positions, 0);
+        // ... and the exact GELU; `fast_gelu` is written only where it is on.
+        assert!(!m.fast_gelu);
+        let exact = serde_json::to_value(ModelConfig::default()).unwrap();
+        assert!(exact.get("fast_gelu").is_none());
+        let fast = ModelConfig {
+            fast_gelu: true,
+            ..ModelConfig::default()
+        };
+        let back: ModelConfig =
+            serde_json::from_str(&serde_json::to_string(&fast).unwrap()).unwrap();
+        assert_eq!(back, fast);
         for name in ["full", "quick", "tiny"] {
             let t = TrainConfig::preset(name).unwrap();
             let back: TrainConfig =

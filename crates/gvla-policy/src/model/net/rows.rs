@@ -18,7 +18,6 @@
 //! decoder (BENCHMARKS.md, "Single-call latency of the row decoder").
 
 use super::{KvCache, MicroVlaNet};
-use crate::model::ops::gelu;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
 
@@ -250,7 +249,7 @@ impl MicroVlaNet {
             let y = Tensor::from_vec(y, (padded, d), dev)?;
             h = (h + blk.proj.forward(&y)?)?;
             let m_in = self.norm(&h, &blk.ln2)?;
-            h = (h + blk.fc_proj.forward(&gelu(&blk.fc.forward(&m_in)?)?)?)?;
+            h = (h + blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?)?;
         }
         for row in rows.iter_mut() {
             row.len += 1;
@@ -308,5 +307,30 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// `fast_gelu` reaches the row decoder: the same weights step to a hidden state a few
+    /// ulps from the exact GELU's, not the same bits.
+    #[test]
+    fn the_row_decoder_runs_the_configured_gelu() {
+        let exact: ModelConfig = TrainConfig::tiny().model;
+        let fast = ModelConfig {
+            fast_gelu: true,
+            ..exact.clone()
+        };
+        let params = Params::init(&exact.param_specs(), 3, &Device::Cpu).unwrap();
+        let step = |cfg: &ModelConfig| {
+            let net = MicroVlaNet::new(cfg, &params).unwrap();
+            let mut kv = RowKv::default();
+            let h = net.step_rows(&[5], &[0], &mut [&mut kv]).unwrap();
+            h.to_vec2::<f32>().unwrap().remove(0)
+        };
+        let (a, b) = (step(&exact), step(&fast));
+        let max = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max);
+        assert!(max > 0.0 && max < 1e-4, "max |exact − fast| = {max}");
     }
 }

@@ -1,0 +1,230 @@
+//! GELU (tanh approximation) without libm: `x·½(1 + tanh u) = x / (1 + e^{−2u})` with a
+//! branch-free polynomial `e^x` (Cody–Waite range reduction, the Cephes `expf`
+//! polynomial, the exponent set through the float's bits), so the element loops
+//! auto-vectorise. The exact [`super::gelu`] keeps candle's scalar `tanhf`/`powf` to stay
+//! bit-identical to candle, and those libm calls were 45 % of a one-thread training step
+//! (BENCHMARKS.md, "Where the time goes"). Values and gradients differ from the exact
+//! op by a few f32 ulps (tests below); a model trained with one variant is run with the
+//! same one (`ModelConfig::fast_gelu`).
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::{contiguous_f32, PAR_MIN_ELEMS, SQRT_TWO_OVER_PI_F32};
+
+/// Elements per parallel chunk (long enough for the vector loop, short enough to balance).
+const CHUNK: usize = 4096;
+
+/// `e^x` for f32, relative error ≈ 2e-7 over the clamped range [−87, 88] (outside it the
+/// value of the nearest end: the callers only need `1 + e^{2u}` to saturate cleanly).
+#[inline(always)]
+fn exp_poly(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest by the 1.5·2^23 shift (exact for |n| < 2^22; no libm `roundf`).
+    const SHIFT: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    // r = x − n·ln 2 in two parts, |r| ≤ ln 2 / 2.
+    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let e = p * r * r + r + 1.0;
+    // 2^n through the exponent bits; n ∈ [−126, 127] after the clamp.
+    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// (the tanh argument u, du/dx) at x.
+#[inline(always)]
+fn inner(x: f32) -> (f32, f32) {
+    let x2 = x * x;
+    (
+        SQRT_TWO_OVER_PI_F32 * x * (1.0 + 0.044715 * x2),
+        SQRT_TWO_OVER_PI_F32 * (1.0 + 3.0 * 0.044715 * x2),
+    )
+}
+
+/// ½(1 + tanh u) = σ(2u), as one division: no `1 + t` cancellation in the negative tail
+/// (where the exact op's `1 + tanhf(u)` rounds to 0 before the product with x).
+#[inline(always)]
+fn half_one_plus_tanh(u: f32) -> f32 {
+    1.0 / (1.0 + exp_poly(-2.0 * u))
+}
+
+#[inline(always)]
+fn value(x: f32) -> f32 {
+    x * half_one_plus_tanh(inner(x).0)
+}
+
+/// d/dx [x·σ(2u)] = σ + 2x·σ(1 − σ)·u′ (= ½(1 + t) + ½x(1 − t²)u′ with t = tanh u).
+#[inline(always)]
+fn grad(x: f32, g: f32) -> f32 {
+    let (u, du) = inner(x);
+    let s = half_one_plus_tanh(u);
+    g * (s + 2.0 * x * s * (1.0 - s) * du)
+}
+
+/// `out[i] = f(a[i], b[i])` chunk by chunk, in parallel for large tensors; each chunk's
+/// loop is a plain zip over slices, which the compiler vectorises.
+fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) -> Vec<f32> {
+    let mut out = vec![0.0f32; a.len()];
+    let run = |(o, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
+        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+            *o = f(a, b);
+        }
+    };
+    if a.len() >= PAR_MIN_ELEMS {
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+            .for_each(run);
+    } else {
+        run((&mut out, (a, b)));
+    }
+    out
+}
+
+struct FastGelu;
+
+impl CustomOp1 for FastGelu {
+    fn name(&self) -> &'static str {
+        "gvla-fast-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, self.name())?;
+        Ok((
+            CpuStorage::F32(zip_map(x, x, |v, _| value(v))),
+            l.shape().clone(),
+        ))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad.contiguous()?;
+        Ok(Some(arg.apply_op2_no_bwd(&g, &FastGeluBwd)?))
+    }
+}
+
+struct FastGeluBwd;
+
+impl CustomOp2 for FastGeluBwd {
+    fn name(&self) -> &'static str {
+        "gvla-fast-gelu-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, self.name())?;
+        let g = contiguous_f32(s2, l2, self.name())?;
+        if x.len() != g.len() {
+            candle_core::bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
+        }
+        Ok((CpuStorage::F32(zip_map(x, g, grad)), l1.shape().clone()))
+    }
+}
+
+/// GELU (tanh approximation) through the polynomial `e^x`, differentiable (module docs).
+pub fn fast_gelu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(FastGelu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn grid() -> Vec<f32> {
+        // Dense near 0, out to the saturated tails, and the clamp's edges.
+        let mut v: Vec<f32> = (-4000..=4000).map(|i| i as f32 * 0.0025).collect();
+        v.extend([
+            -100.0, -45.0, -20.0, -9.0, 9.0, 20.0, 45.0, 100.0, 0.0, -0.0,
+        ]);
+        v
+    }
+
+    #[test]
+    fn exp_poly_matches_libm_over_the_range() {
+        for i in -870..=880 {
+            let x = i as f32 * 0.1;
+            let (got, want) = (exp_poly(x) as f64, (x as f64).exp());
+            assert!(((got - want) / want).abs() < 5e-7, "e^{x}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn value_and_gradient_match_the_exact_op() {
+        let xs = grid();
+        let dev = Device::Cpu;
+        let x = Var::from_vec(xs.clone(), xs.len(), &dev).unwrap();
+        // A non-uniform upstream gradient, so the backward's product is checked too.
+        let w: Vec<f32> = (0..xs.len()).map(|i| 0.5 + (i % 7) as f32 * 0.25).collect();
+        let w = Tensor::from_vec(w, xs.len(), &dev).unwrap();
+        let run = |f: &dyn Fn(&Tensor) -> Result<Tensor>| {
+            let y = f(x.as_tensor()).unwrap();
+            let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+            (y.to_vec1::<f32>().unwrap(), g)
+        };
+        let (fy, fg) = run(&|t| fast_gelu(t));
+        let (ey, eg) = run(&|t| super::super::gelu(t));
+        for i in 0..xs.len() {
+            // A few ulps of 1 × |x|: the exact op's own rounding of `1 + tanhf(u)`.
+            let tol = 4e-7 * (1.0 + xs[i].abs());
+            assert!(
+                (fy[i] - ey[i]).abs() <= tol,
+                "value at {}: {} vs {}",
+                xs[i],
+                fy[i],
+                ey[i]
+            );
+            let tol = 3e-6 * (1.0 + xs[i].abs());
+            assert!(
+                (fg[i] - eg[i]).abs() <= tol,
+                "grad at {}: {} vs {}",
+                xs[i],
+                fg[i],
+                eg[i]
+            );
+        }
+    }
+
+    #[test]
+    fn gradient_matches_central_differences_in_f64() {
+        // The analytic derivative of the tanh GELU, against f64 finite differences of the
+        // same formula: the backward's algebra, independent of either f32 kernel.
+        let gelu64 = |x: f64| {
+            let c = (2.0 / std::f64::consts::PI).sqrt();
+            0.5 * x * (1.0 + (c * (x + 0.044715 * x * x * x)).tanh())
+        };
+        for &x in &grid() {
+            if x.abs() > 20.0 {
+                continue;
+            }
+            let h = 1e-4;
+            let fd = (gelu64(x as f64 + h) - gelu64(x as f64 - h)) / (2.0 * h);
+            let got = grad(x, 1.0) as f64;
+            assert!((got - fd).abs() < 3e-6, "x {x}: {got} vs {fd}");
+            let v = value(x) as f64;
+            let want = gelu64(x as f64);
+            assert!(
+                (v - want).abs() < 3e-7 * (1.0 + want.abs()),
+                "x {x}: {v} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn parallel_and_serial_paths_agree_bit_for_bit() {
+        let n = PAR_MIN_ELEMS + 123;
+        let xs: Vec<f32> = (0..n).map(|i| (i as f32 * 0.37).sin() * 6.0).collect();
+        let big = Tensor::from_vec(xs.clone(), n, &Device::Cpu).unwrap();
+        let par = fast_gelu(&big).unwrap().to_vec1::<f32>().unwrap();
+        for (i, &x) in xs.iter().enumerate() {
+            assert_eq!(par[i].to_bits(), value(x).to_bits());
+        }
+    }
+}
