@@ -16,7 +16,9 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 mod fast_gelu;
+mod unary;
 pub use fast_gelu::fast_gelu;
+use unary::{unary, UnaryFn};
 
 /// Rows shorter than this are processed on one thread (spawning costs more than it saves).
 const PAR_MIN_ELEMS: usize = 1 << 14;
@@ -41,16 +43,6 @@ fn map_rows(out: &mut [f32], d: usize, f: impl Fn(usize, &mut [f32]) + Sync + Se
         out.par_chunks_mut(d).enumerate().for_each(|(i, r)| f(i, r));
     } else {
         out.chunks_mut(d).enumerate().for_each(|(i, r)| f(i, r));
-    }
-}
-
-/// `f(i)` for every element index `i < n`, in parallel for large tensors (element by
-/// element, so the values do not depend on the split).
-fn map_elems(n: usize, f: impl Fn(usize) -> f32 + Sync + Send) -> Vec<f32> {
-    if n >= PAR_MIN_ELEMS {
-        (0..n).into_par_iter().map(f).collect()
-    } else {
-        (0..n).map(f).collect()
     }
 }
 
@@ -200,75 +192,41 @@ impl CustomOp2 for LayerNormBwd {
 #[allow(clippy::excessive_precision)]
 const SQRT_TWO_OVER_PI_F32: f32 = 0.79788456080286535587989211986876373;
 
-/// GELU, tanh approximation; forward as candle's `UnaryOp::Gelu` for f32.
-struct Gelu;
+/// GELU, tanh approximation, as candle 0.11 computes `UnaryOp::Gelu` for f32. The
+/// gradient element by element exactly as candle's backprop does: `t = tanh(0.0356774·x³ +
+/// 0.797885·x)`, `grad · (0.5·t + (0.0535161·x³ + 0.398942·x)·(1 − t²) + 0.5)`, each tensor
+/// op's rounding kept (an affine `a·v + b` is one f32 multiply then one add; `powf` as
+/// candle calls it).
+struct ExactGelu;
 
-impl CustomOp1 for Gelu {
-    fn name(&self) -> &'static str {
-        "gvla-gelu"
+impl UnaryFn for ExactGelu {
+    const NAME: &'static str = "gvla-gelu";
+    const BWD_NAME: &'static str = "gvla-gelu-bwd";
+
+    fn value(v: f32) -> f32 {
+        0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI_F32 * v * (1.0 + 0.044715 * v * v)))
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, self.name())?;
-        let f = |v: f32| {
-            0.5 * v * (1.0 + f32::tanh(SQRT_TWO_OVER_PI_F32 * v * (1.0 + 0.044715 * v * v)))
-        };
-        let out = map_elems(x.len(), |i| f(x[i]));
-        Ok((CpuStorage::F32(out), l.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = grad.contiguous()?;
-        Ok(Some(arg.apply_op2_no_bwd(&g, &GeluBwd)?))
-    }
-}
-
-/// The gradient of [`Gelu`], element by element exactly as candle 0.11's backprop computes
-/// `UnaryOp::Gelu`: `t = tanh(0.0356774·x³ + 0.797885·x)`, `grad · (0.5·t + (0.0535161·x³ +
-/// 0.398942·x)·(1 − t²) + 0.5)`, each tensor op's rounding kept (an affine `a·v + b` is one
-/// f32 multiply then one add; `powf` as candle calls it).
-struct GeluBwd;
-
-fn gelu_grad(x: f32, g: f32) -> f32 {
-    // Affine ops take their f64 constants as f32 and add their (here zero) offset.
-    let affine = |v: f32, mul: f64, add: f64| v * (mul as f32) + (add as f32);
-    // black_box: with a literal exponent the compiler may rewrite `powf(v, 2.0)` as `v * v`,
-    // which is not libm's powf in every last bit (candle's exponent is a runtime value).
-    let (three, two) = (std::hint::black_box(3.0f32), std::hint::black_box(2.0f32));
-    let cube = x.powf(three);
-    let t = (affine(cube, 0.0356774, 0.0) + affine(x, 0.797885, 0.0)).tanh();
-    let left = affine(t, 0.5, 0.0);
-    let slope = affine(cube, 0.0535161, 0.0) + affine(x, 0.398942, 0.0);
-    let one_minus = affine(t.powf(two), -1.0, 1.0);
-    g * affine(left + slope * one_minus, 1.0, 0.5)
-}
-
-impl CustomOp2 for GeluBwd {
-    fn name(&self) -> &'static str {
-        "gvla-gelu-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, self.name())?;
-        let g = contiguous_f32(s2, l2, self.name())?;
-        if x.len() != g.len() {
-            candle_core::bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
-        }
-        let out = map_elems(x.len(), |i| gelu_grad(x[i], g[i]));
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    fn grad(x: f32, g: f32) -> f32 {
+        // Affine ops take their f64 constants as f32 and add their (here zero) offset.
+        let affine = |v: f32, mul: f64, add: f64| v * (mul as f32) + (add as f32);
+        // black_box: with a literal exponent the compiler may rewrite `powf(v, 2.0)` as
+        // `v * v`, which is not libm's powf in every last bit (candle's exponent is a
+        // runtime value).
+        let (three, two) = (std::hint::black_box(3.0f32), std::hint::black_box(2.0f32));
+        let cube = x.powf(three);
+        let t = (affine(cube, 0.0356774, 0.0) + affine(x, 0.797885, 0.0)).tanh();
+        let left = affine(t, 0.5, 0.0);
+        let slope = affine(cube, 0.0535161, 0.0) + affine(x, 0.398942, 0.0);
+        let one_minus = affine(t.powf(two), -1.0, 1.0);
+        g * affine(left + slope * one_minus, 1.0, 0.5)
     }
 }
 
 /// GELU (tanh approximation), differentiable; bit-identical to candle's `Tensor::gelu` in
 /// value and gradient for f32 (module docs).
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Gelu)
+    unary::<ExactGelu>(x)
 }
 
 /// Softmax over the last dimension, differentiable.

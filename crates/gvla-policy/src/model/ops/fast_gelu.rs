@@ -7,13 +7,9 @@
 //! op by a few f32 ulps (tests below); a model trained with one variant is run with the
 //! same one (`ModelConfig::fast_gelu`).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
+use candle_core::{Result, Tensor};
 
-use super::{contiguous_f32, PAR_MIN_ELEMS, SQRT_TWO_OVER_PI_F32};
-
-/// Elements per parallel chunk (long enough for the vector loop, short enough to balance).
-const CHUNK: usize = 4096;
+use super::{unary, UnaryFn, SQRT_TWO_OVER_PI_F32};
 
 /// `e^x` for f32, relative error ≈ 2e-7 over the clamped range [−87, 88] (outside it the
 /// value of the nearest end: the callers only need `1 + e^{2u}` to saturate cleanly).
@@ -64,77 +60,31 @@ fn grad(x: f32, g: f32) -> f32 {
     g * (s + 2.0 * x * s * (1.0 - s) * du)
 }
 
-/// `out[i] = f(a[i], b[i])` chunk by chunk, in parallel for large tensors; each chunk's
-/// loop is a plain zip over slices, which the compiler vectorises.
-fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) -> Vec<f32> {
-    let mut out = vec![0.0f32; a.len()];
-    let run = |(o, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
-        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-            *o = f(a, b);
-        }
-    };
-    if a.len() >= PAR_MIN_ELEMS {
-        out.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
-            .for_each(run);
-    } else {
-        run((&mut out, (a, b)));
-    }
-    out
-}
-
+/// The libm-free GELU as an elementwise op.
 struct FastGelu;
 
-impl CustomOp1 for FastGelu {
-    fn name(&self) -> &'static str {
-        "gvla-fast-gelu"
+impl UnaryFn for FastGelu {
+    const NAME: &'static str = "gvla-fast-gelu";
+    const BWD_NAME: &'static str = "gvla-fast-gelu-bwd";
+
+    fn value(x: f32) -> f32 {
+        value(x)
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, self.name())?;
-        Ok((
-            CpuStorage::F32(zip_map(x, x, |v, _| value(v))),
-            l.shape().clone(),
-        ))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = grad.contiguous()?;
-        Ok(Some(arg.apply_op2_no_bwd(&g, &FastGeluBwd)?))
-    }
-}
-
-struct FastGeluBwd;
-
-impl CustomOp2 for FastGeluBwd {
-    fn name(&self) -> &'static str {
-        "gvla-fast-gelu-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, self.name())?;
-        let g = contiguous_f32(s2, l2, self.name())?;
-        if x.len() != g.len() {
-            candle_core::bail!("{}: {} inputs, {} gradients", self.name(), x.len(), g.len());
-        }
-        Ok((CpuStorage::F32(zip_map(x, g, grad)), l1.shape().clone()))
+    fn grad(x: f32, g: f32) -> f32 {
+        grad(x, g)
     }
 }
 
 /// GELU (tanh approximation) through the polynomial `e^x`, differentiable (module docs).
 pub fn fast_gelu(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(FastGelu)
+    unary::<FastGelu>(x)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::ops::PAR_MIN_ELEMS;
     use candle_core::{Device, Var};
 
     fn grid() -> Vec<f32> {
