@@ -23,6 +23,12 @@ fn train_into(dir: &Path, latents: usize) -> gvla_policy::LatentTrainReport {
     gvla_testkit::train_student(&cfg(latents), dir).unwrap()
 }
 
+/// A copy of the shared student with a forward counter of its own: the tests of this
+/// binary run in parallel, and the shared one's counter also counts the others' calls.
+fn own_student() -> LatentVla {
+    LatentVla::load(&student().0.path().join("z")).unwrap()
+}
+
 /// One student for the tests of this binary (M = 3).
 fn student() -> &'static (tempfile::TempDir, LatentVla) {
     static S: OnceLock<(tempfile::TempDir, LatentVla)> = OnceLock::new();
@@ -42,7 +48,7 @@ fn student() -> &'static (tempfile::TempDir, LatentVla) {
 
 #[test]
 fn latent_decoding_is_deterministic_and_the_readout_is_one_forward() {
-    let (_, s) = student();
+    let s = &own_student();
     let ctxs = &fixture().contexts[200..206];
     let m = s.latent_config().latents;
     let a = s
@@ -75,7 +81,7 @@ fn latent_decoding_is_deterministic_and_the_readout_is_one_forward() {
 
 #[test]
 fn the_shared_prefill_keeps_the_governor_embedding_and_decodes_the_same_plan() {
-    let (_, s) = student();
+    let s = &own_student();
     let ctx = &fixture().contexts[210];
     let direct = s.plan(ctx, Mode::Slow, &DecodeOptions::default()).unwrap();
     let before = s.forward_calls();
