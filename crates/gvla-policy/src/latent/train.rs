@@ -412,15 +412,9 @@ pub fn train_latent(
     let teacher = load_teacher(teacher_dir)?;
     let model = teacher.config().clone();
     let horizons = teacher.meta().horizons.clone();
-    let tc = &cfg.train;
-    let cap = if tc.max_train > 0 {
-        tc.max_train
-    } else {
-        usize::MAX
-    };
-    let train = &train[..train.len().min(cap)];
+    let train = cfg.train.capped(train);
     let resolved = LatentTrainConfig {
-        train: tc.resolved(train.len()),
+        train: cfg.train.resolved(train.len()),
         ..cfg.clone()
     };
     let (cfg, tc) = (&resolved, &resolved.train);

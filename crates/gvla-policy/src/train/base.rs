@@ -95,11 +95,7 @@ pub(crate) fn train_base_until(
     check_nonempty("training set", train)?;
     check_nonempty("validation set", val)?;
     let horizons = horizons.clone();
-    let train = if cfg.max_train > 0 && train.len() > cfg.max_train {
-        &train[..cfg.max_train]
-    } else {
-        train
-    };
+    let train = cfg.capped(train);
     let val = &val[..val.len().min(cfg.val_max.max(1))];
     let (book, tok) = fit_vocabulary(cfg, train);
     let mut model = cfg.model.clone();

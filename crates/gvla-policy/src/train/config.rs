@@ -113,6 +113,14 @@ impl TrainConfig {
         }
     }
 
+    /// The first `max_train` of `items` (all of them where it is 0).
+    pub fn capped<'a, T>(&self, items: &'a [T]) -> &'a [T] {
+        match self.max_train {
+            0 => items,
+            n => &items[..items.len().min(n)],
+        }
+    }
+
     /// This config with `epochs` raised to meet `min_steps` on `examples` training
     /// examples (and `min_steps` kept, so resolving twice changes nothing).
     pub fn resolved(&self, examples: usize) -> Self {
@@ -200,6 +208,13 @@ mod tests {
             ..full
         };
         assert_eq!(exact.resolved(1).epochs, 3);
+        let xs = [1, 2, 3];
+        assert_eq!(exact.capped(&xs), &xs);
+        let two = TrainConfig {
+            max_train: 2,
+            ..exact
+        };
+        assert_eq!(two.capped(&xs), &xs[..2]);
     }
 
     #[test]

@@ -220,11 +220,7 @@ pub fn train_reasoner(
         model: base.config().clone(),
         ..cfg.train.clone()
     };
-    let train = if tcfg.max_train > 0 && train.len() > tcfg.max_train {
-        &train[..tcfg.max_train]
-    } else {
-        train
-    };
+    let train = tcfg.capped(train);
     let horizons: Horizons = base.meta().horizons.clone();
     let ades = base_ades(&base, train, scored)?;
     // The curated long tail is THE long tail (gvla_core::LongTail): ε_90 of the base ADE over
