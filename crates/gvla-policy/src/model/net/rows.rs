@@ -273,6 +273,13 @@ mod tests {
     use crate::model::params::Params;
     use crate::train::config::TrainConfig;
 
+    /// The hidden state of token 5 at position 0, stepped as a batch of one.
+    fn step_alone(net: &MicroVlaNet) -> Vec<f32> {
+        let mut kv = RowKv::default();
+        let h = net.step_rows(&[5], &[0], &mut [&mut kv]).unwrap();
+        h.to_vec2::<f32>().unwrap().remove(0)
+    }
+
     /// At the measured padding, a row stepped alone has every bit it has among 1..=20
     /// other rows (at two presets' shapes: their gemm kernels differ).
     #[test]
@@ -283,11 +290,7 @@ mod tests {
             let net = MicroVlaNet::new(&cfg, &params).unwrap();
             let m = net.min_rows().unwrap();
             assert!((1..=PROBE_ROWS).contains(&m), "{preset}: min rows {m}");
-            let alone = {
-                let mut kv = RowKv::default();
-                let h = net.step_rows(&[5], &[0], &mut [&mut kv]).unwrap();
-                h.to_vec2::<f32>().unwrap().remove(0)
-            };
+            let alone = step_alone(&net);
             for b in 2..=21 {
                 let mut kvs: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
                 let tokens: Vec<u32> = (0..b as u32)
@@ -319,12 +322,7 @@ mod tests {
             ..exact.clone()
         };
         let params = Params::init(&exact.param_specs(), 3, &Device::Cpu).unwrap();
-        let step = |cfg: &ModelConfig| {
-            let net = MicroVlaNet::new(cfg, &params).unwrap();
-            let mut kv = RowKv::default();
-            let h = net.step_rows(&[5], &[0], &mut [&mut kv]).unwrap();
-            h.to_vec2::<f32>().unwrap().remove(0)
-        };
+        let step = |cfg: &ModelConfig| step_alone(&MicroVlaNet::new(cfg, &params).unwrap());
         let (a, b) = (step(&exact), step(&fast));
         let max = a
             .iter()

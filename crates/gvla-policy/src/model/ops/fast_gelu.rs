@@ -47,19 +47,6 @@ fn half_one_plus_tanh(u: f32) -> f32 {
     1.0 / (1.0 + exp_poly(-2.0 * u))
 }
 
-#[inline(always)]
-fn value(x: f32) -> f32 {
-    x * half_one_plus_tanh(inner(x).0)
-}
-
-/// d/dx [x·σ(2u)] = σ + 2x·σ(1 − σ)·u′ (= ½(1 + t) + ½x(1 − t²)u′ with t = tanh u).
-#[inline(always)]
-fn grad(x: f32, g: f32) -> f32 {
-    let (u, du) = inner(x);
-    let s = half_one_plus_tanh(u);
-    g * (s + 2.0 * x * s * (1.0 - s) * du)
-}
-
 /// The libm-free GELU as an elementwise op.
 struct FastGelu;
 
@@ -67,12 +54,17 @@ impl UnaryFn for FastGelu {
     const NAME: &'static str = "gvla-fast-gelu";
     const BWD_NAME: &'static str = "gvla-fast-gelu-bwd";
 
+    #[inline(always)]
     fn value(x: f32) -> f32 {
-        value(x)
+        x * half_one_plus_tanh(inner(x).0)
     }
 
+    /// d/dx [x·σ(2u)] = σ + 2x·σ(1 − σ)·u′ (= ½(1 + t) + ½x(1 − t²)u′ with t = tanh u).
+    #[inline(always)]
     fn grad(x: f32, g: f32) -> f32 {
-        grad(x, g)
+        let (u, du) = inner(x);
+        let s = half_one_plus_tanh(u);
+        g * (s + 2.0 * x * s * (1.0 - s) * du)
     }
 }
 
@@ -156,9 +148,9 @@ mod tests {
             }
             let h = 1e-4;
             let fd = (gelu64(x as f64 + h) - gelu64(x as f64 - h)) / (2.0 * h);
-            let got = grad(x, 1.0) as f64;
+            let got = FastGelu::grad(x, 1.0) as f64;
             assert!((got - fd).abs() < 3e-6, "x {x}: {got} vs {fd}");
-            let v = value(x) as f64;
+            let v = FastGelu::value(x) as f64;
             let want = gelu64(x as f64);
             assert!(
                 (v - want).abs() < 3e-7 * (1.0 + want.abs()),
@@ -174,7 +166,7 @@ mod tests {
         let big = Tensor::from_vec(xs.clone(), n, &Device::Cpu).unwrap();
         let par = fast_gelu(&big).unwrap().to_vec1::<f32>().unwrap();
         for (i, &x) in xs.iter().enumerate() {
-            assert_eq!(par[i].to_bits(), value(x).to_bits());
+            assert_eq!(par[i].to_bits(), FastGelu::value(x).to_bits());
         }
     }
 }
