@@ -8,7 +8,9 @@
 # Needs target/release/gvla (cargo build --release -p gvla) and torch (pip install torch).
 # Sizes: `full` (the full preset: width 96, 3 layers, sequence 48) and `big` (width 128,
 # 4 layers, sequence 160: 16 image + 8 history + 136 tokens). Threads 2 and 1 for both.
-# FAST=1 adds a third run per slot, ours with the libm-free GELU (`"fast_gelu": true`).
+# Ours runs at the preset's defaults (libm-free GELU, 2 gradient shards). BEFORE=1 adds a
+# third run per slot, ours as it was before those defaults (exact GELU, the whole batch in
+# one forward: `"fast_gelu": false`, `--shards 1`), so before/after come from one run.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-5}
@@ -33,15 +35,21 @@ emit() {
     echo "{\"size\":\"$size\",\"round\":$round,\"fw\":\"$fw\",\"threads\":$thr,\"load_before\":$l,\"run\":$out}"
 }
 
-FAST=${FAST:-0}
+BEFORE=${BEFORE:-0}
 ours_full() { ours_at "$1" 24 '{}'; }
 ours_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4}'; }
-candle_fast_full() { ours_at "$1" 24 '{"fast_gelu":true}'; }
-candle_fast_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fast_gelu":true}'; }
-# ours_at THREADS TOKENS MODEL_JSON
+# Before: also candle's elementwise pool at the thread count, as it ran before `gvla` set it
+# to one thread (crates/gvla/src/main.rs).
+candle_before_full() { CANDLE_NUM_THREADS=$1 ours_at "$1" 24 '{"fast_gelu":false}' --shards 1; }
+candle_before_big() {
+    CANDLE_NUM_THREADS=$1 ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fast_gelu":false}' --shards 1
+}
+# ours_at THREADS TOKENS MODEL_JSON [EXTRA ARGS]
 ours_at() {
-    RAYON_NUM_THREADS=$1 "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 \
-        --tokens "$2" --model "$3" | one_line
+    local thr=$1 tokens=$2 model=$3
+    shift 3
+    RAYON_NUM_THREADS=$thr "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 \
+        --tokens "$tokens" --model "$model" "$@" | one_line
 }
 torch_full() { python3 "$TORCH" --d-model 96 --layers 3 --tokens 24 --threads "$1" "${COMMON[@]}"; }
 torch_big() { python3 "$TORCH" --d-model 128 --layers 4 --tokens 136 --threads "$1" "${COMMON[@]}"; }
@@ -52,11 +60,11 @@ for r in $(seq 1 "$ROUNDS"); do
             # Alternate who goes first so neither always runs on a warmer machine.
             if [ $((r % 2)) -eq 1 ]; then
                 emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
-                [ "$FAST" = 1 ] && emit "$size" "$r" candle-fast "$thr" "candle_fast_$size" "$thr"
+                [ "$BEFORE" = 1 ] && emit "$size" "$r" candle-before "$thr" "candle_before_$size" "$thr"
                 emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
             else
                 emit "$size" "$r" torch "$thr" "torch_$size" "$thr"
-                [ "$FAST" = 1 ] && emit "$size" "$r" candle-fast "$thr" "candle_fast_$size" "$thr"
+                [ "$BEFORE" = 1 ] && emit "$size" "$r" candle-before "$thr" "candle_before_$size" "$thr"
                 emit "$size" "$r" candle "$thr" "ours_$size" "$thr"
             fi
         done

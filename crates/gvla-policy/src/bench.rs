@@ -4,9 +4,10 @@
 
 use crate::api::model_err;
 use crate::api::{DecodeOptions, Mode, Policy, PolicyError};
-use crate::model::net::{weighted_cross_entropy, MicroVlaNet, ModelConfig};
+use crate::model::net::{weighted_nll_sum, MicroVlaNet, ModelConfig};
 use crate::model::params::Params;
 use crate::train::adam::AdamW;
+use crate::train::shards::{shard_scale, Shards};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::Context;
 use serde::{Deserialize, Serialize};
@@ -19,16 +20,20 @@ pub struct TrainBench {
     /// Total sequence length (prefix + tokens).
     pub seq_len: usize,
     pub steps: usize,
+    /// Gradient shards per step (`train::shards`).
+    pub shards: usize,
     pub samples_per_s: f64,
     pub ms_per_step: f64,
 }
 
-/// Times `steps` full training steps (forward, backward, AdamW) after two warm-up steps.
+/// Times `steps` full training steps (forward, backward, AdamW) after two warm-up steps,
+/// each batch split into `shards` gradient shards as training splits it.
 pub fn bench_train(
     cfg: &ModelConfig,
     batch: usize,
     tokens: usize,
     steps: usize,
+    shards: usize,
 ) -> Result<TrainBench, PolicyError> {
     cfg.validate().map_err(PolicyError::Input)?;
     let dev = Device::Cpu;
@@ -67,12 +72,21 @@ pub fn bench_train(
     let p0 = cfg.prefix_len() as u32;
     let pos: Vec<u32> = (0..batch).flat_map(|_| p0..p0 + tokens as u32).collect();
     let pos = Tensor::from_vec(pos, (batch, tokens), &dev).map_err(f)?;
+    let pool = Shards::new(shards).map_err(f)?;
+    let rows: Vec<usize> = (0..batch).collect();
+    let parts = pool.split(&rows);
+    let scale = shard_scale((batch * tokens) as f64);
     let mut run = || -> Result<(), PolicyError> {
-        let logits = net
-            .token_logits(&patches, &history, &toks, &pos)
+        let (g, _) = pool
+            .grads(&params, parts.len(), |i| {
+                let (at, n) = (parts[i][0], parts[i].len());
+                let logits =
+                    net.token_logits(&patches.narrow(0, at, n)?, &history.narrow(0, at, n)?,
+                        &toks.narrow(0, at, n)?, &pos.narrow(0, at, n)?)?;
+                let (ta, tn) = (at * tokens, n * tokens);
+                weighted_nll_sum(&logits, &tgts.narrow(0, ta, tn)?, &w.narrow(0, ta, tn)?)? * scale
+            })
             .map_err(f)?;
-        let loss = weighted_cross_entropy(&logits, &tgts, &w).map_err(f)?;
-        let g = loss.backward().map_err(f)?;
         opt.step(&params, &g, 1e-4, 1.0).map_err(f)?;
         Ok(())
     };
@@ -88,6 +102,7 @@ pub fn bench_train(
         batch,
         seq_len: cfg.prefix_len() + tokens,
         steps,
+        shards: pool.count(),
         samples_per_s: (steps * batch) as f64 / s,
         ms_per_step: 1e3 * s / steps.max(1) as f64,
     })

@@ -99,6 +99,10 @@ pub enum TrainCmd {
         /// JSON overriding fields of the preset's model config.
         #[arg(long)]
         model: Option<String>,
+        /// Gradient shards per step (default: the preset's `grad_shards`; 1 = one forward
+        /// over the whole batch).
+        #[arg(long)]
+        shards: Option<usize>,
     },
     /// Benchmark: single-call latency of a policy, fast and slow, prefill/decode split.
     BenchLatency {
@@ -185,16 +189,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             steps,
             vocab,
             model,
+            shards,
         } => {
-            let mut cfg = TrainConfig::preset(&preset)
-                .with_context(|| format!("unknown preset {preset:?}"))?
-                .model;
+            let train = TrainConfig::preset(&preset)
+                .with_context(|| format!("unknown preset {preset:?}"))?;
+            let shards = shards.unwrap_or(train.grad_shards);
+            let mut cfg = train.model;
             if let Some(m) = model {
                 let over = serde_json::from_str(&m).context("--model JSON")?;
                 cfg = crate::overlay::apply(&cfg, over).context("--model JSON")?;
             }
             cfg.vocab_size = vocab;
-            let b = gvla_policy::bench_train(&cfg, batch, tokens, steps)?;
+            let b = gvla_policy::bench_train(&cfg, batch, tokens, steps, shards)?;
             println!("{}", serde_json::to_string_pretty(&b)?);
         }
         TrainCmd::BenchLatency {

@@ -62,6 +62,17 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    // candle hands every elementwise op of ≥ 64 Ki elements to its own pool of pinned,
+    // spin-waiting threads. Training already keeps the cores busy with one batch shard
+    // each (`TrainConfig::grad_shards`), and the two contend for them: measured on this
+    // 2-core machine, the full preset's step ran at 106–127 samples/s with two shards
+    // against 245 with that pool at one thread (BENCHMARKS.md). One thread there leaves
+    // the cores to the shards; the matmuls keep their own (rayon) threads. A value the
+    // user sets wins. Set before anything else runs: no other thread reads the
+    // environment yet.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     pipe::exit_quietly_on_broken_pipe();
     tracing_subscriber::fmt()
         .with_env_filter(

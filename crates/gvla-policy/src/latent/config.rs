@@ -96,7 +96,9 @@ impl LatentConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LatentTrainConfig {
-    /// Loop settings; the network shape is always the teacher's.
+    /// Loop settings; the network shape is always the teacher's. The student's loop runs
+    /// each batch whole: `train.grad_shards` must be 1 (its verbalizer loss is a mean over
+    /// a batch's words, which shards of unequal word counts would not sum to).
     pub train: TrainConfig,
     /// M (overridden by `--latents`).
     pub latents: usize,
@@ -137,6 +139,7 @@ impl LatentTrainConfig {
                 min_steps: 0,
                 lr: 1e-3,
                 warmup_steps: 30,
+                grad_shards: 1,
                 ..TrainConfig::full()
             },
             latents: 6,
@@ -180,6 +183,7 @@ impl LatentTrainConfig {
             train: TrainConfig {
                 epochs: 3,
                 lr: 2e-3,
+                grad_shards: 1,
                 ..TrainConfig::tiny()
             },
             rollouts: 2,

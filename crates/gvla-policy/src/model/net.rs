@@ -34,8 +34,9 @@ pub struct ModelConfig {
     #[serde(default = "legacy_action_positions")]
     pub action_positions: usize,
     /// The MLP's GELU without libm (`ops::fast_gelu`: vectorised, a few ulps from the
-    /// exact op); off by default, so the README's tables reproduce bit for bit. Left out of
-    /// `config.json` when off.
+    /// exact op, 1.8× the one-thread training step). On for new models; a `config.json`
+    /// without it (every checkpoint saved before it existed) means the exact GELU, and it
+    /// is left out of `config.json` when off, so those files round-trip unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fast_gelu: bool,
 }
@@ -59,7 +60,7 @@ impl Default for ModelConfig {
             max_seq: 192,
             ln_eps: 1e-5,
             action_positions: 24,
-            fast_gelu: false,
+            fast_gelu: true,
         }
     }
 }
@@ -450,14 +451,9 @@ pub fn token_nll(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     (lse - picked)?.squeeze(1)
 }
 
-/// Row-wise log-softmax cross-entropy over `logits [N, V]` with `targets [N]` (u32) and
-/// per-row `weights [N]` (0 masks a row); returns the weighted mean.
-pub fn weighted_cross_entropy(
-    logits: &Tensor,
-    targets: &Tensor,
-    weights: &Tensor,
-) -> Result<Tensor> {
-    let nll = token_nll(logits, targets)?;
-    let total = weights.sum_all()?;
-    (nll * weights)?.sum_all()?.broadcast_div(&total)
+/// Σ nll · weight over the rows of `logits [N, V]`, `targets [N]` (u32), `weights [N]` (0
+/// masks a row). The training loss is this divided by the whole batch's weight total
+/// (`train::shards`: each shard of a batch divides by the same total).
+pub fn weighted_nll_sum(logits: &Tensor, targets: &Tensor, weights: &Tensor) -> Result<Tensor> {
+    (token_nll(logits, targets)? * weights)?.sum_all()
 }

@@ -30,6 +30,16 @@ pub struct TrainConfig {
     pub codebook_step: f64,
     /// Use at most this many training decisions (0 = all).
     pub max_train: usize,
+    /// Each step's batch is split into this many shards whose gradients run in parallel
+    /// and are summed (`train::shards`); a setting, not the thread count, so the arithmetic
+    /// is the same on every machine (1: the whole batch in one forward, as every run
+    /// saved before this field existed trained — a file without it means 1).
+    #[serde(default = "one_shard")]
+    pub grad_shards: usize,
+}
+
+fn one_shard() -> usize {
+    1
 }
 
 impl Default for TrainConfig {
@@ -61,6 +71,7 @@ impl TrainConfig {
             val_max: 512,
             codebook_step: 0.05,
             max_train: 0,
+            grad_shards: 2,
         }
     }
 
@@ -225,17 +236,22 @@ mod tests {
             "vocab_size": 268, "max_seq": 192, "ln_eps": 1e-5}"#;
         let m: ModelConfig = serde_json::from_str(old).unwrap();
         assert_eq!(m.action_positions, 0);
-        // ... and the exact GELU; `fast_gelu` is written only where it is on.
+        // ... and the exact GELU; `fast_gelu` is written only where it is on (new models).
         assert!(!m.fast_gelu);
-        let exact = serde_json::to_value(ModelConfig::default()).unwrap();
-        assert!(exact.get("fast_gelu").is_none());
-        let fast = ModelConfig {
-            fast_gelu: true,
+        assert!(ModelConfig::default().fast_gelu);
+        let exact = ModelConfig {
+            fast_gelu: false,
             ..ModelConfig::default()
         };
+        assert!(serde_json::to_value(&exact).unwrap().get("fast_gelu").is_none());
+        let fast = ModelConfig::default();
         let back: ModelConfig =
             serde_json::from_str(&serde_json::to_string(&fast).unwrap()).unwrap();
         assert_eq!(back, fast);
+        // A `train_config.json` from before gradient shards trained the whole batch at once.
+        let old_train: TrainConfig = serde_json::from_str(r#"{"epochs": 3}"#).unwrap();
+        assert_eq!(old_train.grad_shards, 1);
+        assert_eq!(TrainConfig::full().grad_shards, 2);
         for name in ["full", "quick", "tiny"] {
             let t = TrainConfig::preset(name).unwrap();
             let back: TrainConfig =

@@ -8,4 +8,5 @@ pub(crate) mod config;
 pub(crate) mod examples;
 pub(crate) mod reasoner;
 pub(crate) mod run;
+pub(crate) mod shards;
 pub(crate) mod validate;

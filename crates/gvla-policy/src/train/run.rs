@@ -4,7 +4,7 @@
 
 use crate::api::{model_err, PolicyError};
 use crate::inputs::Prepared;
-use crate::model::net::{weighted_cross_entropy, MicroVlaNet};
+use crate::model::net::{weighted_nll_sum, MicroVlaNet};
 use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::Tokenizer;
@@ -12,9 +12,11 @@ use crate::train::adam::AdamW;
 use crate::train::checkpoint::{finalise, resume, save_checkpoint, Inputs};
 use crate::train::config::{EpochReport, TrainConfig, TrainReport};
 use crate::train::examples::{make_batch, Example};
+use crate::train::shards::{shard_scale, Shards};
 use crate::train::validate::{validate_epoch, Selection};
 use crate::vla::card::CardData;
 use crate::vla::micro_vla::PolicyMeta;
+use candle_core::backprop::GradStore;
 use gvla_core::{Progress, Waypoint};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -107,19 +109,14 @@ fn train_epoch(
         &format!("epoch {}/{}", epoch + 1, cfg.epochs),
         job.examples.len().div_ceil(bs) as u64,
     );
+    let shards = Shards::new(cfg.grad_shards).map_err(model_err)?;
     let (mut loss_sum, mut seen) = (0.0, 0usize);
     for idx in order.chunks(bs) {
         let exs: Vec<&Example> = idx.iter().map(|&i| &job.examples[i]).collect();
-        let b = make_batch(&exs, job.items, &cfg.model, &job.tok).map_err(model_err)?;
-        let logits = net
-            .token_logits(&b.patches, &b.history, &b.tokens, &b.positions)
-            .map_err(model_err)?;
-        let loss = weighted_cross_entropy(&logits, &b.targets, &b.weights).map_err(model_err)?;
-        let grads = loss.backward().map_err(model_err)?;
+        let (grads, l) = step_grads(job, &net, &shards, &exs).map_err(model_err)?;
         let lr = cfg.lr_at(opt.step, total_steps);
         opt.step(&job.params, &grads, lr, cfg.grad_clip)
             .map_err(model_err)?;
-        let l = loss.to_scalar::<f32>().map_err(model_err)? as f64;
         loss_sum += l * exs.len() as f64;
         seen += exs.len();
         task.set_message(&format!(
@@ -129,6 +126,27 @@ fn train_epoch(
         task.advance(1);
     }
     Ok((loss_sum, seen))
+}
+
+/// The gradients and the weighted mean loss of one batch, its shards in parallel.
+fn step_grads(
+    job: &Job<'_>,
+    net: &MicroVlaNet,
+    shards: &Shards,
+    exs: &[&Example],
+) -> candle_core::Result<(GradStore, f64)> {
+    let total: f64 = exs
+        .iter()
+        .flat_map(|e| &e.weights)
+        .map(|&w| f64::from(w))
+        .sum();
+    let scale = shard_scale(total);
+    let parts = shards.split(exs);
+    shards.grads(&job.params, parts.len(), |i| {
+        let b = make_batch(parts[i], job.items, &job.cfg.model, &job.tok)?;
+        let logits = net.token_logits(&b.patches, &b.history, &b.tokens, &b.positions)?;
+        weighted_nll_sum(&logits, &b.targets, &b.weights)? * scale
+    })
 }
 
 fn log_epoch(job: &Job<'_>, rep: &EpochReport) {

@@ -3,7 +3,7 @@
 //! learns, is seeded, saves/loads and resumes exactly.
 
 use crate::api::{DecodeOptions, Mode, Policy, PolicyError};
-use crate::model::net::{weighted_cross_entropy, MicroVlaNet};
+use crate::model::net::{weighted_nll_sum, MicroVlaNet};
 use crate::model::params::Params;
 use crate::testutil::synthetic;
 use crate::tokens::codebook::Codebook;
@@ -69,7 +69,7 @@ fn every_parameter_gets_a_gradient() {
     let logits = net
         .token_logits(&b.patches, &b.history, &b.tokens, &b.positions)
         .unwrap();
-    let loss = weighted_cross_entropy(&logits, &b.targets, &b.weights).unwrap();
+    let loss = weighted_nll_sum(&logits, &b.targets, &b.weights).unwrap();
     let grads = loss.backward().unwrap();
     for (name, var) in params.vars() {
         let g = grads
