@@ -26,6 +26,71 @@ pub struct TrainBench {
     pub ms_per_step: f64,
 }
 
+/// A synthetic training batch of the benchmark's shape: random patches and history,
+/// `tokens` hashed token ids per row at sequential positions, targets equal to the inputs.
+pub(crate) struct SyntheticBatch {
+    patches: Tensor,
+    history: Tensor,
+    toks: Tensor,
+    tgts: Tensor,
+    weights: Tensor,
+    pos: Tensor,
+    tokens: usize,
+}
+
+impl SyntheticBatch {
+    /// `weights` per token row (`batch · tokens` of them; `None`: all 1).
+    pub(crate) fn new(
+        cfg: &ModelConfig,
+        batch: usize,
+        tokens: usize,
+        weights: Option<Vec<f32>>,
+    ) -> candle_core::Result<Self> {
+        let dev = Device::Cpu;
+        let img = (batch, cfg.image_tokens(), cfg.patch_dim());
+        let hist = (batch, cfg.history_tokens, cfg.history_features);
+        let v = cfg.vocab_size as u32;
+        let ids: Vec<u32> = (0..batch * tokens)
+            .map(|i| (i as u32).wrapping_mul(2_654_435_761) % v)
+            .collect();
+        // Sequential positions: the step's cost does not depend on the position layout.
+        let p0 = cfg.prefix_len() as u32;
+        let pos: Vec<u32> = (0..batch).flat_map(|_| p0..p0 + tokens as u32).collect();
+        let weights = weights.unwrap_or_else(|| vec![1.0; batch * tokens]);
+        Ok(Self {
+            patches: Tensor::randn(0f32, 0.3, img, &dev)?,
+            history: Tensor::randn(0f32, 1.0, hist, &dev)?,
+            toks: Tensor::from_vec(ids.clone(), (batch, tokens), &dev)?.to_dtype(DType::U32)?,
+            tgts: Tensor::from_vec(ids, batch * tokens, &dev)?.to_dtype(DType::U32)?,
+            weights: Tensor::from_vec(weights, batch * tokens, &dev)?,
+            pos: Tensor::from_vec(pos, (batch, tokens), &dev)?,
+            tokens,
+        })
+    }
+
+    /// The weighted loss sum of the contiguous `rows`, times `scale`.
+    pub(crate) fn rows_loss(
+        &self,
+        net: &MicroVlaNet,
+        rows: &[usize],
+        scale: f64,
+    ) -> candle_core::Result<Tensor> {
+        let (at, n) = (rows.first().copied().unwrap_or(0), rows.len());
+        let logits = net.token_logits(
+            &self.patches.narrow(0, at, n)?,
+            &self.history.narrow(0, at, n)?,
+            &self.toks.narrow(0, at, n)?,
+            &self.pos.narrow(0, at, n)?,
+        )?;
+        let (ta, tn) = (at * self.tokens, n * self.tokens);
+        let (t, w) = (
+            self.tgts.narrow(0, ta, tn)?,
+            self.weights.narrow(0, ta, tn)?,
+        );
+        weighted_nll_sum(&logits, &t, &w)? * scale
+    }
+}
+
 /// Times `steps` full training steps (forward, backward, AdamW) after two warm-up steps,
 /// each batch split into `shards` gradient shards as training splits it.
 pub fn bench_train(
@@ -36,42 +101,11 @@ pub fn bench_train(
     shards: usize,
 ) -> Result<TrainBench, PolicyError> {
     cfg.validate().map_err(PolicyError::Input)?;
-    let dev = Device::Cpu;
-    let params = Params::init(&cfg.param_specs(), 0, &dev).map_err(model_err)?;
+    let params = Params::init(&cfg.param_specs(), 0, &Device::Cpu).map_err(model_err)?;
     let net = MicroVlaNet::new(cfg, &params).map_err(model_err)?;
     let mut opt = AdamW::new(&params, 0.05).map_err(model_err)?;
     let f = |e: candle_core::Error| model_err(e);
-    let patches = Tensor::randn(
-        0f32,
-        0.3,
-        (batch, cfg.image_tokens(), cfg.patch_dim()),
-        &dev,
-    )
-    .map_err(f)?;
-    let history = Tensor::randn(
-        0f32,
-        1.0,
-        (batch, cfg.history_tokens, cfg.history_features),
-        &dev,
-    )
-    .map_err(f)?;
-    let v = cfg.vocab_size as u32;
-    let ids: Vec<u32> = (0..batch * tokens)
-        .map(|i| (i as u32 * 2_654_435_761) % v)
-        .collect();
-    let toks = Tensor::from_vec(ids.clone(), (batch, tokens), &dev)
-        .map_err(f)?
-        .to_dtype(DType::U32)
-        .map_err(f)?;
-    let tgts = Tensor::from_vec(ids, batch * tokens, &dev)
-        .map_err(f)?
-        .to_dtype(DType::U32)
-        .map_err(f)?;
-    let w = Tensor::ones(batch * tokens, DType::F32, &dev).map_err(f)?;
-    // Sequential positions: the step's cost does not depend on the position layout.
-    let p0 = cfg.prefix_len() as u32;
-    let pos: Vec<u32> = (0..batch).flat_map(|_| p0..p0 + tokens as u32).collect();
-    let pos = Tensor::from_vec(pos, (batch, tokens), &dev).map_err(f)?;
+    let data = SyntheticBatch::new(cfg, batch, tokens, None).map_err(f)?;
     let pool = Shards::new(shards).map_err(f)?;
     let rows: Vec<usize> = (0..batch).collect();
     let parts = pool.split(&rows);
@@ -79,12 +113,7 @@ pub fn bench_train(
     let mut run = || -> Result<(), PolicyError> {
         let (g, _) = pool
             .grads(&params, parts.len(), |i| {
-                let (at, n) = (parts[i][0], parts[i].len());
-                let logits =
-                    net.token_logits(&patches.narrow(0, at, n)?, &history.narrow(0, at, n)?,
-                        &toks.narrow(0, at, n)?, &pos.narrow(0, at, n)?)?;
-                let (ta, tn) = (at * tokens, n * tokens);
-                weighted_nll_sum(&logits, &tgts.narrow(0, ta, tn)?, &w.narrow(0, ta, tn)?)? * scale
+                data.rows_loss(&net, parts[i], scale)
             })
             .map_err(f)?;
         opt.step(&params, &g, 1e-4, 1.0).map_err(f)?;

@@ -243,7 +243,10 @@ mod tests {
             fast_gelu: false,
             ..ModelConfig::default()
         };
-        assert!(serde_json::to_value(&exact).unwrap().get("fast_gelu").is_none());
+        assert!(serde_json::to_value(&exact)
+            .unwrap()
+            .get("fast_gelu")
+            .is_none());
         let fast = ModelConfig::default();
         let back: ModelConfig =
             serde_json::from_str(&serde_json::to_string(&fast).unwrap()).unwrap();

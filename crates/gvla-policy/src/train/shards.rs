@@ -129,12 +129,9 @@ impl Shards {
                 })
                 .collect();
             let mine: Vec<(usize, R)> = match self.pools.first() {
-                Some(pool) => pool.install(|| {
-                    (0..parts)
-                        .step_by(threads)
-                        .map(|i| (i, one(i)))
-                        .collect()
-                }),
+                Some(pool) => {
+                    pool.install(|| (0..parts).step_by(threads).map(|i| (i, one(i))).collect())
+                }
                 None => Vec::new(),
             };
             let mut all = mine;
@@ -166,63 +163,55 @@ pub fn shard_scale(total_weight: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::net::{weighted_nll_sum, MicroVlaNet};
+    use crate::bench::SyntheticBatch;
+    use crate::model::net::MicroVlaNet;
     use crate::TrainConfig;
-    use candle_core::{DType, Device};
+    use candle_core::Device;
 
     /// The summed gradients of 1, 2 and 3 shards (run in parallel or in turn) are the
     /// whole batch's gradient, and the summed shard losses its loss, to float rounding.
     #[test]
     fn sharded_gradients_equal_the_whole_batch_gradient() {
         let cfg = TrainConfig::tiny().model;
-        let dev = Device::Cpu;
-        let params = Params::init(&cfg.param_specs(), 3, &dev).unwrap();
+        let params = Params::init(&cfg.param_specs(), 3, &Device::Cpu).unwrap();
         let net = MicroVlaNet::new(&cfg, &params).unwrap();
         let (b, t) = (5usize, 7usize);
-        let patches = Tensor::randn(0f32, 0.3, (b, cfg.image_tokens(), cfg.patch_dim()), &dev)
-            .unwrap();
-        let history =
-            Tensor::randn(0f32, 1.0, (b, cfg.history_tokens, cfg.history_features), &dev)
-                .unwrap();
-        let ids: Vec<u32> = (0..(b * t) as u32).map(|i| (i * 7919) % 97).collect();
-        let toks = Tensor::from_vec(ids.clone(), (b, t), &dev).unwrap();
-        let tgts = Tensor::from_vec(ids, b * t, &dev).unwrap();
         // Uneven weights, some rows masked: the normaliser must be the whole batch's.
         let ws: Vec<f32> = (0..b * t).map(|i| [0.0, 1.0, 2.5][i % 3]).collect();
         let total: f64 = ws.iter().map(|&w| f64::from(w)).sum();
-        let w = Tensor::from_vec(ws, b * t, &dev).unwrap();
-        let p0 = cfg.prefix_len() as u32;
-        let pos: Vec<u32> = (0..b).flat_map(|_| p0..p0 + t as u32).collect();
-        let pos = Tensor::from_vec(pos, (b, t), &dev).unwrap().to_dtype(DType::U32).unwrap();
+        let data = SyntheticBatch::new(&cfg, b, t, Some(ws)).unwrap();
         let rows: Vec<usize> = (0..b).collect();
         let run = |n: usize| {
             let s = Shards::new(n).unwrap();
             let parts = s.split(&rows);
             s.grads(&params, parts.len(), |i| {
-                let (at, n) = (parts[i][0], parts[i].len());
-                let lg = net.token_logits(
-                    &patches.narrow(0, at, n)?,
-                    &history.narrow(0, at, n)?,
-                    &toks.narrow(0, at, n)?,
-                    &pos.narrow(0, at, n)?,
-                )?;
-                let (ta, tn) = (at * t, n * t);
-                weighted_nll_sum(&lg, &tgts.narrow(0, ta, tn)?, &w.narrow(0, ta, tn)?)?
-                    * shard_scale(total)
+                data.rows_loss(&net, parts[i], shard_scale(total))
             })
             .unwrap()
         };
         let (whole, whole_loss) = run(1);
         for n in [2, 3] {
             let (g, loss) = run(n);
-            assert!((loss - whole_loss).abs() < 1e-5 * whole_loss, "{n}: {loss} vs {whole_loss}");
+            assert!(
+                (loss - whole_loss).abs() < 1e-5 * whole_loss,
+                "{n}: {loss} vs {whole_loss}"
+            );
             for (name, var) in params.vars() {
                 let (a, b) = (g.get(var).unwrap(), whole.get(var).unwrap());
                 let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap();
-                let scale = b.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                let scale = b
+                    .abs()
+                    .unwrap()
+                    .max_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap();
                 let diff = diff.to_scalar::<f32>().unwrap();
                 assert!(scale > 0.0, "{name}: zero gradient");
-                assert!(diff <= 1e-5 * scale, "{n} shards, {name}: {diff} vs max {scale}");
+                assert!(
+                    diff <= 1e-5 * scale,
+                    "{n} shards, {name}: {diff} vs max {scale}"
+                );
             }
         }
     }
@@ -232,10 +221,7 @@ mod tests {
         let s = Shards::new(3).unwrap();
         let v: Vec<usize> = (0..10).collect();
         let parts = s.split(&v);
-        assert_eq!(
-            parts.iter().map(|p| p.len()).collect::<Vec<_>>(),
-            [4, 3, 3]
-        );
+        assert_eq!(parts.iter().map(|p| p.len()).collect::<Vec<_>>(), [4, 3, 3]);
         assert_eq!(parts.concat(), v);
         assert_eq!(s.split(&v[..2]).len(), 2);
         assert_eq!(s.split::<usize>(&[]).len(), 1);
