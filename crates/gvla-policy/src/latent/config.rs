@@ -1,6 +1,7 @@
 //! The latent tier's settings: the network-side [`LatentConfig`] (saved as `latent.json`
 //! beside the weights) and the training-side [`LatentTrainConfig`] with its presets.
 
+use crate::api::PolicyError;
 use crate::latent::verbalizer::VerbalizerConfig;
 use crate::model::net::ModelConfig;
 use crate::train::config::TrainConfig;
@@ -154,6 +155,17 @@ impl LatentTrainConfig {
         }
     }
 
+    /// The student's loop runs each batch whole (see [`Self::train`]): any other
+    /// `train.grad_shards` is an error naming the field.
+    pub(crate) fn check_whole_batches(&self) -> Result<(), PolicyError> {
+        match self.train.grad_shards {
+            1 => Ok(()),
+            n => Err(PolicyError::Input(format!(
+                "latent training runs whole batches: train.grad_shards must be 1, not {n}"
+            ))),
+        }
+    }
+
     /// Epochs of the preference phase at the end of the student's training: a third of
     /// them (at least one) where the term is on and there is a verbalizer, else none.
     pub fn pref_epochs(&self) -> usize {
@@ -205,5 +217,23 @@ impl LatentTrainConfig {
             "tiny" => Some(Self::tiny()),
             _ => None,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every preset trains whole batches; a config asking for shards is refused by name.
+    #[test]
+    fn the_student_refuses_gradient_shards() {
+        for name in ["full", "quick", "tiny"] {
+            let cfg = LatentTrainConfig::preset(name).unwrap();
+            assert!(cfg.check_whole_batches().is_ok(), "{name}");
+        }
+        let mut cfg = LatentTrainConfig::tiny();
+        cfg.train.grad_shards = 2;
+        let err = cfg.check_whole_batches().unwrap_err().to_string();
+        assert!(err.contains("train.grad_shards"), "{err}");
     }
 }

@@ -408,12 +408,7 @@ pub fn train_latent(
 ) -> Result<LatentTrainReport, PolicyError> {
     check_nonempty("training set", train)?;
     check_nonempty("validation set", val)?;
-    if cfg.train.grad_shards != 1 {
-        return Err(PolicyError::Input(format!(
-            "latent training runs whole batches: train.grad_shards must be 1, not {}",
-            cfg.train.grad_shards
-        )));
-    }
+    cfg.check_whole_batches()?;
     let t0 = Instant::now();
     let teacher = load_teacher(teacher_dir)?;
     let model = teacher.config().clone();
