@@ -13,6 +13,11 @@
 //! than shards the shards run one after another, and each shard's ops always run on one
 //! thread. Shard losses are scaled by the *whole* batch's normaliser ([`shard_scale`]), so
 //! their sum is the batch loss and the summed gradient is the batch gradient.
+//!
+//! candle runs elementwise ops of ≥ 64 Ki elements on its own process-wide pool of
+//! spin-waiting threads, which two shards contend for (BENCHMARKS.md, session 10: 106–127
+//! against 245 samples/s); a program that shards sets `CANDLE_NUM_THREADS=1` before candle's
+//! first op, as `gvla`'s `main` does — a library cannot, candle reads it once.
 
 use crate::model::params::Params;
 use candle_core::{backprop::GradStore, Result, Tensor};
