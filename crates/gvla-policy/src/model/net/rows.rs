@@ -316,10 +316,11 @@ mod tests {
     /// ulps from the exact GELU's, not the same bits.
     #[test]
     fn the_row_decoder_runs_the_configured_gelu() {
-        let exact: ModelConfig = TrainConfig::tiny().model;
-        let fast = ModelConfig {
-            fast_gelu: true,
-            ..exact.clone()
+        let fast: ModelConfig = TrainConfig::tiny().model;
+        assert!(fast.fast_gelu, "new models default to the libm-free GELU");
+        let exact = ModelConfig {
+            fast_gelu: false,
+            ..fast.clone()
         };
         let params = Params::init(&exact.param_specs(), 3, &Device::Cpu).unwrap();
         let step = |cfg: &ModelConfig| step_alone(&MicroVlaNet::new(cfg, &params).unwrap());
