@@ -112,43 +112,25 @@ impl Shards {
         Ok((store, loss))
     }
 
-    /// Part `i` on pool `i mod threads`; each thread takes its parts in order.
+    /// Part `i` on pool `i mod threads`; each pool takes its parts in order.
     fn run_parallel<R: Send>(&self, parts: usize, one: &(dyn Fn(usize) -> R + Sync)) -> Vec<R> {
         let threads = self.pools.len();
         let mut slots: Vec<Option<R>> = (0..parts).map(|_| None).collect();
         std::thread::scope(|s| {
-            let handles: Vec<_> = self
-                .pools
-                .iter()
-                .enumerate()
-                .skip(1)
+            let handles: Vec<_> = (self.pools.iter().enumerate())
                 .map(|(k, pool)| {
                     s.spawn(move || {
-                        pool.install(|| {
-                            (k..parts)
-                                .step_by(threads)
-                                .map(|i| (i, one(i)))
-                                .collect::<Vec<_>>()
-                        })
+                        let mine = (k..parts).step_by(threads);
+                        pool.install(|| mine.map(|i| (i, one(i))).collect::<Vec<_>>())
                     })
                 })
                 .collect();
-            let mine: Vec<(usize, R)> = match self.pools.first() {
-                Some(pool) => {
-                    pool.install(|| (0..parts).step_by(threads).map(|i| (i, one(i))).collect())
-                }
-                None => Vec::new(),
-            };
-            let mut all = mine;
             for h in handles {
                 match h.join() {
-                    Ok(v) => all.extend(v),
+                    Ok(done) => done.into_iter().for_each(|(i, r)| slots[i] = Some(r)),
                     // A shard's panic is a bug in an op; re-raise it on the caller's thread.
                     Err(p) => std::panic::resume_unwind(p),
                 }
-            }
-            for (i, r) in all {
-                slots[i] = Some(r);
             }
         });
         slots.into_iter().flatten().collect()
