@@ -8,9 +8,10 @@
 # Needs target/release/gvla (cargo build --release -p gvla) and torch (pip install torch).
 # Sizes: `full` (the full preset: width 96, 3 layers, sequence 48) and `big` (width 128,
 # 4 layers, sequence 160: 16 image + 8 history + 136 tokens). Threads 2 and 1 for both.
-# Ours runs at the preset's defaults (libm-free GELU, 2 gradient shards). BEFORE=1 adds a
-# third run per slot, ours as it was before those defaults (exact GELU, the whole batch in
-# one forward: `"fast_gelu": false`, `--shards 1`), so before/after come from one run.
+# Ours runs at the preset's defaults (libm-free GELU, 2 gradient shards, fused attention).
+# BEFORE=1 adds a third run per slot, ours as it was before the last default changed (the
+# attention composed from candle ops: `"fused_attention": false`), so before/after come
+# from one run. Session 10's "before" (exact GELU, one shard) is BENCHMARKS.md's record.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-5}
@@ -38,12 +39,8 @@ emit() {
 BEFORE=${BEFORE:-0}
 ours_full() { ours_at "$1" 24 '{}'; }
 ours_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4}'; }
-# Before: also candle's elementwise pool at the thread count, as it ran before `gvla` set it
-# to one thread (crates/gvla/src/main.rs).
-candle_before_full() { CANDLE_NUM_THREADS=$1 ours_at "$1" 24 '{"fast_gelu":false}' --shards 1; }
-candle_before_big() {
-    CANDLE_NUM_THREADS=$1 ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fast_gelu":false}' --shards 1
-}
+candle_before_full() { ours_at "$1" 24 '{"fused_attention":false}'; }
+candle_before_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fused_attention":false}'; }
 # ours_at THREADS TOKENS MODEL_JSON [EXTRA ARGS]
 ours_at() {
     local thr=$1 tokens=$2 model=$3

@@ -2,7 +2,7 @@
 //! history tokens and text/action tokens, with a KV cache for decoding. No linear biases,
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
-use crate::model::ops::{fast_gelu, gelu, layer_norm, softmax_last_dim};
+use crate::model::ops::{causal_attention, fast_gelu, gelu, layer_norm, softmax_last_dim};
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
@@ -39,6 +39,13 @@ pub struct ModelConfig {
     /// is left out of `config.json` when off, so those files round-trip unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fast_gelu: bool,
+    /// Attention without a cache (training, whole-sequence scoring) as one fused op per
+    /// layer (`ops::causal_attention`: no `T × T` tensors, the softmax's `exp` libm-free),
+    /// values equal to the composed ops up to float rounding. On for new models; a
+    /// `config.json` without it means the composed ops (as every earlier checkpoint was
+    /// trained), and it is left out when off. Decoding with a KV cache always composes.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fused_attention: bool,
 }
 
 fn legacy_action_positions() -> usize {
@@ -61,6 +68,7 @@ impl Default for ModelConfig {
             ln_eps: 1e-5,
             action_positions: 24,
             fast_gelu: true,
+            fused_attention: true,
         }
     }
 }
@@ -270,53 +278,48 @@ impl MicroVlaNet {
             .index_select(&pos.flatten_all()?, 0)?
             .reshape((b, t, d))?;
         let mut h = (x + pe)?;
-        let mask = if t > 1 {
+        let fused = cache.is_none() && self.cfg.fused_attention;
+        let mask = if t > 1 && !fused {
             Some(causal_mask(t, offset, x.device())?)
         } else {
             None
         };
-        let nh = self.cfg.n_heads;
-        let dh = d / nh;
-        let scale = 1.0 / (dh as f64).sqrt();
         for (li, blk) in self.blocks.iter().enumerate() {
             let a_in = self.norm(&h, &blk.ln1)?;
-            let qkv = blk.qkv.forward(&a_in)?.reshape((b, t, 3, nh, dh))?;
-            let q = qkv
-                .narrow(2, 0, 1)?
-                .squeeze(2)?
-                .transpose(1, 2)?
-                .contiguous()?;
-            let mut k = qkv
-                .narrow(2, 1, 1)?
-                .squeeze(2)?
-                .transpose(1, 2)?
-                .contiguous()?;
-            let mut v = qkv
-                .narrow(2, 2, 1)?
-                .squeeze(2)?
-                .transpose(1, 2)?
-                .contiguous()?;
-            if let Some(c) = cache.as_deref_mut() {
-                if let Some((pk, pv)) = c.layers.get(li) {
-                    k = Tensor::cat(&[pk, &k], 2)?;
-                    v = Tensor::cat(&[pv, &v], 2)?;
-                    c.layers[li] = (k.clone(), v.clone());
-                } else {
-                    c.layers.push((k.clone(), v.clone()));
-                }
-            }
-            let mut att = (q.matmul(&k.t()?)? * scale)?;
-            if let Some(m) = &mask {
-                att = att.broadcast_add(m)?;
-            }
-            let att = softmax_last_dim(&att)?;
-            let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+            let qkv = blk.qkv.forward(&a_in)?;
+            let y = if fused {
+                causal_attention(&qkv, self.cfg.n_heads)?
+            } else {
+                self.composed_attention(&qkv, li, cache.as_deref_mut(), mask.as_ref())?
+            };
             h = (h + blk.proj.forward(&y)?)?;
             let m_in = self.norm(&h, &blk.ln2)?;
             let m = blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?;
             h = (h + m)?;
         }
         self.norm(&h, &self.ln_f)
+    }
+
+    /// Attention of layer `li` from candle ops on `qkv [B, T, 3d]`, through `cache` when
+    /// decoding (its keys and values appended), under the additive `mask`.
+    fn composed_attention(
+        &self,
+        qkv: &Tensor,
+        li: usize,
+        cache: Option<&mut KvCache>,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (q, mut k, mut v) = split_heads(qkv, self.cfg.n_heads)?;
+        if let Some(c) = cache {
+            if let Some((pk, pv)) = c.layers.get(li) {
+                k = Tensor::cat(&[pk, &k], 2)?;
+                v = Tensor::cat(&[pv, &v], 2)?;
+                c.layers[li] = (k.clone(), v.clone());
+            } else {
+                c.layers.push((k.clone(), v.clone()));
+            }
+        }
+        attend(&q, &k, &v, mask)
     }
 
     fn head(&self, hidden: &Tensor) -> Result<Tensor> {
@@ -423,6 +426,30 @@ impl MicroVlaNet {
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
         hidden.matmul(&self.tok_table.t()?)
     }
+}
+
+/// q, k and v `[B, heads, T, dh]` out of the packed projection `qkv [B, T, 3d]`.
+pub(crate) fn split_heads(qkv: &Tensor, heads: usize) -> Result<(Tensor, Tensor, Tensor)> {
+    let (b, t, three_d) = qkv.dims3()?;
+    let qkv = qkv.reshape((b, t, 3, heads, three_d / 3 / heads))?;
+    let part = |i| {
+        qkv.narrow(2, i, 1)?
+            .squeeze(2)?
+            .transpose(1, 2)?
+            .contiguous()
+    };
+    Ok((part(0)?, part(1)?, part(2)?))
+}
+
+/// softmax(q kᵀ / √dh + mask) v from candle ops, the heads merged back: `[B, Tq, d]`.
+pub(crate) fn attend(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    let (b, nh, t, dh) = q.dims4()?;
+    let mut att = (q.matmul(&k.t()?)? * (1.0 / (dh as f64).sqrt()))?;
+    if let Some(m) = mask {
+        att = att.broadcast_add(m)?;
+    }
+    let att = softmax_last_dim(&att)?;
+    att.matmul(v)?.transpose(1, 2)?.reshape((b, t, nh * dh))
 }
 
 /// Additive causal mask `[T, offset+T]`: query i sees keys 0..=offset+i.

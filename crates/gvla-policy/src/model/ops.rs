@@ -3,6 +3,9 @@
 //! back `None`), and the versions composed from primitives cost 4–5× the forward in
 //! backward; these compute forward and backward in one pass over each row.
 //!
+//! And causal self-attention on the packed QKV projection ([`causal_attention`], forward
+//! and backward in one op each, no `T × T` tensor; `ModelConfig::fused_attention`).
+//!
 //! And GELU (tanh approximation): candle's own `gelu()` has a backward, but composes it
 //! from 13 tensor passes (`powf`, `tanh`, affine and binary maps), each allocating a
 //! buffer; the profile of a training step put those passes and their page clearing among
@@ -15,8 +18,12 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+mod attention;
+mod exp;
 mod fast_gelu;
 mod unary;
+pub use attention::causal_attention;
+use exp::exp_poly;
 pub use fast_gelu::fast_gelu;
 use unary::{unary, UnaryFn};
 
