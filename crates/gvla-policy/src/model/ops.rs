@@ -247,7 +247,7 @@ pub fn layer_norm(x: &Tensor, eps: f32) -> Result<Tensor> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var, D};
 
@@ -258,7 +258,7 @@ mod tests {
         xc.broadcast_div(&(var + eps)?.sqrt()?)
     }
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

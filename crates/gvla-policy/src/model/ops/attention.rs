@@ -10,9 +10,10 @@
 //! backward recomputes them from q and k (as FlashAttention does), and uses the identity
 //! Σ_j p_ij·dp_ij = dy_i · y_i, so it needs nothing saved but the op's input and output.
 //!
-//! Every inner loop is an axpy over contiguous floats (no reordered reductions), compiled
-//! for the CPU's widest vector unit through `pulp`'s runtime dispatch; the values then do
-//! not depend on which unit ran them. Work is split over the batch, one batch element per
+//! Every inner loop is an axpy or a reduction in a fixed set of 8 lanes, over keys padded
+//! to whole lanes, compiled for the CPU's widest vector unit through `pulp`'s runtime
+//! dispatch; the order of operations is fixed by the code, so the values do not depend on
+//! which unit ran them. Work is split over the batch, one batch element per
 //! task, so a gradient shard's one-thread pool runs it in order. The softmax uses the
 //! libm-free `exp` of the GELU (≈ 2e-7 relative), so values differ from the composed ops
 //! by float rounding only (tests below: forward, and gradients of q, k and v).
@@ -54,6 +55,11 @@ struct Dims {
 }
 
 impl Dims {
+    /// Floats per batch element of the packed input `[T, 3d]` and of the output `[T, d]`.
+    fn per_batch(&self) -> (usize, usize) {
+        (self.t * 3 * self.d, self.t * self.d)
+    }
+
     fn of(l: &Layout, heads: usize, op: &str) -> Result<Self> {
         let (b, t, three_d) = l.shape().dims3()?;
         let d = three_d / 3;
@@ -293,7 +299,7 @@ impl CustomOp1 for CausalAttention {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, self.name())?;
         let dm = Dims::of(l, self.heads, self.name())?;
-        let (tx, ty) = (dm.t * 3 * dm.d, dm.t * dm.d);
+        let (tx, ty) = dm.per_batch();
         let mut y = vec![0f32; dm.b * ty];
         let arch = pulp::Arch::new();
         map_rows(&mut y, ty.max(1), |bi, yb| {
@@ -339,7 +345,7 @@ impl CustomOp3 for CausalAttentionBwd {
         let y = contiguous_f32(s2, l2, self.name())?;
         let g = contiguous_f32(s3, l3, self.name())?;
         let dm = Dims::of(l1, self.heads, self.name())?;
-        let (tx, ty) = (dm.t * 3 * dm.d, dm.t * dm.d);
+        let (tx, ty) = dm.per_batch();
         if y.len() != dm.b * ty || g.len() != dm.b * ty {
             candle_core::bail!("{}: output or gradient is not [B, T, d]", self.name());
         }
@@ -363,6 +369,7 @@ impl CustomOp3 for CausalAttentionBwd {
 mod tests {
     use super::*;
     use crate::model::net::{attend, causal_mask, split_heads};
+    use crate::model::ops::tests::max_abs_diff;
     use candle_core::{Device, Var};
 
     /// The composed ops the network runs without this op (`MicroVlaNet::composed_attention`).
@@ -376,6 +383,7 @@ mod tests {
         )
     }
 
+    /// The largest difference relative to the largest magnitude of `b`.
     fn max_rel(a: &Tensor, b: &Tensor) -> f32 {
         let scale = b
             .abs()
@@ -384,15 +392,7 @@ mod tests {
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
-        let diff = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        diff / scale.max(1e-12)
+        max_abs_diff(a, b) / scale.max(1e-12)
     }
 
     /// Forward and the gradient of every part of the packed input against the composed ops,

@@ -1,7 +1,5 @@
-//! GELU (tanh approximation) without libm: `x·½(1 + tanh u) = x / (1 + e^{−2u})` with a
-//! branch-free polynomial `e^x` (Cody–Waite range reduction, the Cephes `expf`
-//! polynomial, the exponent set through the float's bits), so the element loops
-//! auto-vectorise. The exact [`super::gelu`] keeps candle's scalar `tanhf`/`powf` to stay
+//! GELU (tanh approximation) without libm: `x·½(1 + tanh u) = x / (1 + e^{−2u})` with the
+//! branch-free polynomial `e^x` of `ops/exp.rs`, so the element loops auto-vectorise. The exact [`super::gelu`] keeps candle's scalar `tanhf`/`powf` to stay
 //! bit-identical to candle, and those libm calls were 45 % of a one-thread training step
 //! (BENCHMARKS.md, "Where the time goes"). Values and gradients differ from the exact
 //! op by a few f32 ulps (tests below); a model trained with one variant is run with the
