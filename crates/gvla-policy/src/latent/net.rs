@@ -8,7 +8,7 @@
 use crate::baselines::constant_velocity;
 use crate::inputs::Prepared;
 use crate::latent::config::LatentConfig;
-use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
+use crate::model::net::{KvCache, MicroVlaNet, ModelConfig, RowKv};
 use crate::model::params::Params;
 use crate::tokens::codebook::heading_of_motion;
 use crate::tokens::tokenizer::{ACT, SLOW};
@@ -126,6 +126,20 @@ impl LatentNet {
     /// state back (through `in_proj`) as the next input embedding. Returns the latents
     /// `[B, M, d]` (the verbalizer's memory).
     pub fn think(&self, cache: &mut KvCache, last: &Tensor) -> Result<Tensor> {
+        self.think_with(last, |x, pos| self.net.extend(x, pos, cache))
+    }
+
+    /// [`LatentNet::think`] on per-row caches (the row decoder's step: inference only).
+    pub fn think_rows(&self, rows: &mut [&mut RowKv], last: &Tensor) -> Result<Tensor> {
+        self.think_with(last, |x, pos| self.net.extend_rows(x, pos, rows))
+    }
+
+    /// The latent steps, each appended through `extend(inputs [B, 1, d], pos [B, 1])`.
+    fn think_with(
+        &self,
+        last: &Tensor,
+        mut extend: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<Tensor> {
         let b = last.dim(0)?;
         let mut h = last.clone();
         let mut zs = Vec::with_capacity(self.cfg.latents);
@@ -133,7 +147,7 @@ impl LatentNet {
             self.count();
             let x = h.matmul(&self.in_proj.t()?)?.unsqueeze(1)?;
             let pos = u32s(vec![p; b], (b, 1))?;
-            h = self.net.extend(&x, &pos, cache)?.squeeze(1)?;
+            h = extend(&x, &pos)?.squeeze(1)?;
             zs.push(h.clone());
         }
         Tensor::stack(&zs, 1)
@@ -141,6 +155,21 @@ impl LatentNet {
 
     /// The readout: `ACT` and the K queries in ONE forward after the latents.
     pub fn read(&self, cache: &mut KvCache, b: usize) -> Result<Readout> {
+        self.read_with(b, |x, pos| self.net.extend(x, pos, cache))
+    }
+
+    /// [`LatentNet::read`] on per-row caches (inference only).
+    pub fn read_rows(&self, rows: &mut [&mut RowKv]) -> Result<Readout> {
+        let b = rows.len();
+        self.read_with(b, |x, pos| self.net.extend_rows(x, pos, rows))
+    }
+
+    /// The readout through `extend(inputs [B, K + 1, d], pos [B, K + 1])`.
+    fn read_with(
+        &self,
+        b: usize,
+        extend: impl FnOnce(&Tensor, &Tensor) -> Result<Tensor>,
+    ) -> Result<Readout> {
         self.count();
         let d = self.net.config().d_model;
         let k = self.cfg.queries;
@@ -152,7 +181,7 @@ impl LatentNet {
         let q = self.queries.unsqueeze(0)?.broadcast_as((b, k, d))?;
         let x = Tensor::cat(&[act, q], 1)?;
         let pos: Vec<u32> = (0..b).flat_map(|_| self.read_pos.clone()).collect();
-        let out = self.net.extend(&x, &u32s(pos, (b, k + 1))?, cache)?;
+        let out = extend(&x, &u32s(pos, (b, k + 1))?)?;
         let answer = out.narrow(1, 0, 1)?.squeeze(1)?;
         let residual = out
             .narrow(1, 1, k)?

@@ -12,7 +12,7 @@ use crate::inputs::{batch_tensors, Prepared};
 use crate::latent::config::{LatentConfig, LATENT_FILE};
 use crate::latent::net::{plans, LatentNet};
 use crate::latent::verbalizer::{Verbalizer, VERBALIZER_FILE};
-use crate::model::net::KvCache;
+use crate::model::net::{KvCache, RowKv};
 use crate::model::params::Params;
 use crate::vla::micro_vla::{MicroPrefilled, MicroVla, WEIGHTS_FILE};
 use candle_core::{Device, Tensor};
@@ -110,8 +110,10 @@ impl LatentVla {
             .verb
             .as_ref()
             .ok_or(PolicyError::Unsupported("verbalising (no verbalizer)"))?;
-        let (mut cache, last) = self.prefill_slow(items)?;
-        let z = self.lnet.think(&mut cache, &last).map_err(model_err)?;
+        let (cache, last) = self.prefill_slow(items)?;
+        let mut kvs = cache.rows().map_err(model_err)?;
+        let mut rows: Vec<&mut RowKv> = kvs.iter_mut().collect();
+        let z = self.lnet.think_rows(&mut rows, &last).map_err(model_err)?;
         let texts = v.write(&z, &self.vla.tok).map_err(model_err)?;
         Ok(texts
             .into_iter()
@@ -153,12 +155,12 @@ impl LatentVla {
         opts: &DecodeOptions,
     ) -> Result<LatentGen, PolicyError> {
         let t0 = Instant::now();
-        let (mut cache, last) = self.prefill_slow(items)?;
+        let (cache, last) = self.prefill_slow(items)?;
         let embeddings = last.to_vec2::<f32>().map_err(model_err)?;
         let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
         deadline_check(opts, "prefill")?;
         let t1 = Instant::now();
-        let plans = self.finish(&mut cache, &last, items, opts)?;
+        let plans = self.finish(&cache, &last, items, opts)?;
         Ok(LatentGen {
             plans,
             embeddings,
@@ -167,17 +169,20 @@ impl LatentVla {
         })
     }
 
-    /// From a cache ending in `SLOW` and the hidden after it: latents, readout, plans.
+    /// From a cache ending in `SLOW` and the hidden after it: latents, readout, plans, on
+    /// per-row caches (the row decoder's step; `cache` itself is left as it was).
     fn finish(
         &self,
-        cache: &mut KvCache,
+        cache: &KvCache,
         last: &Tensor,
         items: &[&Prepared],
         opts: &DecodeOptions,
     ) -> Result<Vec<Option<Vec<Waypoint>>>, PolicyError> {
-        self.lnet.think(cache, last).map_err(model_err)?;
+        let mut kvs = cache.rows().map_err(model_err)?;
+        let mut rows: Vec<&mut RowKv> = kvs.iter_mut().collect();
+        self.lnet.think_rows(&mut rows, last).map_err(model_err)?;
         deadline_check(opts, "latent reasoning")?;
-        let r = self.lnet.read(cache, items.len()).map_err(model_err)?;
+        let r = self.lnet.read_rows(&mut rows).map_err(model_err)?;
         plans(items, &r.residual).map_err(model_err)
     }
 

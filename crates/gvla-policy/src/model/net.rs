@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
 use serde::{Deserialize, Serialize};
 
+mod row_step;
 mod rows;
 pub use rows::RowKv;
 
@@ -203,6 +204,9 @@ pub struct MicroVlaNet {
     /// The fewest rows a row step's matmuls run on, measured on first use
     /// (`rows::MicroVlaNet::min_rows`).
     min_rows: std::sync::OnceLock<usize>,
+    /// The row step's weights as slices, if its products agree with candle's here
+    /// (`row_step.rs`); built on first use.
+    row_weights: std::sync::OnceLock<Option<row_step::RowWeights>>,
 }
 
 /// Final-layer hidden states (after the last layer norm) and logits for every position.
@@ -237,6 +241,7 @@ impl MicroVlaNet {
             ln_f: p.get("ln_f.weight")?,
             blocks,
             min_rows: std::sync::OnceLock::new(),
+            row_weights: std::sync::OnceLock::new(),
         })
     }
 

@@ -21,10 +21,13 @@ use rayon::prelude::*;
 mod attention;
 mod exp;
 mod fast_gelu;
+mod matvec;
 mod unary;
 pub use attention::causal_attention;
 use exp::exp_poly;
 pub use fast_gelu::fast_gelu;
+pub(crate) use fast_gelu::fast_gelu_value;
+pub(crate) use matvec::rows_times;
 use unary::{unary, UnaryFn};
 
 /// Rows shorter than this are processed on one thread (spawning costs more than it saves).
@@ -125,6 +128,15 @@ fn row_stats(xr: &[f32], eps: f32) -> (f32, f32) {
     (mean, 1.0 / (var + eps).sqrt())
 }
 
+/// One row of [`layer_norm`]: `out = (x − mean) · rstd` (the row decoder's step runs it too).
+#[inline(always)]
+pub(crate) fn layer_norm_row(xr: &[f32], eps: f32, out: &mut [f32]) {
+    let (mean, rstd) = row_stats(xr, eps);
+    for (o, &v) in out.iter_mut().zip(xr) {
+        *o = (v - mean) * rstd;
+    }
+}
+
 impl CustomOp1 for LayerNorm {
     fn name(&self) -> &'static str {
         "gvla-layer-norm"
@@ -135,11 +147,7 @@ impl CustomOp1 for LayerNorm {
         let d = last_dim(l)?;
         let mut out = vec![0f32; x.len()];
         map_rows(&mut out, d, |i, row| {
-            let xr = &x[i * d..(i + 1) * d];
-            let (mean, rstd) = row_stats(xr, self.eps);
-            for (o, &v) in row.iter_mut().zip(xr) {
-                *o = (v - mean) * rstd;
-            }
+            layer_norm_row(&x[i * d..(i + 1) * d], self.eps, row);
         });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -228,6 +236,11 @@ impl UnaryFn for ExactGelu {
         let one_minus = affine(t.powf(two), -1.0, 1.0);
         g * affine(left + slope * one_minus, 1.0, 0.5)
     }
+}
+
+/// [`gelu`] at one element (the row decoder's step).
+pub(crate) fn gelu_value(x: f32) -> f32 {
+    ExactGelu::value(x)
 }
 
 /// GELU (tanh approximation), differentiable; bit-identical to candle's `Tensor::gelu` in

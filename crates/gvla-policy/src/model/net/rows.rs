@@ -16,7 +16,12 @@
 //! fixed 16 (the `tiny` preset's need, rounded up) made every batch-1 decode step of the
 //! `full` preset run 16-row products, 1.3× the single-call decode time of the unbatched
 //! decoder (BENCHMARKS.md, "Single-call latency of the row decoder").
+//!
+//! The steps run on plain slices where this CPU allows (`row_step.rs`: the same bits as
+//! the candle path here, without its per-op overhead); the candle path below is the
+//! reference the slice step is checked against, and the fallback where it is not exact.
 
+use super::row_step::RowWeights;
 use super::{KvCache, MicroVlaNet};
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
@@ -36,6 +41,28 @@ impl RowKv {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// Appends one position's key and value to layer `li` (the layers fill in order).
+    pub(super) fn append(&mut self, li: usize, k: &[f32], v: &[f32]) {
+        if self.layers.len() <= li {
+            self.layers.push((Vec::new(), Vec::new()));
+        }
+        let (keys, values) = &mut self.layers[li];
+        keys.extend_from_slice(k);
+        values.extend_from_slice(v);
+    }
+
+    /// Layer `li`'s keys and values so far (empty before its first [`RowKv::append`]).
+    pub(super) fn layer(&self, li: usize) -> (&[f32], &[f32]) {
+        self.layers
+            .get(li)
+            .map_or((&[], &[]), |(k, v)| (k.as_slice(), v.as_slice()))
+    }
+
+    /// Counts the `n` positions every layer has just appended.
+    pub(super) fn advance(&mut self, n: usize) {
+        self.len += n;
     }
 
     /// Drops every position from `len` on (e.g. the fast instruction before l_s).
@@ -83,7 +110,7 @@ impl KvCache {
 
 /// Rows of the reference product of [`MicroVlaNet::min_rows`]: every count from the
 /// measured minimum up to this one is checked against it.
-const PROBE_ROWS: usize = 64;
+pub(super) const PROBE_ROWS: usize = 64;
 
 /// `x [B, d]` with zero rows appended up to `min` rows.
 fn pad_rows(x: Tensor, min: usize) -> Result<Tensor> {
@@ -100,6 +127,29 @@ fn pad_rows(x: Tensor, min: usize) -> Result<Tensor> {
 fn probe_value(i: usize) -> f32 {
     let h = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
     h as f32 / (1u64 << 23) as f32 - 1.0
+}
+
+/// Whether `ours` (probe rows in, products out, row-major) gives every bit of candle's
+/// product `theirs` on the [`PROBE_ROWS`] probe rows of width `k`.
+pub(super) fn agrees_with(
+    k: usize,
+    theirs: impl Fn(&Tensor) -> Result<Tensor>,
+    ours: impl Fn(&[f32], &mut [f32]),
+) -> Result<bool> {
+    let probe: Vec<f32> = (0..PROBE_ROWS * k).map(probe_value).collect();
+    let want: Vec<f32> = theirs(&Tensor::from_vec(
+        probe.clone(),
+        (PROBE_ROWS, k),
+        &Device::Cpu,
+    )?)?
+    .flatten_all()?
+    .to_vec1()?;
+    let mut got = vec![0f32; want.len()];
+    ours(&probe, &mut got);
+    Ok(got
+        .iter()
+        .zip(&want)
+        .all(|(a, b)| a.to_bits() == b.to_bits()))
 }
 
 /// The smallest M such that for every M′ in M..=[`PROBE_ROWS`] the product `f` of the first
@@ -147,7 +197,14 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
 /// them: the query is the last token), head by head, into `out [d]`. The softmax is the
 /// one of `ops::softmax_last_dim` (max, exp, sequential sum, scale by the inverse).
-fn attend(q: &[f32], keys: &[f32], values: &[f32], nh: usize, scale: f32, out: &mut [f32]) {
+pub(super) fn attend(
+    q: &[f32],
+    keys: &[f32],
+    values: &[f32],
+    nh: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
     let d = q.len();
     let dh = d / nh;
     let t = keys.len() / d;
@@ -201,6 +258,16 @@ impl MicroVlaNet {
         Ok(*self.min_rows.get_or_init(|| m))
     }
 
+    /// The step on slices (`row_step.rs`), if this network's products agree with candle's
+    /// on this CPU; built on first use.
+    pub(super) fn row_weights(&self) -> Result<Option<&RowWeights>> {
+        if let Some(w) = self.row_weights.get() {
+            return Ok(w.as_ref());
+        }
+        let w = RowWeights::verified(self)?;
+        Ok(self.row_weights.get_or_init(|| w).as_ref())
+    }
+
     /// Appends one token per row (`tokens[i]` at position `pos[i]`) to each row's cache
     /// and returns the rows' new final hidden states `[B, d]`. Rows may differ in length.
     pub fn step_rows(
@@ -210,23 +277,74 @@ impl MicroVlaNet {
         rows: &mut [&mut RowKv],
     ) -> Result<Tensor> {
         let b = tokens.len();
-        if pos.len() != b || rows.len() != b || b == 0 {
+        self.check_rows(b, rows.len(), 1, pos)?;
+        let (dev, d) = (&Device::Cpu, self.cfg.d_model);
+        match self.row_weights()? {
+            Some(w) => Tensor::from_vec(w.extend(&w.embed(tokens)?, pos, rows, 1), (b, d), dev),
+            None => {
+                let x = self
+                    .tok_embed
+                    .forward(&Tensor::from_vec(tokens.to_vec(), b, dev)?)?;
+                self.step_rows_candle(&x, pos, rows)
+            }
+        }
+    }
+
+    /// Appends input *embeddings* `x [B, T, d]` at `pos [B, T]` (u32) to each row's cache
+    /// (T positions per row, in order) and returns their final hidden states `[B, T, d]`:
+    /// the bits of T calls of one position each. The latent tier's steps and readout.
+    pub fn extend_rows(&self, x: &Tensor, pos: &Tensor, rows: &mut [&mut RowKv]) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let pos_v: Vec<u32> = pos.flatten_all()?.to_vec1()?;
+        if pos.dims2()? != (b, t) {
             candle_core::bail!(
-                "step_rows: {b} tokens, {} positions, {} rows",
-                pos.len(),
-                rows.len()
+                "extend_rows: inputs {:?}, positions {:?}",
+                x.dims(),
+                pos.dims()
+            );
+        }
+        self.check_rows(b, rows.len(), t, &pos_v)?;
+        if let Some(w) = self.row_weights()? {
+            let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
+            return Tensor::from_vec(w.extend(&xv, &pos_v, rows, t), (b, t, d), x.device());
+        }
+        let mut out = Vec::with_capacity(t);
+        for j in 0..t {
+            let pj: Vec<u32> = (0..b).map(|i| pos_v[i * t + j]).collect();
+            let xj = x.narrow(1, j, 1)?.squeeze(1)?.contiguous()?;
+            out.push(self.step_rows_candle(&xj, &pj, rows)?);
+        }
+        Tensor::stack(&out, 1)
+    }
+
+    /// `b` inputs (at least one) for `rows` rows, `per_row` positions each, all below
+    /// `max_seq`.
+    fn check_rows(&self, b: usize, rows: usize, per_row: usize, pos: &[u32]) -> Result<()> {
+        if b == 0 || rows != b || pos.len() != b * per_row {
+            candle_core::bail!(
+                "row step: {b} inputs, {rows} rows, {} positions ({per_row} per row expected)",
+                pos.len()
             );
         }
         if let Some(&p) = pos.iter().find(|&&p| p as usize >= self.cfg.max_seq) {
             candle_core::bail!("position {p} exceeds max_seq {}", self.cfg.max_seq);
         }
+        Ok(())
+    }
+
+    /// One position per row through candle's ops: inputs `x [B, d]` (embeddings) at `pos`
+    /// (checked by the caller).
+    pub(super) fn step_rows_candle(
+        &self,
+        x: &Tensor,
+        pos: &[u32],
+        rows: &mut [&mut RowKv],
+    ) -> Result<Tensor> {
+        let b = pos.len();
         let dev = &Device::Cpu;
         let d = self.cfg.d_model;
         let nh = self.cfg.n_heads;
         let scale = (1.0 / ((d / nh) as f64).sqrt()) as f32;
-        let x = self
-            .tok_embed
-            .forward(&Tensor::from_vec(tokens.to_vec(), b, dev)?)?;
         let pe = self
             .pos_embed
             .index_select(&Tensor::from_vec(pos.to_vec(), b, dev)?, 0)?;
@@ -238,12 +356,8 @@ impl MicroVlaNet {
             let mut y = vec![0f32; padded * d];
             for (i, row) in rows.iter_mut().enumerate() {
                 let r = &qkv[i * 3 * d..(i + 1) * 3 * d];
-                if row.layers.len() <= li {
-                    row.layers.push((Vec::new(), Vec::new()));
-                }
-                let (k, v) = &mut row.layers[li];
-                k.extend_from_slice(&r[d..2 * d]);
-                v.extend_from_slice(&r[2 * d..]);
+                row.append(li, &r[d..2 * d], &r[2 * d..]);
+                let (k, v) = row.layer(li);
                 attend(&r[..d], k, v, nh, scale, &mut y[i * d..(i + 1) * d]);
             }
             let y = Tensor::from_vec(y, (padded, d), dev)?;
@@ -252,7 +366,7 @@ impl MicroVlaNet {
             h = (h + blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?)?;
         }
         for row in rows.iter_mut() {
-            row.len += 1;
+            row.advance(1);
         }
         self.norm(&h.narrow(0, 0, b)?, &self.ln_f)
     }
@@ -260,6 +374,16 @@ impl MicroVlaNet {
     /// Logits `[B, V]` of final states `[B, d]`, with the row arithmetic of a batch of
     /// any size (padded to [`MicroVlaNet::min_rows`], see the module doc).
     pub fn row_logits(&self, hidden: &Tensor) -> Result<Tensor> {
+        let b = hidden.dim(0)?;
+        if let Some(w) = self.row_weights()? {
+            let h: Vec<f32> = hidden.flatten_all()?.to_vec1()?;
+            return Tensor::from_vec(w.logits(&h), (b, w.vocab), hidden.device());
+        }
+        self.row_logits_candle(hidden)
+    }
+
+    /// [`MicroVlaNet::row_logits`] through candle's matmul.
+    pub(super) fn row_logits_candle(&self, hidden: &Tensor) -> Result<Tensor> {
         let b = hidden.dim(0)?;
         self.logits(&pad_rows(hidden.clone(), self.min_rows()?)?)?
             .narrow(0, 0, b)

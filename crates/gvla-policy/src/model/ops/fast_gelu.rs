@@ -47,6 +47,12 @@ impl UnaryFn for FastGelu {
     }
 }
 
+/// [`fast_gelu`] at one element (the row decoder's step).
+#[inline(always)]
+pub(crate) fn fast_gelu_value(x: f32) -> f32 {
+    FastGelu::value(x)
+}
+
 /// GELU (tanh approximation) through the polynomial `e^x`, differentiable (module docs).
 pub fn fast_gelu(x: &Tensor) -> Result<Tensor> {
     unary::<FastGelu>(x)

@@ -1,0 +1,97 @@
+//! Rows times a weight matrix for the row decoder (`model::net::row_step`): every output is
+//! one fused multiply-add chain over the inner index in order from 0,
+//! `out[r][j] = fma(x[r][K−1], w[K−1][j], … fma(x[r][0], w[0][j], 0))`.
+//!
+//! Why this order: it is the one candle's gemm computes a row of a product in once M is at
+//! least the network's measured minimum (`MicroVlaNet::min_rows`), measured on this CPU for
+//! every weight shape of the `full`, `tiny` and width-128 models. The caller checks it per
+//! network and shape against candle's own product before it uses this kernel, so a CPU or a
+//! gemm version that sums in another order keeps the candle path.
+//!
+//! The weight comes k-major (`wt [K, N]`, the transpose of a linear layer's `[N, K]`), so the
+//! vector lanes run along outputs (no horizontal sums) and [`ROWS`] rows share every weight
+//! load. Called inside a `pulp` kernel, so the lane loops compile to the CPU's FMA unit; the
+//! values do not depend on it (a fused multiply-add rounds once, in every unit).
+
+/// Output columns per block: one AVX-512 or two AVX2 registers per row.
+const COLS: usize = 16;
+/// Rows per block: each weight vector is loaded once for this many rows.
+const ROWS: usize = 4;
+
+/// `out [R, N] = x [R, K] · wt [K, N]`, each output one FMA chain over `k` in order.
+#[inline(always)]
+pub(crate) fn rows_times(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f32]) {
+    let rows = x.len().checked_div(k).unwrap_or(0);
+    let mut r0 = 0;
+    while r0 < rows {
+        let nr = (rows - r0).min(ROWS);
+        let xb = &x[r0 * k..(r0 + nr) * k];
+        let ob = &mut out[r0 * n..(r0 + nr) * n];
+        match nr {
+            4 => block::<4>(xb, k, wt, n, ob),
+            3 => block::<3>(xb, k, wt, n, ob),
+            2 => block::<2>(xb, k, wt, n, ob),
+            _ => block::<1>(xb, k, wt, n, ob),
+        }
+        r0 += nr;
+    }
+}
+
+/// [`rows_times`] for `R` rows: whole [`COLS`]-wide column blocks in registers, then the
+/// remaining columns one at a time (the same chain, so the same bits).
+#[inline(always)]
+fn block<const R: usize>(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f32]) {
+    let mut j0 = 0;
+    while j0 + COLS <= n {
+        let mut acc = [[0f32; COLS]; R];
+        for kk in 0..k {
+            let w = &wt[kk * n + j0..kk * n + j0 + COLS];
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let xv = x[r * k + kk];
+                for (a, &wv) in acc_r.iter_mut().zip(w) {
+                    *a = xv.mul_add(wv, *a);
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            out[r * n + j0..r * n + j0 + COLS].copy_from_slice(acc_r);
+        }
+        j0 += COLS;
+    }
+    for j in j0..n {
+        for r in 0..R {
+            let mut a = 0f32;
+            for kk in 0..k {
+                a = x[r * k + kk].mul_add(wt[kk * n + j], a);
+            }
+            out[r * n + j] = a;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every output is the scalar FMA chain, whatever block and remainder it fell in.
+    #[test]
+    fn each_output_is_the_in_order_fma_chain() {
+        let (k, n) = (37, 2 * COLS + 5);
+        for rows in 1..=9 {
+            let x: Vec<f32> = (0..rows * k)
+                .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
+                .collect();
+            let wt: Vec<f32> = (0..k * n)
+                .map(|i| ((i * 5) % 11) as f32 * 0.21 - 1.1)
+                .collect();
+            let mut out = vec![f32::NAN; rows * n];
+            rows_times(&x, k, &wt, n, &mut out);
+            for r in 0..rows {
+                for j in 0..n {
+                    let want = (0..k).fold(0f32, |a, kk| x[r * k + kk].mul_add(wt[kk * n + j], a));
+                    assert_eq!(out[r * n + j].to_bits(), want.to_bits(), "row {r} col {j}");
+                }
+            }
+        }
+    }
+}
