@@ -110,7 +110,7 @@ impl KvCache {
 
 /// Rows of the reference product of [`MicroVlaNet::min_rows`]: every count from the
 /// measured minimum up to this one is checked against it.
-pub(super) const PROBE_ROWS: usize = 64;
+const PROBE_ROWS: usize = 64;
 
 /// `x [B, d]` with zero rows appended up to `min` rows.
 fn pad_rows(x: Tensor, min: usize) -> Result<Tensor> {
