@@ -18,7 +18,7 @@
 //! before the step is used; a network where any product differs keeps the candle path
 //! (and a test checks both paths give the same states and logits bit for bit).
 
-use super::rows::{agrees_with, attend, RowKv};
+use super::rows::{agrees_with, attend, attention_scale, RowKv};
 use super::MicroVlaNet;
 use crate::model::ops::{fast_gelu_value, gelu_value, layer_norm_row, rows_times};
 use candle_core::{Result, Tensor};
@@ -153,32 +153,26 @@ impl RowWeights {
         let mut out = vec![0f32; x.len()];
         let per = rows.len().div_ceil(rayon::current_num_threads()).max(4);
         let arch = pulp::Arch::new();
-        if rows.len() <= per {
-            // One chunk: no hop to the pool (a single call's step is tens of microseconds).
+        let run = |out: &mut [f32], rows: &mut [&mut RowKv], x: &[f32], pos: &[u32]| {
             arch.dispatch(Step {
                 w: self,
                 x,
                 pos,
                 rows,
                 per_row,
-                out: &mut out,
+                out,
             });
+        };
+        if rows.len() <= per {
+            // One chunk: no hop to the pool (a single call's step is tens of microseconds).
+            run(&mut out, rows, x, pos);
             return out;
         }
         let n = per * per_row;
         out.par_chunks_mut(n * d)
             .zip(rows.par_chunks_mut(per))
             .zip(x.par_chunks(n * d).zip(pos.par_chunks(n)))
-            .for_each(|((out, rows), (x, pos))| {
-                arch.dispatch(Step {
-                    w: self,
-                    x,
-                    pos,
-                    rows,
-                    per_row,
-                    out,
-                });
-            });
+            .for_each(|((out, rows), (x, pos))| run(out, rows, x, pos));
         out
     }
 
@@ -205,7 +199,7 @@ impl RowWeights {
     fn block(&self, li: usize, h: &mut [f32], rows: &mut [&mut RowKv], per_row: usize) {
         let (d, n) = (self.d, h.len() / self.d);
         let blk = &self.blocks[li];
-        let scale = (1.0 / ((d / self.heads) as f64).sqrt()) as f32;
+        let scale = attention_scale(d, self.heads);
         let mut a = vec![0f32; n * d];
         self.norm(h, &blk.ln1, &mut a);
         let mut qkv = vec![0f32; n * 3 * d];

@@ -194,6 +194,12 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s
 }
 
+/// The scale of a row's attention scores, `1/√(d/heads)` rounded once to f32 (one home:
+/// the candle path and the step on slices must agree in every bit).
+pub(super) fn attention_scale(d: usize, heads: usize) -> f32 {
+    (1.0 / ((d / heads) as f64).sqrt()) as f32
+}
+
 /// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
 /// them: the query is the last token), head by head, into `out [d]`. The softmax is the
 /// one of `ops::softmax_last_dim` (max, exp, sequential sum, scale by the inverse).
@@ -344,7 +350,7 @@ impl MicroVlaNet {
         let dev = &Device::Cpu;
         let d = self.cfg.d_model;
         let nh = self.cfg.n_heads;
-        let scale = (1.0 / ((d / nh) as f64).sqrt()) as f32;
+        let scale = attention_scale(d, nh);
         let pe = self
             .pos_embed
             .index_select(&Tensor::from_vec(pos.to_vec(), b, dev)?, 0)?;
