@@ -23,6 +23,10 @@ pub struct BatchConfig {
     /// tier); off, every decision runs alone on a worker.
     pub enabled: bool,
     /// An idle lane waits this long after the first request for others to prefill with it.
+    /// 0 by default: requests that arrive while a lane runs join its batch at the next step
+    /// boundary anyway (their prefill batched with the others that arrived), so waiting
+    /// only delays the first one (measured: BENCHMARKS.md, "Batched serving with the
+    /// prefill on rows").
     pub window_ms: f64,
     /// Decisions one lane holds at once (prefilled and decoding).
     pub max_batch: usize,
@@ -32,7 +36,7 @@ impl Default for BatchConfig {
     fn default() -> Self {
         Self {
             enabled: true,
-            window_ms: 2.0,
+            window_ms: 0.0,
             max_batch: 16,
         }
     }

@@ -81,8 +81,9 @@ pub struct Args {
     /// Plan every decision alone on a worker (no batching across requests).
     #[arg(long)]
     pub no_batch: bool,
-    /// Batching: an idle lane waits this long after a request for others to join it, ms.
-    #[arg(long, default_value_t = 2.0)]
+    /// Batching: an idle lane waits this long after a request for others to join it, ms
+    /// (later arrivals join its batch at the next decode step in any case).
+    #[arg(long, default_value_t = 0.0)]
     pub batch_window_ms: f64,
     /// Batching: decisions one lane (one of --max-concurrency) holds at once.
     #[arg(long, default_value_t = 16)]

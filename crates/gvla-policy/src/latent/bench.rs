@@ -59,7 +59,7 @@ pub(crate) fn capped_reasoning(
     let rows = decode_rows_at_cap(
         &teacher.net,
         &teacher.tok,
-        &cache,
+        cache,
         last,
         (Phase::Thought, AtCap::ForceAct),
         teacher.meta().horizons.future_steps,

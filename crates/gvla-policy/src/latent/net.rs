@@ -110,16 +110,27 @@ impl LatentNet {
         h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)
     }
 
-    /// Appends `SLOW` to a cache that holds the shared image+history prefix only.
-    pub fn step_slow(&self, cache: &mut KvCache, b: usize) -> Result<Tensor> {
+    /// [`LatentNet::prefill_slow`] on per-row caches (`MicroVlaNet::prefill_rows`: the
+    /// inference prefill); returns the rows and the hidden after `SLOW` `[B, d]`.
+    pub fn prefill_slow_rows(
+        &self,
+        patches: &Tensor,
+        history: &Tensor,
+    ) -> Result<(Vec<RowKv>, Tensor)> {
         self.count();
-        let t = Tensor::from_vec(vec![SLOW; b], b, &Device::Cpu)?;
-        let pos = Tensor::from_vec(
-            vec![self.net.config().prefix_len() as u32; b],
-            b,
-            &Device::Cpu,
-        )?;
-        self.net.step(&t, &pos, cache)
+        let b = patches.dim(0)?;
+        let instr = u32s(vec![SLOW; b], (b, 1))?;
+        let pos = u32s(vec![self.net.config().prefix_len() as u32; b], (b, 1))?;
+        let (rows, h) = self.net.prefill_rows(patches, history, &instr, &pos)?;
+        Ok((rows, h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?))
+    }
+
+    /// Appends `SLOW` to one row that holds the shared image+history prefix only; returns
+    /// the hidden after it `[1, d]`.
+    pub fn step_slow_row(&self, row: &mut RowKv) -> Result<Tensor> {
+        self.count();
+        let p = self.net.config().prefix_len() as u32;
+        self.net.step_rows(&[SLOW], &[p], &mut [row])
     }
 
     /// M latent steps from the hidden after `SLOW` `[B, d]`: each feeds the previous final

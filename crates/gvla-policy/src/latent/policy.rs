@@ -12,7 +12,7 @@ use crate::inputs::{batch_tensors, Prepared};
 use crate::latent::config::{LatentConfig, LATENT_FILE};
 use crate::latent::net::{plans, LatentNet};
 use crate::latent::verbalizer::{Verbalizer, VERBALIZER_FILE};
-use crate::model::net::{KvCache, RowKv};
+use crate::model::net::RowKv;
 use crate::model::params::Params;
 use crate::vla::micro_vla::{MicroPrefilled, MicroVla, WEIGHTS_FILE};
 use candle_core::{Device, Tensor};
@@ -110,8 +110,7 @@ impl LatentVla {
             .verb
             .as_ref()
             .ok_or(PolicyError::Unsupported("verbalising (no verbalizer)"))?;
-        let (cache, last) = self.prefill_slow(items)?;
-        let mut kvs = cache.rows().map_err(model_err)?;
+        let (mut kvs, last) = self.prefill_slow(items)?;
         let mut rows: Vec<&mut RowKv> = kvs.iter_mut().collect();
         let z = self.lnet.think_rows(&mut rows, &last).map_err(model_err)?;
         let texts = v.write(&z, &self.vla.tok).map_err(model_err)?;
@@ -126,17 +125,14 @@ impl LatentVla {
             .collect())
     }
 
-    /// One prefill of prefix + `SLOW` for a batch: the cache the latent steps continue
+    /// One prefill of prefix + `SLOW` for a batch: the rows the latent steps continue
     /// from and the final-layer state of the last input token.
-    fn prefill_slow(&self, items: &[&Prepared]) -> Result<(KvCache, Tensor), PolicyError> {
+    fn prefill_slow(&self, items: &[&Prepared]) -> Result<(Vec<RowKv>, Tensor), PolicyError> {
         let (patches, history) =
             batch_tensors(items, self.vla.config(), &Device::Cpu).map_err(model_err)?;
-        let mut cache = KvCache::default();
-        let last = self
-            .lnet
-            .prefill_slow(&patches, &history, &mut cache)
-            .map_err(model_err)?;
-        Ok((cache, last))
+        self.lnet
+            .prefill_slow_rows(&patches, &history)
+            .map_err(model_err)
     }
 
     /// The verbalised latent reasoning of one decision (see `explain_items`).
@@ -155,12 +151,12 @@ impl LatentVla {
         opts: &DecodeOptions,
     ) -> Result<LatentGen, PolicyError> {
         let t0 = Instant::now();
-        let (cache, last) = self.prefill_slow(items)?;
+        let (mut kvs, last) = self.prefill_slow(items)?;
         let embeddings = last.to_vec2::<f32>().map_err(model_err)?;
         let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
         deadline_check(opts, "prefill")?;
         let t1 = Instant::now();
-        let plans = self.finish(&cache, &last, items, opts)?;
+        let plans = self.finish(&mut kvs, &last, items, opts)?;
         Ok(LatentGen {
             plans,
             embeddings,
@@ -169,16 +165,15 @@ impl LatentVla {
         })
     }
 
-    /// From a cache ending in `SLOW` and the hidden after it: latents, readout, plans, on
-    /// per-row caches (the row decoder's step; `cache` itself is left as it was).
+    /// From rows ending in `SLOW` and the hidden after it: latents, readout, plans (the
+    /// row decoder's step; the rows grow by the latents and the readout).
     fn finish(
         &self,
-        cache: &KvCache,
+        kvs: &mut [RowKv],
         last: &Tensor,
         items: &[&Prepared],
         opts: &DecodeOptions,
     ) -> Result<Vec<Option<Vec<Waypoint>>>, PolicyError> {
-        let mut kvs = cache.rows().map_err(model_err)?;
         let mut rows: Vec<&mut RowKv> = kvs.iter_mut().collect();
         self.lnet.think_rows(&mut rows, last).map_err(model_err)?;
         deadline_check(opts, "latent reasoning")?;
@@ -244,8 +239,6 @@ impl LatentVla {
 struct LatentPrefilled<'a> {
     inner: MicroPrefilled<'a>,
     student: &'a LatentVla,
-    /// Whether a latent decode replaced l_b in the cache (`decode_fast` restores it).
-    replaced_fast: bool,
 }
 
 impl Prefilled for LatentPrefilled<'_> {
@@ -258,20 +251,6 @@ impl Prefilled for LatentPrefilled<'_> {
     }
 
     fn decode_fast(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
-        if self.replaced_fast {
-            // The cache holds `SLOW` where l_b was: put l_b back after the shared prefix.
-            let vla = &self.student.vla;
-            let cache = &mut self.inner.cache;
-            cache
-                .truncate(vla.config().prefix_len())
-                .map_err(model_err)?;
-            let fast = MicroVla::instr_tensor(1, Mode::Fast)?
-                .squeeze(1)
-                .map_err(model_err)?;
-            let pos = vla.instr_position(1)?.squeeze(1).map_err(model_err)?;
-            self.inner.last = vla.net.step(&fast, &pos, cache).map_err(model_err)?;
-            self.replaced_fast = false;
-        }
         self.inner.decode_fast(opts)
     }
 
@@ -280,16 +259,19 @@ impl Prefilled for LatentPrefilled<'_> {
     fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
         let t = Instant::now();
         let s = self.student;
-        let cache = &mut self.inner.cache;
-        cache
-            .truncate(s.vla.config().prefix_len())
-            .map_err(model_err)?;
-        self.replaced_fast = true;
-        let last = s.lnet.step_slow(cache, 1).map_err(model_err)?;
+        // The latents and the readout grow a copy: the prefix row stays as l_b left it.
+        let mut row = self.inner.cache.clone();
+        row.truncate(s.vla.config().prefix_len());
+        let last = s.lnet.step_slow_row(&mut row).map_err(model_err)?;
         let instr_ms = t.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         let plan = s
-            .finish(cache, &last, &[&self.inner.item], opts)?
+            .finish(
+                std::slice::from_mut(&mut row),
+                &last,
+                &[&self.inner.item],
+                opts,
+            )?
             .into_iter()
             .next()
             .ok_or(PolicyError::Model("empty latent decode".into()))?;
@@ -334,7 +316,6 @@ impl Policy for LatentVla {
         Ok(Box::new(LatentPrefilled {
             inner: self.vla.prefill_one(ctx)?,
             student: self,
-            replaced_fast: false,
         }))
     }
 

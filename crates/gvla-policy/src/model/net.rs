@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::{Embedding, Linear, Module};
 use serde::{Deserialize, Serialize};
 
+mod prefill;
 mod row_step;
 mod rows;
 pub use rows::RowKv;

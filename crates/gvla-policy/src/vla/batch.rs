@@ -2,10 +2,10 @@
 //! l_b, and fast and slow decodes stepped together on the shared weights, joining and
 //! leaving between steps (`decode::step`).
 //!
-//! The prefill runs context by context (the single call's own `prefill_batch` of one):
-//! candle's batched prefill is not bit-identical to a prefill of one at every shape
-//! (measured at the `tiny` preset: terminal embeddings differ in the last bits), and the
-//! governor routes on those bits; the decode steps, where the time goes, are batched.
+//! The contexts of one `prefill` call are prefilled together, in one batch on per-row
+//! caches (`MicroVlaNet::prefill_rows`): each context gets the bits it gets alone, so the
+//! governor routes on the same embedding and every decode continues the same row as in a
+//! single call.
 
 use crate::api::{model_err, DecodeBatch, DecodeOptions, Mode, Parked, PolicyError};
 use crate::api::{Decoded, SeqId, StageTimings};
@@ -69,21 +69,19 @@ impl DecodeBatch for MicroBatch<'_> {
             return Ok(Vec::new());
         }
         let t = Instant::now();
-        let mut rows = Vec::with_capacity(ctxs.len());
-        for ctx in ctxs {
-            let item = self.vla.prepare(ctx);
-            let (cache, last, emb, _) = self.vla.prefill_batch(&[&item], Mode::Fast)?;
-            let kv = cache.rows().map_err(model_err)?.pop();
-            let hidden = last.to_vec2::<f32>().map_err(model_err)?.pop();
-            let (Some(kv), Some(hidden), Some(embedding)) = (kv, hidden, emb.into_iter().next())
-            else {
-                return Err(PolicyError::Model("empty prefill".into()));
-            };
-            rows.push((item, kv, hidden, embedding));
+        let items: Vec<Prepared> = ctxs.iter().map(|c| self.vla.prepare(c)).collect();
+        let refs: Vec<&Prepared> = items.iter().collect();
+        let (kvs, last, embs, _) = self.vla.prefill_batch(&refs, Mode::Fast)?;
+        let hidden: Vec<Vec<f32>> = last.to_vec2().map_err(model_err)?;
+        if kvs.len() != items.len() || hidden.len() != items.len() || embs.len() != items.len() {
+            return Err(PolicyError::Model(
+                "prefill rows do not match the contexts".into(),
+            ));
         }
+        let rows = items.into_iter().zip(kvs).zip(hidden).zip(embs);
         let prefill_ms = t.elapsed().as_secs_f64() * 1e3;
-        let mut out = Vec::with_capacity(rows.len());
-        for (item, kv, hidden, embedding) in rows {
+        let mut out = Vec::with_capacity(ctxs.len());
+        for (((item, kv), hidden), embedding) in rows {
             let id = self.id();
             out.push(Parked {
                 id,

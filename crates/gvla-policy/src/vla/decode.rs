@@ -8,7 +8,7 @@
 //! teacher capped at a number of textual tokens).
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
-use crate::model::net::{KvCache, MicroVlaNet, RowKv};
+use crate::model::net::{MicroVlaNet, RowKv};
 use crate::model::positions::PositionTracker;
 use crate::tokens::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{Device, Tensor};
@@ -270,25 +270,25 @@ pub(crate) fn run_rows(
     Ok(out)
 }
 
-/// Decodes from `hidden [B, d]` (the state after the instruction the prefill in `cache`
-/// ended with) until every row is done. `cache` itself is left as it was.
+/// Decodes from `hidden [B, d]` (the state after the instruction each row of `kvs` ended
+/// with) until every row is done.
 pub(crate) fn decode_rows(
     net: &MicroVlaNet,
     tok: &Tokenizer,
-    cache: &KvCache,
+    kvs: Vec<RowKv>,
     hidden: Tensor,
     start: Phase,
     steps: usize,
     opts: &DecodeOptions,
 ) -> Result<Vec<RowOut>, PolicyError> {
-    decode_rows_at_cap(net, tok, cache, hidden, (start, AtCap::Error), steps, opts)
+    decode_rows_at_cap(net, tok, kvs, hidden, (start, AtCap::Error), steps, opts)
 }
 
 /// [`decode_rows`] with the reasoning cap's rule given: `(start, at_cap)`.
 pub(crate) fn decode_rows_at_cap(
     net: &MicroVlaNet,
     tok: &Tokenizer,
-    cache: &KvCache,
+    kvs: Vec<RowKv>,
     hidden: Tensor,
     (start, at_cap): (Phase, AtCap),
     steps: usize,
@@ -296,7 +296,6 @@ pub(crate) fn decode_rows_at_cap(
 ) -> Result<Vec<RowOut>, PolicyError> {
     let instr = if start == Phase::Thought { SLOW } else { FAST };
     let states: Vec<Vec<f32>> = hidden.to_vec2().map_err(model_err)?;
-    let kvs = cache.rows().map_err(model_err)?;
     let rows = kvs
         .into_iter()
         .zip(states)

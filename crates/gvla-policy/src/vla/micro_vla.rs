@@ -8,7 +8,7 @@ use crate::api::{
     Prefilled, StageTimings, TokenCounts,
 };
 use crate::inputs::{batch_tensors, prepare, Prepared};
-use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
+use crate::model::net::{MicroVlaNet, ModelConfig, RowKv};
 use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
@@ -123,7 +123,7 @@ fn read_json<T: serde::de::DeserializeOwned>(dir: &Path, file: &str) -> Result<T
 
 /// A prefilled batch: the cache, the hidden after the instruction `[B, d]`, terminal
 /// embeddings and scene embeddings.
-pub(crate) type PrefillOut = (KvCache, Tensor, Vec<Vec<f32>>, Vec<Vec<f32>>);
+pub(crate) type PrefillOut = (Vec<RowKv>, Tensor, Vec<Vec<f32>>, Vec<Vec<f32>>);
 
 /// One batch generation: per-row outputs plus shared wall times.
 pub(crate) struct Generation {
@@ -223,8 +223,10 @@ impl MicroVla {
         Tensor::from_vec(vec![p; b], (b, 1), &Device::Cpu).map_err(model_err)
     }
 
-    /// Prefills `items` under `mode`; returns the cache, the hidden after the instruction,
-    /// the terminal embeddings and scene embeddings (mean final state of the image tokens).
+    /// Prefills `items` under `mode` on per-row caches (`MicroVlaNet::prefill_rows`: each
+    /// item's values are the ones it gets alone); returns the rows, the hidden after the
+    /// instruction, the terminal embeddings and scene embeddings (mean final state of the
+    /// image tokens).
     pub(crate) fn prefill_batch(
         &self,
         items: &[&Prepared],
@@ -234,10 +236,9 @@ impl MicroVla {
             batch_tensors(items, &self.cfg, &Device::Cpu).map_err(model_err)?;
         let instr = Self::instr_tensor(items.len(), mode)?;
         let pos = self.instr_position(items.len())?;
-        let mut cache = KvCache::default();
-        let hidden = self
+        let (cache, hidden) = self
             .net
-            .prefill(&patches, &history, &instr, &pos, &mut cache)
+            .prefill_rows(&patches, &history, &instr, &pos)
             .map_err(model_err)?;
         let t = hidden.dim(1).map_err(model_err)?;
         let last = hidden
@@ -276,7 +277,7 @@ impl MicroVla {
         let rows = decode_rows(
             &self.net,
             &self.tok,
-            &cache,
+            cache,
             last,
             start,
             self.meta.horizons.future_steps,
@@ -368,12 +369,12 @@ impl MicroVla {
     }
 }
 
-/// A context prefilled under l_b with its cache (batch of one). The latent tier wraps it
+/// A context prefilled under l_b with its cache (one row). The latent tier wraps it
 /// (same prefill, same governor embedding) and continues from its cache.
 pub(crate) struct MicroPrefilled<'a> {
     pub(crate) vla: &'a MicroVla,
     pub(crate) item: Prepared,
-    pub(crate) cache: KvCache,
+    pub(crate) cache: RowKv,
     pub(crate) last: Tensor,
     pub(crate) embedding: Vec<f32>,
     pub(crate) prefill_ms: f64,
@@ -385,10 +386,10 @@ impl MicroVla {
         let t = Instant::now();
         let item = self.prepare(ctx);
         let (cache, last, emb, _) = self.prefill_batch(&[&item], Mode::Fast)?;
-        let embedding = emb
-            .into_iter()
-            .next()
-            .ok_or(PolicyError::Model("empty prefill".into()))?;
+        let (Some(cache), Some(embedding)) = (cache.into_iter().next(), emb.into_iter().next())
+        else {
+            return Err(PolicyError::Model("empty prefill".into()));
+        };
         Ok(MicroPrefilled {
             vla: self,
             item,
@@ -414,7 +415,7 @@ impl Prefilled for MicroPrefilled<'_> {
         let rows = decode_rows(
             &self.vla.net,
             &self.vla.tok,
-            &self.cache,
+            vec![self.cache.clone()],
             self.last.clone(),
             Phase::Action,
             self.vla.meta.horizons.future_steps,
@@ -434,12 +435,7 @@ impl Prefilled for MicroPrefilled<'_> {
     /// a fast decode afterwards is still exact.
     fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
         let t = Instant::now();
-        let mut kv = self
-            .cache
-            .rows()
-            .map_err(model_err)?
-            .pop()
-            .ok_or(PolicyError::Model("empty prefill".into()))?;
+        let mut kv = self.cache.clone();
         kv.truncate(self.vla.cfg.prefix_len());
         let row = Row::before_instruction(&self.vla.net, &self.vla.tok, kv, SLOW, opts);
         let steps = self.vla.meta.horizons.future_steps;

@@ -43,6 +43,9 @@ pub(super) struct RowWeights {
     /// Token embedding rows `[V, d]` (tied: also the logits' weight, as `tok_t`).
     tok: Vec<f32>,
     tok_t: Vec<f32>,
+    /// The prefix embeddings k-major: patches `[patch_dim, d]`, history `[F, d]`.
+    patch_t: Vec<f32>,
+    hist_t: Vec<f32>,
     pos: Vec<f32>,
     ln_f: Vec<f32>,
     d: usize,
@@ -99,6 +102,11 @@ impl RowWeights {
                 fc_proj,
             });
         }
+        let (Some(patch_t), Some(hist_t)) =
+            (checked(&net.patch_embed)?, checked(&net.history_embed)?)
+        else {
+            return Ok(None);
+        };
         let tok_t = k_major(&net.tok_table)?;
         let vocab = net.tok_table.dim(0)?;
         if !agrees_with(
@@ -112,6 +120,8 @@ impl RowWeights {
             blocks,
             tok: flat(&net.tok_table)?,
             tok_t,
+            patch_t,
+            hist_t,
             pos: flat(&net.pos_embed)?,
             ln_f: flat(&net.ln_f)?,
             d,
@@ -133,6 +143,33 @@ impl RowWeights {
                 candle_core::bail!("token {t} outside the vocabulary of {}", self.vocab);
             }
             x.extend_from_slice(&self.tok[t * d..(t + 1) * d]);
+        }
+        Ok(x)
+    }
+
+    /// The prompt's input rows `[B, P + T, d]` (row-major): per row its image patches
+    /// `patches [B·Pi, patch_dim]` and history `history [B·Hh, F]` embedded as
+    /// `MicroVlaNet::embed_prefix` does, then the embeddings of its `T` tokens of `tokens`.
+    pub(super) fn embed_prompt(
+        &self,
+        patches: &[f32],
+        history: &[f32],
+        tokens: &[u32],
+        b: usize,
+    ) -> Result<Vec<f32>> {
+        let d = self.d;
+        let (pd, f) = (self.patch_t.len() / d, self.hist_t.len() / d);
+        let mut img = vec![0f32; patches.len() / pd * d];
+        kernel(patches, pd, &self.patch_t, d, &mut img);
+        let mut hist = vec![0f32; history.len() / f * d];
+        kernel(history, f, &self.hist_t, d, &mut hist);
+        let toks = self.embed(tokens)?;
+        let (pi, ph, t) = (img.len() / b, hist.len() / b, toks.len() / b);
+        let mut x = Vec::with_capacity(img.len() + hist.len() + toks.len());
+        for i in 0..b {
+            x.extend_from_slice(&img[i * pi..(i + 1) * pi]);
+            x.extend_from_slice(&hist[i * ph..(i + 1) * ph]);
+            x.extend_from_slice(&toks[i * t..(i + 1) * t]);
         }
         Ok(x)
     }
@@ -226,18 +263,33 @@ impl RowWeights {
             }
         }
         rows_times(&y, d, &blk.proj, d, &mut a);
-        h.iter_mut().zip(&a).for_each(|(x, o)| *x += o);
+        add(h, &a);
         self.norm(h, &blk.ln2, &mut a);
         let mut f = vec![0f32; n * self.hidden];
         rows_times(&a, d, &blk.fc, self.hidden, &mut f);
-        let act = if self.fast_gelu {
-            fast_gelu_value
+        // One loop per GELU, not a function pointer: the call inlines and the libm-free
+        // one vectorises (an indirect call per element was a fifth of a served decision).
+        // (`for` loops, not `for_each`: the loop body stays inside the kernel's SIMD
+        // context instead of a generic function compiled without it.)
+        if self.fast_gelu {
+            for v in &mut f {
+                *v = fast_gelu_value(*v);
+            }
         } else {
-            gelu_value
-        };
-        f.iter_mut().for_each(|v| *v = act(*v));
+            for v in &mut f {
+                *v = gelu_value(*v);
+            }
+        }
         rows_times(&f, self.hidden, &blk.fc_proj, d, &mut a);
-        h.iter_mut().zip(&a).for_each(|(x, o)| *x += o);
+        add(h, &a);
+    }
+}
+
+/// `h += a`, element by element (inlined into the kernel).
+#[inline(always)]
+fn add(h: &mut [f32], a: &[f32]) {
+    for (x, o) in h.iter_mut().zip(a) {
+        *x += o;
     }
 }
 
@@ -307,148 +359,5 @@ impl WithSimd for Step<'_, '_> {
 }
 
 #[cfg(test)]
-mod tests {
-    use crate::model::net::{MicroVlaNet, ModelConfig, RowKv};
-    use crate::model::params::Params;
-    use crate::train::config::TrainConfig;
-    use candle_core::{Device, Tensor};
-
-    fn bits(t: &Tensor) -> Vec<u32> {
-        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-        v.iter().map(|x| x.to_bits()).collect()
-    }
-
-    /// The step on slices and the candle path give every row the same hidden state and
-    /// logits, bit for bit, over several steps of rows of different lengths, at the
-    /// presets' shapes and with either GELU. On this project's CPUs the products agree, so
-    /// the slice step is on (if a CPU's gemm summed in another order, `row_weights` would be
-    /// `None` there and decoding would keep the candle path: correct, only slower).
-    #[test]
-    fn the_step_on_slices_gives_the_candle_path_bit_for_bit() {
-        let wide = ModelConfig {
-            d_model: 128,
-            n_layers: 4,
-            ..TrainConfig::preset("full").unwrap().model
-        };
-        let exact_gelu = ModelConfig {
-            fast_gelu: false,
-            ..TrainConfig::tiny().model
-        };
-        let cfgs = [
-            TrainConfig::preset("full").unwrap().model,
-            TrainConfig::tiny().model,
-            wide,
-            exact_gelu,
-        ];
-        for cfg in cfgs {
-            let params = Params::init(&cfg.param_specs(), 11, &Device::Cpu).unwrap();
-            let net = MicroVlaNet::new(&cfg, &params).unwrap();
-            assert!(
-                net.row_weights().unwrap().is_some(),
-                "{cfg:?}: products differ"
-            );
-            let b = 5;
-            let mut fast: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
-            let mut slow = fast.clone();
-            for step in 0..7u32 {
-                // Row i joins at step i % 3, so the rows' lengths differ.
-                let live: Vec<usize> = (0..b).filter(|&i| step >= (i as u32 % 3)).collect();
-                let tokens: Vec<u32> = live
-                    .iter()
-                    .map(|&i| (i as u32 * 31 + step * 7) % 60)
-                    .collect();
-                let pos: Vec<u32> = live.iter().map(|&i| fast[i].len() as u32).collect();
-                let mut f: Vec<&mut RowKv> = fast
-                    .iter_mut()
-                    .enumerate()
-                    .filter(|(i, _)| live.contains(i))
-                    .map(|(_, r)| r)
-                    .collect();
-                let h_fast = net.step_rows(&tokens, &pos, &mut f).unwrap();
-                let mut s: Vec<&mut RowKv> = slow
-                    .iter_mut()
-                    .enumerate()
-                    .filter(|(i, _)| live.contains(i))
-                    .map(|(_, r)| r)
-                    .collect();
-                let x = net
-                    .embed_tokens(&Tensor::new(tokens.as_slice(), &Device::Cpu).unwrap())
-                    .unwrap();
-                let h_slow = net.step_rows_candle(&x, &pos, &mut s).unwrap();
-                assert_eq!(bits(&h_fast), bits(&h_slow), "{cfg:?} step {step}: states");
-                let l_fast = net.row_logits(&h_fast).unwrap();
-                let l_slow = net.row_logits_candle(&h_slow).unwrap();
-                assert_eq!(bits(&l_fast), bits(&l_slow), "{cfg:?} step {step}: logits");
-            }
-        }
-    }
-
-    /// Several positions per row in one `extend_rows` give the bits of that many single
-    /// steps (on slices and through candle), and continue the rows as they would.
-    #[test]
-    fn extending_by_several_positions_equals_single_steps() {
-        let cfg = TrainConfig::preset("full").unwrap().model;
-        let params = Params::init(&cfg.param_specs(), 5, &Device::Cpu).unwrap();
-        let net = MicroVlaNet::new(&cfg, &params).unwrap();
-        let (b, t, d) = (3, 4, cfg.d_model);
-        let prompt: Vec<u32> = (0..b as u32).map(|i| 3 + i).collect();
-        let mut one: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
-        let mut refs: Vec<&mut RowKv> = one.iter_mut().collect();
-        net.step_rows(&prompt, &[0, 0, 0], &mut refs).unwrap();
-        let (mut many, mut candle) = (one.clone(), one.clone());
-        let x = Tensor::randn(0f32, 1.0, (b, t, d), &Device::Cpu).unwrap();
-        let pos: Vec<u32> = (0..b * t).map(|i| 1 + (i % t) as u32).collect();
-        let pos_t = Tensor::from_vec(pos.clone(), (b, t), &Device::Cpu).unwrap();
-        let mut refs: Vec<&mut RowKv> = many.iter_mut().collect();
-        let all = net.extend_rows(&x, &pos_t, &mut refs).unwrap();
-        for j in 0..t {
-            let xj = x
-                .narrow(1, j, 1)
-                .unwrap()
-                .squeeze(1)
-                .unwrap()
-                .contiguous()
-                .unwrap();
-            let pj: Vec<u32> = (0..b).map(|i| pos[i * t + j]).collect();
-            let mut r1: Vec<&mut RowKv> = one.iter_mut().collect();
-            let mut r2: Vec<&mut RowKv> = candle.iter_mut().collect();
-            let fast = net
-                .extend_rows(
-                    &xj.unsqueeze(1).unwrap(),
-                    &Tensor::from_vec(pj.clone(), (b, 1), &Device::Cpu).unwrap(),
-                    &mut r1,
-                )
-                .unwrap();
-            let slow = net.step_rows_candle(&xj, &pj, &mut r2).unwrap();
-            let want = bits(&all.narrow(1, j, 1).unwrap().squeeze(1).unwrap());
-            assert_eq!(
-                bits(&fast.squeeze(1).unwrap()),
-                want,
-                "position {j}: one at a time"
-            );
-            assert_eq!(bits(&slow), want, "position {j}: candle");
-        }
-        assert!(many
-            .iter()
-            .zip(&one)
-            .all(|(a, b)| a.len() == b.len() && a.len() == 1 + t));
-        let mut r: Vec<&mut RowKv> = many.iter_mut().collect();
-        let err = net
-            .extend_rows(&x, &pos_t.narrow(0, 0, 2).unwrap(), &mut r)
-            .unwrap_err();
-        assert!(err.to_string().contains("positions"), "{err}");
-    }
-
-    /// A token outside the vocabulary is an error of the step, not a panic.
-    #[test]
-    fn a_token_outside_the_vocabulary_is_an_error() {
-        let cfg = TrainConfig::tiny().model;
-        let params = Params::init(&cfg.param_specs(), 1, &Device::Cpu).unwrap();
-        let net = MicroVlaNet::new(&cfg, &params).unwrap();
-        let mut kv = RowKv::default();
-        let err = net
-            .step_rows(&[cfg.vocab_size as u32], &[0], &mut [&mut kv])
-            .unwrap_err();
-        assert!(err.to_string().contains("vocabulary"), "{err}");
-    }
-}
+#[path = "row_step_tests.rs"]
+mod tests;

@@ -178,6 +178,7 @@ const LANES: usize = 8;
 
 /// `Σ a_i b_i` in a fixed order: `LANES` interleaved partial sums, then their sum left to
 /// right, then the tail. Depends only on the two slices.
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let mut ca = a.chunks_exact(LANES);
@@ -203,6 +204,9 @@ pub(super) fn attention_scale(d: usize, heads: usize) -> f32 {
 /// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
 /// them: the query is the last token), head by head, into `out [d]`. The softmax is the
 /// one of `ops::softmax_last_dim` (max, exp, sequential sum, scale by the inverse).
+/// Inlined so that inside the step's `pulp` kernel its lane loops compile to the CPU's
+/// vector width (no fused multiply-adds: the same bits at every width).
+#[inline(always)]
 pub(super) fn attend(
     q: &[f32],
     keys: &[f32],
