@@ -17,7 +17,7 @@ ROUNDS=${2:-3}
 shift $(($# < 2 ? $# : 2))
 CLIENTS=("$@")
 [ ${#CLIENTS[@]} -gt 0 ] || CLIENTS=(1 2 4 8 16)
-G=$PWD/target/release/gvla
+G=${GVLA_BIN:-$PWD/target/release/gvla}
 PORT=18090
 mkdir -p "$W"
 

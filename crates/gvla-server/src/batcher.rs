@@ -190,7 +190,26 @@ struct Lane {
 }
 
 impl Lane {
+    /// Runs the lane inside a rayon pool of one thread: the lanes already take one core
+    /// each, and a batch step that also split its rows over the global pool (as it does
+    /// for a lone caller, `row_step`) oversubscribed the cores — measured: 668–689 req/s
+    /// against 932–978 with the lane's step on its own thread (BENCHMARKS.md, "Batched
+    /// serving with the prefill on rows").
     fn run(self) {
+        match rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|_| "gvla-lane-pool".into())
+            .build()
+        {
+            Ok(pool) => pool.install(|| self.serve()),
+            Err(e) => {
+                tracing::warn!(error = %e, "no one-thread pool for a lane; it uses the global one");
+                self.serve();
+            }
+        }
+    }
+
+    fn serve(self) {
         let Some(mut batch) = self.hybrid.batch() else {
             return;
         };

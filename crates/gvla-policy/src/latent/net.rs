@@ -102,12 +102,17 @@ impl LatentNet {
         cache: &mut KvCache,
     ) -> Result<Tensor> {
         self.count();
-        let b = patches.dim(0)?;
-        let instr = u32s(vec![SLOW; b], (b, 1))?;
-        let pos = u32s(vec![self.net.config().prefix_len() as u32; b], (b, 1))?;
+        let (instr, pos) = self.slow_instruction(patches.dim(0)?)?;
         // `prefill` returns every position's state, prefix included: `SLOW` is the last.
         let h = self.net.prefill(patches, history, &instr, &pos, cache)?;
         h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)
+    }
+
+    /// The `SLOW` token after the prefix, `[B, 1]` ids and positions.
+    fn slow_instruction(&self, b: usize) -> Result<(Tensor, Tensor)> {
+        let instr = u32s(vec![SLOW; b], (b, 1))?;
+        let pos = u32s(vec![self.net.config().prefix_len() as u32; b], (b, 1))?;
+        Ok((instr, pos))
     }
 
     /// [`LatentNet::prefill_slow`] on per-row caches (`MicroVlaNet::prefill_rows`: the
@@ -118,9 +123,7 @@ impl LatentNet {
         history: &Tensor,
     ) -> Result<(Vec<RowKv>, Tensor)> {
         self.count();
-        let b = patches.dim(0)?;
-        let instr = u32s(vec![SLOW; b], (b, 1))?;
-        let pos = u32s(vec![self.net.config().prefix_len() as u32; b], (b, 1))?;
+        let (instr, pos) = self.slow_instruction(patches.dim(0)?)?;
         let (rows, h) = self.net.prefill_rows(patches, history, &instr, &pos)?;
         Ok((rows, h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?))
     }

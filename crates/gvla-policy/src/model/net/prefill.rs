@@ -66,9 +66,10 @@ impl MicroVlaNet {
 #[cfg(test)]
 mod tests {
     use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
+    use crate::model::ops::tests::max_abs_diff;
     use crate::model::params::Params;
     use crate::train::config::TrainConfig;
-    use candle_core::{DType, Device, Tensor};
+    use candle_core::{Device, Tensor};
 
     fn bits(t: &Tensor) -> Vec<u32> {
         let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
@@ -132,18 +133,7 @@ mod tests {
         let (rows, hid) = net.prefill_rows(&p, &h, &t, &pos).unwrap();
         let mut cache = KvCache::default();
         let want = net.prefill(&p, &h, &t, &pos, &mut cache).unwrap();
-        let diff = (hid - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_dtype(DType::F32)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_abs_diff(&hid, &want);
         assert!(diff < 1e-4, "states differ by {diff}");
         let from_cache = cache.rows().unwrap();
         for (a, b) in rows.iter().zip(&from_cache) {
