@@ -430,8 +430,9 @@ impl HybridPolicy {
     /// The fast plan after a failed slow attempt. With a reasoner or the latent student the
     /// base's prefill is untouched and is reused. With shared weights the slow attempt has written l_s and
     /// its tokens into the same cache; the `Prefilled` contract does not promise that a
-    /// fast decode is still exact after that (the micro VLA keeps l_s at the instruction
-    /// position), so the context is prefilled afresh: one extra prefill, only on this path,
+    /// fast decode is still exact after that (a backend may keep l_s at the instruction
+    /// position; the micro VLA decodes l_s on a copy of its row, a remote engine's cache is
+    /// its own), so the context is prefilled afresh: one extra prefill, only on this path,
     /// counted in `decode_fast_ms`.
     fn late_fast_plan(
         &self,
