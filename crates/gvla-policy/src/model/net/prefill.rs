@@ -30,6 +30,9 @@ impl MicroVlaNet {
         tok_pos: &Tensor,
     ) -> Result<(Vec<RowKv>, Tensor)> {
         let b = patches.dim(0)?;
+        if b == 0 {
+            candle_core::bail!("prefill_rows: no rows");
+        }
         let x = self.prompt_rows(patches, history, tokens)?;
         let pos = self.full_positions(tok_pos)?;
         let mut rows: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
@@ -120,6 +123,20 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// An empty batch is an error, not a panic.
+    #[test]
+    fn an_empty_prefill_is_an_error() {
+        let cfg = TrainConfig::tiny().model;
+        let params = Params::init(&cfg.param_specs(), 3, &Device::Cpu).unwrap();
+        let net = MicroVlaNet::new(&cfg, &params).unwrap();
+        let (p, h, t, pos) = inputs(&cfg, 1, 7);
+        let none = |x: &Tensor| x.narrow(0, 0, 0).unwrap();
+        let err = net
+            .prefill_rows(&none(&p), &none(&h), &none(&t), &none(&pos))
+            .unwrap_err();
+        assert!(err.to_string().contains("no rows"), "{err}");
     }
 
     /// The row prefill computes what candle's whole-sequence prefill computes (the same
