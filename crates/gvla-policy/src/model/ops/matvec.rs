@@ -27,37 +27,32 @@ pub(crate) fn rows_times(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f
         let nr = (rows - r0).min(ROWS);
         let xb = &x[r0 * k..(r0 + nr) * k];
         let ob = &mut out[r0 * n..(r0 + nr) * n];
+        // Column blocks in flight per row group: one FMA chain per 16 outputs waits on the
+        // FMA latency every step, so fewer rows take more column blocks at once (the chains
+        // are independent; each output's own chain and so its bits are unchanged). At most
+        // 8 accumulator blocks: 8 AVX-512 registers (AVX2 machines spill some, correctly).
         match nr {
-            4 => block::<4>(xb, k, wt, n, ob),
-            3 => block::<3>(xb, k, wt, n, ob),
-            2 => block::<2>(xb, k, wt, n, ob),
-            _ => block::<1>(xb, k, wt, n, ob),
+            4 => block::<4, 2>(xb, k, wt, n, ob),
+            3 => block::<3, 2>(xb, k, wt, n, ob),
+            2 => block::<2, 4>(xb, k, wt, n, ob),
+            _ => block::<1, 4>(xb, k, wt, n, ob),
         }
         r0 += nr;
     }
 }
 
-/// [`rows_times`] for `R` rows: whole [`COLS`]-wide column blocks in registers, then the
-/// remaining columns one at a time (the same chain, so the same bits).
+/// [`rows_times`] for `R` rows: groups of `C` [`COLS`]-wide column blocks in registers, then
+/// single blocks, then the remaining columns one at a time (the same chain, so the same bits).
 #[inline(always)]
-fn block<const R: usize>(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f32]) {
-    let mut j0 = 0;
-    while j0 + COLS <= n {
-        let mut acc = [[0f32; COLS]; R];
-        for kk in 0..k {
-            let w = &wt[kk * n + j0..kk * n + j0 + COLS];
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let xv = x[r * k + kk];
-                for (a, &wv) in acc_r.iter_mut().zip(w) {
-                    *a = xv.mul_add(wv, *a);
-                }
-            }
-        }
-        for (r, acc_r) in acc.iter().enumerate() {
-            out[r * n + j0..r * n + j0 + COLS].copy_from_slice(acc_r);
-        }
-        j0 += COLS;
-    }
+fn block<const R: usize, const C: usize>(
+    x: &[f32],
+    k: usize,
+    wt: &[f32],
+    n: usize,
+    out: &mut [f32],
+) {
+    let j0 = columns::<R, C>(x, k, wt, n, out, 0);
+    let j0 = columns::<R, 1>(x, k, wt, n, out, j0);
     for j in j0..n {
         for r in 0..R {
             let mut a = 0f32;
@@ -69,6 +64,41 @@ fn block<const R: usize>(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f
     }
 }
 
+/// The groups of `C` whole column blocks from column `j0` on; returns the first column
+/// left over.
+#[inline(always)]
+fn columns<const R: usize, const C: usize>(
+    x: &[f32],
+    k: usize,
+    wt: &[f32],
+    n: usize,
+    out: &mut [f32],
+    mut j0: usize,
+) -> usize {
+    while j0 + C * COLS <= n {
+        let mut acc = [[[0f32; COLS]; C]; R];
+        for kk in 0..k {
+            let w = &wt[kk * n + j0..kk * n + j0 + C * COLS];
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let xv = x[r * k + kk];
+                for (acc_rc, wc) in acc_r.iter_mut().zip(w.chunks_exact(COLS)) {
+                    for (a, &wv) in acc_rc.iter_mut().zip(wc) {
+                        *a = xv.mul_add(wv, *a);
+                    }
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            for (c, acc_rc) in acc_r.iter().enumerate() {
+                let o = r * n + j0 + c * COLS;
+                out[o..o + COLS].copy_from_slice(acc_rc);
+            }
+        }
+        j0 += C * COLS;
+    }
+    j0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -76,7 +106,7 @@ mod tests {
     /// Every output is the scalar FMA chain, whatever block and remainder it fell in.
     #[test]
     fn each_output_is_the_in_order_fma_chain() {
-        let (k, n) = (37, 2 * COLS + 5);
+        let (k, n) = (37, 9 * COLS + 5);
         for rows in 1..=9 {
             let x: Vec<f32> = (0..rows * k)
                 .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
