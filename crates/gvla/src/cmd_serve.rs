@@ -83,10 +83,10 @@ pub struct Args {
     pub no_batch: bool,
     /// Batching: an idle lane waits this long after a request for others to join it, ms
     /// (later arrivals join its batch at the next decode step in any case).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = BatchConfig::default().window_ms)]
     pub batch_window_ms: f64,
     /// Batching: decisions one lane (one of --max-concurrency) holds at once.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = BatchConfig::default().max_batch)]
     pub max_batch: usize,
     /// Run the latency benchmark instead of serving.
     #[arg(long)]

@@ -409,13 +409,6 @@ impl MicroVlaNet {
         self.run(&x, &self.full_positions(tok_pos)?, Some(cache))
     }
 
-    /// Appends one token per row `tokens [B]` at `pos [B]` to the cache; returns the new
-    /// hidden `[B, d]`.
-    pub fn step(&self, tokens: &Tensor, pos: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
-        let x = self.tok_embed.forward(&tokens.unsqueeze(1)?)?;
-        self.run(&x, &pos.unsqueeze(1)?, Some(cache))?.squeeze(1)
-    }
-
     /// Appends input *embeddings* `x [B, T, d]` (not token ids) at `pos [B, T]` to the
     /// cache in one forward; returns their final hidden states `[B, T, d]`. The latent tier
     /// (`latent`) feeds hidden states back as inputs and reads its query tokens through it.

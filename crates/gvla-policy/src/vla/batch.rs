@@ -7,7 +7,7 @@
 //! governor routes on the same embedding and every decode continues the same row as in a
 //! single call.
 
-use crate::api::{model_err, DecodeBatch, DecodeOptions, Mode, Parked, PolicyError};
+use crate::api::{DecodeBatch, DecodeOptions, Mode, Parked, PolicyError};
 use crate::api::{Decoded, SeqId, StageTimings};
 use crate::inputs::Prepared;
 use crate::model::net::RowKv;
@@ -22,8 +22,8 @@ use std::time::Instant;
 /// A prefill waiting for its decodes.
 struct ParkedRow {
     kv: RowKv,
-    hidden: Vec<f32>,
     item: Arc<Prepared>,
+    /// The final state after l_b: the governor's embedding and the fast decode's start.
     embedding: Vec<f32>,
     prefill_ms: f64,
 }
@@ -71,17 +71,16 @@ impl DecodeBatch for MicroBatch<'_> {
         let t = Instant::now();
         let items: Vec<Prepared> = ctxs.iter().map(|c| self.vla.prepare(c)).collect();
         let refs: Vec<&Prepared> = items.iter().collect();
-        let (kvs, last, embs, _) = self.vla.prefill_batch(&refs, Mode::Fast)?;
-        let hidden: Vec<Vec<f32>> = last.to_vec2().map_err(model_err)?;
-        if kvs.len() != items.len() || hidden.len() != items.len() || embs.len() != items.len() {
+        let (kvs, _, embs, _) = self.vla.prefill_batch(&refs, Mode::Fast)?;
+        if kvs.len() != items.len() || embs.len() != items.len() {
             return Err(PolicyError::Model(
                 "prefill rows do not match the contexts".into(),
             ));
         }
-        let rows = items.into_iter().zip(kvs).zip(hidden).zip(embs);
+        let rows = items.into_iter().zip(kvs).zip(embs);
         let prefill_ms = t.elapsed().as_secs_f64() * 1e3;
         let mut out = Vec::with_capacity(ctxs.len());
-        for (((item, kv), hidden), embedding) in rows {
+        for ((item, kv), embedding) in rows {
             let id = self.id();
             out.push(Parked {
                 id,
@@ -90,7 +89,6 @@ impl DecodeBatch for MicroBatch<'_> {
             });
             let row = ParkedRow {
                 kv,
-                hidden,
                 item: Arc::new(item),
                 embedding,
                 prefill_ms,
@@ -113,7 +111,7 @@ impl DecodeBatch for MicroBatch<'_> {
             .ok_or(PolicyError::Input(format!("no parked prefill {parked}")))?;
         let row = match mode {
             Mode::Fast => {
-                Row::after_instruction(net, tok, p.kv.clone(), p.hidden.clone(), FAST, opts)
+                Row::after_instruction(net, tok, p.kv.clone(), p.embedding.clone(), FAST, opts)
             }
             Mode::Slow => {
                 let mut kv = p.kv.clone();

@@ -10,6 +10,15 @@ fn bits(t: &Tensor) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
+/// The rows of `all` whose index is in `live`, in order.
+fn live_rows<'a>(all: &'a mut [RowKv], live: &[usize]) -> Vec<&'a mut RowKv> {
+    all.iter_mut()
+        .enumerate()
+        .filter(|(i, _)| live.contains(i))
+        .map(|(_, r)| r)
+        .collect()
+}
+
 /// The step on slices and the candle path give every row the same hidden state and
 /// logits, bit for bit, over several steps of rows of different lengths, at the
 /// presets' shapes and with either GELU. On this project's CPUs the products agree, so
@@ -50,19 +59,9 @@ fn the_step_on_slices_gives_the_candle_path_bit_for_bit() {
                 .map(|&i| (i as u32 * 31 + step * 7) % 60)
                 .collect();
             let pos: Vec<u32> = live.iter().map(|&i| fast[i].len() as u32).collect();
-            let mut f: Vec<&mut RowKv> = fast
-                .iter_mut()
-                .enumerate()
-                .filter(|(i, _)| live.contains(i))
-                .map(|(_, r)| r)
-                .collect();
+            let mut f = live_rows(&mut fast, &live);
             let h_fast = net.step_rows(&tokens, &pos, &mut f).unwrap();
-            let mut s: Vec<&mut RowKv> = slow
-                .iter_mut()
-                .enumerate()
-                .filter(|(i, _)| live.contains(i))
-                .map(|(_, r)| r)
-                .collect();
+            let mut s = live_rows(&mut slow, &live);
             let x = net
                 .embed_tokens(&Tensor::new(tokens.as_slice(), &Device::Cpu).unwrap())
                 .unwrap();

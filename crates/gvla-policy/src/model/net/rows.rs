@@ -22,7 +22,7 @@
 //! reference the slice step is checked against, and the fallback where it is not exact.
 
 use super::row_step::RowWeights;
-use super::{KvCache, MicroVlaNet};
+use super::MicroVlaNet;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
 
@@ -79,9 +79,11 @@ impl RowKv {
     }
 }
 
-impl KvCache {
-    /// The cache of a batch `[B, heads, T, d_head]` as one [`RowKv`] per row.
-    pub fn rows(&self) -> Result<Vec<RowKv>> {
+#[cfg(test)]
+impl super::KvCache {
+    /// The cache of a batch `[B, heads, T, d_head]` as one [`RowKv`] per row (inference
+    /// prefills on rows directly; the tests compare that prefill with candle's through it).
+    pub(crate) fn rows(&self) -> Result<Vec<RowKv>> {
         let Some((k0, _)) = self.layers.first() else {
             return Ok(Vec::new());
         };
