@@ -36,16 +36,25 @@ emit() {
     echo "{\"size\":\"$size\",\"round\":$round,\"fw\":\"$fw\",\"threads\":$thr,\"load_before\":$l,\"run\":$out}"
 }
 
+# BEFORE_BIN=PATH makes the third run another build of ours (an earlier commit's release
+# binary) at its own defaults, so a code change's before/after comes from one run.
+BEFORE_BIN=${BEFORE_BIN:-}
 BEFORE=${BEFORE:-0}
+[ -n "$BEFORE_BIN" ] && BEFORE=1
 ours_full() { ours_at "$1" 24 '{}'; }
 ours_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4}'; }
-candle_before_full() { ours_at "$1" 24 '{"fused_attention":false}'; }
-candle_before_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fused_attention":false}'; }
-# ours_at THREADS TOKENS MODEL_JSON [EXTRA ARGS]
+if [ -n "$BEFORE_BIN" ]; then
+    candle_before_full() { BIN=$BEFORE_BIN ours_at "$1" 24 '{}'; }
+    candle_before_big() { BIN=$BEFORE_BIN ours_at "$1" 136 '{"d_model":128,"n_layers":4}'; }
+else
+    candle_before_full() { ours_at "$1" 24 '{"fused_attention":false}'; }
+    candle_before_big() { ours_at "$1" 136 '{"d_model":128,"n_layers":4,"fused_attention":false}'; }
+fi
+# ours_at THREADS TOKENS MODEL_JSON [EXTRA ARGS] (BIN: the binary, default target/release/gvla)
 ours_at() {
     local thr=$1 tokens=$2 model=$3
     shift 3
-    RAYON_NUM_THREADS=$thr "$G" train bench-step --preset full --steps "$STEPS" --vocab 196 \
+    RAYON_NUM_THREADS=$thr "${BIN:-$G}" train bench-step --preset full --steps "$STEPS" --vocab 196 \
         --tokens "$tokens" --model "$model" "$@" | one_line
 }
 torch_full() { python3 "$TORCH" --d-model 96 --layers 3 --tokens 24 --threads "$1" "${COMMON[@]}"; }

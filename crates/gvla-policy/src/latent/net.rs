@@ -9,6 +9,7 @@ use crate::baselines::constant_velocity;
 use crate::inputs::Prepared;
 use crate::latent::config::LatentConfig;
 use crate::model::net::{KvCache, MicroVlaNet, ModelConfig, RowKv};
+use crate::model::ops::linear;
 use crate::model::params::Params;
 use crate::tokens::codebook::heading_of_motion;
 use crate::tokens::tokenizer::{ACT, SLOW};
@@ -197,10 +198,7 @@ impl LatentNet {
         let pos: Vec<u32> = (0..b).flat_map(|_| self.read_pos.clone()).collect();
         let out = extend(&x, &u32s(pos, (b, k + 1))?)?;
         let answer = out.narrow(1, 0, 1)?.squeeze(1)?;
-        let residual = out
-            .narrow(1, 1, k)?
-            .broadcast_matmul(&self.head.t()?)?
-            .broadcast_mul(&self.scale)?;
+        let residual = linear(&out.narrow(1, 1, k)?, &self.head)?.broadcast_mul(&self.scale)?;
         Ok(Readout { answer, residual })
     }
 }

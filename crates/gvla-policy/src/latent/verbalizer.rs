@@ -10,11 +10,10 @@
 //! the projected latents, GELU MLP (pre-LN, no biases, the backbone's fused ops).
 
 use crate::model::net::{causal_mask, token_nll};
-use crate::model::ops::{gelu, layer_norm, softmax_last_dim};
+use crate::model::ops::{gelu, layer_norm_gain, linear, softmax_last_dim, Linear};
 use crate::model::params::Params;
 use crate::tokens::tokenizer::{Tokenizer, ACT, PAD, SLOW};
 use candle_core::{Device, Result, Tensor};
-use candle_nn::{Linear, Module};
 use serde::{Deserialize, Serialize};
 
 /// File of V_ψ's weights in a student directory (its shape is in `latent.json`).
@@ -140,7 +139,7 @@ fn attend(
 
 impl Verbalizer {
     pub fn new(cfg: &VerbalizerConfig, p: &Params) -> Result<Self> {
-        let lin = |n: &str| p.get(n).map(|w| Linear::new(w, None));
+        let lin = |n: &str| p.get(n).map(Linear::new);
         let mut blocks = Vec::with_capacity(cfg.n_layers);
         for l in 0..cfg.n_layers {
             let n = |x: &str| format!("verb.blocks.{l}.{x}");
@@ -169,16 +168,14 @@ impl Verbalizer {
     }
 
     fn norm(x: &Tensor, g: &Tensor) -> Result<Tensor> {
-        layer_norm(x, 1e-5)?.broadcast_mul(g)
+        layer_norm_gain(x, g, 1e-5)
     }
 
     /// Final states `[B, T, d]` of `tokens [B, T]` (u32) written about latents `z [B, M, d_z]`.
     fn hidden(&self, z: &Tensor, tokens: &Tensor) -> Result<Tensor> {
         let (b, t) = tokens.dims2()?;
         let (d, nh) = (self.cfg.d_model, self.cfg.n_heads);
-        let mem = z
-            .broadcast_matmul(&self.mem_proj.t()?)?
-            .broadcast_add(&self.mem_pos)?;
+        let mem = linear(z, &self.mem_proj)?.broadcast_add(&self.mem_pos)?;
         let mut x = self
             .tok
             .index_select(&tokens.flatten_all()?, 0)?

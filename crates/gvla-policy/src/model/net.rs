@@ -2,10 +2,12 @@
 //! history tokens and text/action tokens, with a KV cache for decoding. No linear biases,
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
-use crate::model::ops::{causal_attention, fast_gelu, gelu, layer_norm, softmax_last_dim};
+use crate::model::ops::{
+    causal_attention, fast_gelu, gelu, layer_norm_gain, linear, softmax_last_dim, Linear,
+};
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
-use candle_nn::{Embedding, Linear, Module};
+use candle_nn::{Embedding, Module};
 use serde::{Deserialize, Serialize};
 
 mod prefill;
@@ -218,7 +220,7 @@ pub struct ForwardOut {
 
 impl MicroVlaNet {
     pub fn new(cfg: &ModelConfig, p: &Params) -> Result<Self> {
-        let lin = |n: &str| p.get(n).map(|w| Linear::new(w, None));
+        let lin = |n: &str| p.get(n).map(Linear::new);
         let mut blocks = Vec::with_capacity(cfg.n_layers);
         for l in 0..cfg.n_layers {
             let pre = format!("blocks.{l}");
@@ -251,7 +253,7 @@ impl MicroVlaNet {
     }
 
     fn norm(&self, x: &Tensor, gain: &Tensor) -> Result<Tensor> {
-        layer_norm(x, self.cfg.ln_eps)?.broadcast_mul(gain)
+        layer_norm_gain(x, gain, self.cfg.ln_eps)
     }
 
     /// The MLP's activation: the exact GELU, or the libm-free one where configured.
@@ -329,7 +331,7 @@ impl MicroVlaNet {
     }
 
     fn head(&self, hidden: &Tensor) -> Result<Tensor> {
-        hidden.broadcast_matmul(&self.tok_table.t()?)
+        linear(hidden, &self.tok_table)
     }
 
     /// Embeds prefix + `tokens [B, T]` into `[B, P + T, d]` (positions are added in `run`).

@@ -22,12 +22,15 @@ mod attention;
 mod exp;
 mod fast_gelu;
 mod matvec;
+mod norm;
 mod unary;
 pub use attention::causal_attention;
 use exp::exp_poly;
 pub use fast_gelu::fast_gelu;
 pub(crate) use fast_gelu::fast_gelu_value;
 pub(crate) use matvec::rows_times;
+pub(crate) use norm::layer_norm_row;
+pub use norm::{layer_norm, layer_norm_gain};
 use unary::{unary, UnaryFn};
 
 /// Rows shorter than this are processed on one thread (spawning costs more than it saves).
@@ -117,92 +120,6 @@ impl CustomOp2 for SoftmaxBwd {
     }
 }
 
-struct LayerNorm {
-    eps: f32,
-}
-
-fn row_stats(xr: &[f32], eps: f32) -> (f32, f32) {
-    let n = xr.len() as f32;
-    let mean = xr.iter().sum::<f32>() / n;
-    let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-    (mean, 1.0 / (var + eps).sqrt())
-}
-
-/// One row of [`layer_norm`]: `out = (x − mean) · rstd` (the row decoder's step runs it too).
-#[inline(always)]
-pub(crate) fn layer_norm_row(xr: &[f32], eps: f32, out: &mut [f32]) {
-    let (mean, rstd) = row_stats(xr, eps);
-    for (o, &v) in out.iter_mut().zip(xr) {
-        *o = (v - mean) * rstd;
-    }
-}
-
-impl CustomOp1 for LayerNorm {
-    fn name(&self) -> &'static str {
-        "gvla-layer-norm"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, self.name())?;
-        let d = last_dim(l)?;
-        let mut out = vec![0f32; x.len()];
-        map_rows(&mut out, d, |i, row| {
-            layer_norm_row(&x[i * d..(i + 1) * d], self.eps, row);
-        });
-        Ok((CpuStorage::F32(out), l.shape().clone()))
-    }
-
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = grad.contiguous()?;
-        let x = arg.contiguous()?;
-        Ok(Some(
-            x.apply_op2_no_bwd(&g, &LayerNormBwd { eps: self.eps })?,
-        ))
-    }
-}
-
-/// dx = rstd · (g − mean(g) − y · mean(g ⊙ y)) per row, y the normalised input.
-struct LayerNormBwd {
-    eps: f32,
-}
-
-impl CustomOp2 for LayerNormBwd {
-    fn name(&self) -> &'static str {
-        "gvla-layer-norm-bwd"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, self.name())?;
-        let g = contiguous_f32(s2, l2, self.name())?;
-        let d = last_dim(l1)?;
-        let n = d as f32;
-        let mut out = vec![0f32; x.len()];
-        map_rows(&mut out, d, |i, row| {
-            let (xr, gr) = (&x[i * d..(i + 1) * d], &g[i * d..(i + 1) * d]);
-            let (mean, rstd) = row_stats(xr, self.eps);
-            let mut g_mean = 0f32;
-            let mut gy_mean = 0f32;
-            for (&xv, &gv) in xr.iter().zip(gr) {
-                g_mean += gv;
-                gy_mean += gv * (xv - mean) * rstd;
-            }
-            g_mean /= n;
-            gy_mean /= n;
-            for ((o, &xv), &gv) in row.iter_mut().zip(xr).zip(gr) {
-                let y = (xv - mean) * rstd;
-                *o = rstd * (gv - g_mean - y * gy_mean);
-            }
-        });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
-    }
-}
-
 /// candle 0.11's f32 constant in its GELU forward.
 #[allow(clippy::excessive_precision)]
 const SQRT_TWO_OVER_PI_F32: f32 = 0.79788456080286535587989211986876373;
@@ -254,9 +171,51 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
 }
 
-/// Layer norm over the last dimension without affine parameters, differentiable.
-pub fn layer_norm(x: &Tensor, eps: f32) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(LayerNorm { eps })
+/// `x Wᵀ` on the rows of `x [.., in]` for a weight `w [out, in]`, as one 2-D matmul over
+/// all rows.
+///
+/// Why not candle_nn's `Linear` or `broadcast_matmul`: both broadcast `W` over a 3-D
+/// input's batch dimension, so the backward computes one weight gradient per sample (a `[B,
+/// out, in]` buffer, each from a `T`-deep product) and then sums them in a strided
+/// reduction — the largest cost after the matmuls in a training step's profile
+/// (BENCHMARKS.md, session 14). Here the weight gradient is one `B·T`-deep product. A 2-D
+/// input takes the same single matmul as `Linear` did.
+pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims();
+    let (out, inner) = w.dims2()?;
+    let Some((&last, lead)) = dims.split_last() else {
+        candle_core::bail!("linear: a scalar input");
+    };
+    if last != inner {
+        candle_core::bail!("linear: input width {last}, weight [{out}, {inner}]");
+    }
+    let rows = lead.iter().product::<usize>();
+    let y = x.reshape((rows, inner))?.matmul(&w.t()?)?;
+    let mut shape = lead.to_vec();
+    shape.push(out);
+    y.reshape(shape)
+}
+
+/// A bias-free linear layer on [`linear`] (the micro VLA, the latent tier and the
+/// verbalizer hold their projections as these).
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor) -> Self {
+        Self { weight }
+    }
+
+    /// The weight `[out, in]`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        linear(x, &self.weight)
+    }
 }
 
 #[cfg(test)]
@@ -344,6 +303,37 @@ pub(crate) mod tests {
         let gf = (yf * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let gc = (yc * &w).unwrap().sum_all().unwrap().backward().unwrap();
         assert_eq!(bits(gf.get(&x).unwrap()), bits(gc.get(&x).unwrap()));
+    }
+
+    /// [`linear`] against candle's broadcast matmul on a 3-D input: the same values, and
+    /// the weight's gradient within summation rounding (one `B·T`-deep product instead of a
+    /// sum of per-sample products).
+    #[test]
+    fn linear_matches_the_broadcast_matmul() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 9, 13), &dev).unwrap()).unwrap();
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (6, 13), &dev).unwrap()).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (4, 9, 6), &dev).unwrap();
+        let a = linear(x.as_tensor(), w.as_tensor()).unwrap();
+        let b = x
+            .as_tensor()
+            .broadcast_matmul(&w.as_tensor().t().unwrap())
+            .unwrap();
+        assert_eq!(a.dims(), &[4, 9, 6]);
+        assert!(max_abs_diff(&a, &b) < 1e-5);
+        let ga = (a * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (b * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in [&x, &w] {
+            let (p, q) = (ga.get(v).unwrap(), gb.get(v).unwrap());
+            assert_eq!(p.dims(), v.dims());
+            assert!(
+                max_abs_diff(p, q) < 1e-4,
+                "gradient off by {}",
+                max_abs_diff(p, q)
+            );
+        }
+        let narrow = Tensor::zeros((2, 5), candle_core::DType::F32, &dev).unwrap();
+        assert!(linear(&narrow, w.as_tensor()).is_err());
     }
 
     #[test]

@@ -20,9 +20,8 @@
 
 use super::rows::{agrees_with, attend, attention_scale, RowKv};
 use super::MicroVlaNet;
-use crate::model::ops::{fast_gelu_value, gelu_value, layer_norm_row, rows_times};
+use crate::model::ops::{fast_gelu_value, gelu_value, layer_norm_row, rows_times, Linear};
 use candle_core::{Result, Tensor};
-use candle_nn::{Linear, Module};
 use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
