@@ -30,6 +30,8 @@ def main(path):
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     ratios = defaultdict(lambda: defaultdict(list))
+    # A slot the run did not finish (interrupted) has no row.
+    runs = {k: v for k, v in runs.items() if "candle" in v and "torch" in v and (not before or "candle-before" in v)}
     for (size, thr, rnd), v in sorted(runs.items(), key=lambda kv: (kv[0][0] != "full", -kv[0][1], kv[0][2])):
         ours, torch = v["candle"][0], v["torch"][0]
         cells = [size, str(thr), str(rnd), f"{ours:.1f}"]

@@ -21,15 +21,23 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use pulp::{Simd, WithSimd};
 
-use super::{contiguous_f32, exp_poly, map_rows};
+use super::{contiguous_f32, map_rows};
+
+mod kernel;
+use kernel::{backward_one, forward_one};
 
 /// Causal self-attention over `qkv [B, T, 3·d]` with `heads` heads, differentiable.
 pub fn causal_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
-    qkv.contiguous()?.apply_op1(CausalAttention { heads })
+    qkv.contiguous()?.apply_op1(CausalAttention {
+        heads,
+        blocked: true,
+    })
 }
 
 struct CausalAttention {
     heads: usize,
+    /// Query rows in blocks (`kernel`); false only in the test of the blocks' bits.
+    blocked: bool,
 }
 
 /// Lanes every key loop runs in: keys are padded to a multiple, so no loop has a remainder.
@@ -121,140 +129,6 @@ impl Head {
     }
 }
 
-/// `p[..padded(i + 1)]` ← softmax over keys `j ≤ i` of `scale · q_i · k_j`, exactly 0 for
-/// the later keys of the last lane (so they add nothing wherever `p` multiplies). Returns
-/// the padded length.
-#[inline(always)]
-fn probs(hd: &Head, dm: &Dims, i: usize, p: &mut [f32]) -> usize {
-    let (dh, n, np) = (dm.dh, i + 1, padded(i + 1));
-    let p = &mut p[..np];
-    p.fill(0.0);
-    for (c, &qc) in hd.q[i * dh..(i + 1) * dh].iter().enumerate() {
-        axpy(p, qc, Head::key_row(&hd.kt, dm.tp, c, np));
-    }
-    let m = lanes(&p[..n], f32::NEG_INFINITY, f32::max);
-    // Exponentials in a loop of their own (no running sum in it), so it vectorises.
-    for s in p.iter_mut() {
-        *s = exp_poly((*s - m) * dm.scale);
-    }
-    p[n..].fill(0.0);
-    let inv = 1.0 / lanes(p, 0.0, |a, b| a + b);
-    p.iter_mut().for_each(|s| *s *= inv);
-    np
-}
-
-/// A reduction over 8 interleaved lanes, then across them: the lanes are plain arrays, so
-/// the loop vectorises (a single running value would be one serial chain), and the order of
-/// operations, so the result, is the same on every vector unit.
-#[inline(always)]
-fn lanes(x: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
-    let mut acc = [init; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a = f(*a, v);
-        }
-    }
-    let mut r = acc.into_iter().fold(init, &f);
-    for &v in rest {
-        r = f(r, v);
-    }
-    r
-}
-
-/// `a · b` over 8 interleaved lanes (see [`lanes`]).
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
-            *s += u * v;
-        }
-    }
-    let mut r = acc.into_iter().sum::<f32>();
-    for (&u, &v) in ra.iter().zip(rb) {
-        r += u * v;
-    }
-    r
-}
-
-/// `y += a · x`, element by element.
-#[inline(always)]
-fn axpy(y: &mut [f32], a: f32, x: &[f32]) {
-    for (o, &v) in y.iter_mut().zip(x) {
-        *o += a * v;
-    }
-}
-
-/// Forward for one batch element: `x [T, 3d]` → `y [T, d]`.
-#[inline(always)]
-fn forward_one(x: &[f32], y: &mut [f32], dm: &Dims) {
-    let (d, dh) = (dm.d, dm.dh);
-    let mut hd = Head::new(dm);
-    let mut p = vec![0.0f32; dm.tp];
-    for h in 0..dm.heads {
-        hd.load(x, dm, h);
-        for i in 0..dm.t {
-            let np = probs(&hd, dm, i, &mut p);
-            let yi = &mut y[i * d + h * dh..i * d + (h + 1) * dh];
-            for (c, o) in yi.iter_mut().enumerate() {
-                *o = dot(&p[..np], Head::key_row(&hd.vt, dm.tp, c, np));
-            }
-        }
-    }
-}
-
-/// Backward for one batch element: `dx [T, 3d]` from the input `x`, the output `y` and its
-/// gradient `g` (both `[T, d]`). dq row by row; dk and dv accumulate transposed, along keys.
-#[inline(always)]
-fn backward_one(x: &[f32], y: &[f32], g: &[f32], dx: &mut [f32], dm: &Dims) {
-    let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
-    let mut hd = Head::new(dm);
-    let (mut p, mut ds) = (vec![0.0f32; tp], vec![0.0f32; tp]);
-    let (mut dq, mut dkt, mut dvt) = (
-        vec![0.0f32; t * dh],
-        vec![0.0f32; tp * dh],
-        vec![0.0f32; tp * dh],
-    );
-    for h in 0..dm.heads {
-        hd.load(x, dm, h);
-        dkt.fill(0.0);
-        dvt.fill(0.0);
-        for i in 0..t {
-            let n = probs(&hd, dm, i, &mut p);
-            let row = i * d + h * dh..i * d + (h + 1) * dh;
-            let (gi, yi) = (&g[row.clone()], &y[row]);
-            // Σ_j p_ij · dp_ij = g_i · y_i (y_i = Σ_j p_ij v_j).
-            let gy = dot(gi, yi);
-            let ds = &mut ds[..n];
-            ds.fill(0.0);
-            for (c, &gc) in gi.iter().enumerate() {
-                axpy(ds, gc, Head::key_row(&hd.vt, tp, c, n));
-            }
-            for (s, &pj) in ds.iter_mut().zip(&p[..n]) {
-                *s = pj * (*s - gy) * dm.scale;
-            }
-            let qi = &hd.q[i * dh..(i + 1) * dh];
-            for c in 0..dh {
-                dq[i * dh + c] = dot(ds, Head::key_row(&hd.kt, tp, c, n));
-                axpy(&mut dvt[c * tp..c * tp + n], gi[c], &p[..n]);
-                axpy(&mut dkt[c * tp..c * tp + n], qi[c], ds);
-            }
-        }
-        for i in 0..t {
-            let tok = &mut dx[i * 3 * d..(i + 1) * 3 * d];
-            tok[h * dh..(h + 1) * dh].copy_from_slice(&dq[i * dh..(i + 1) * dh]);
-            for c in 0..dh {
-                tok[d + h * dh + c] = dkt[c * tp + i];
-                tok[2 * d + h * dh + c] = dvt[c * tp + i];
-            }
-        }
-    }
-}
-
 /// [`forward_one`] as a `pulp` kernel: `with_simd` is inlined into a function compiled for
 /// the detected vector unit, and with it every `#[inline(always)]` loop below (a closure
 /// passed to `dispatch` is not inlined, and its loops stay at the baseline's SSE2).
@@ -262,6 +136,7 @@ struct Forward<'a> {
     x: &'a [f32],
     y: &'a mut [f32],
     dm: Dims,
+    blocked: bool,
 }
 
 impl WithSimd for Forward<'_> {
@@ -269,7 +144,7 @@ impl WithSimd for Forward<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _simd: S) {
-        forward_one(self.x, self.y, &self.dm);
+        forward_one(self.x, self.y, &self.dm, self.blocked);
     }
 }
 
@@ -280,6 +155,7 @@ struct Backward<'a> {
     g: &'a [f32],
     dx: &'a mut [f32],
     dm: Dims,
+    blocked: bool,
 }
 
 impl WithSimd for Backward<'_> {
@@ -287,7 +163,7 @@ impl WithSimd for Backward<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _simd: S) {
-        backward_one(self.x, self.y, self.g, self.dx, &self.dm);
+        backward_one(self.x, self.y, self.g, self.dx, &self.dm, self.blocked);
     }
 }
 
@@ -307,6 +183,7 @@ impl CustomOp1 for CausalAttention {
                 x: &x[bi * tx..(bi + 1) * tx],
                 y: yb,
                 dm,
+                blocked: self.blocked,
             });
         });
         Ok((CpuStorage::F32(y), Shape::from((dm.b, dm.t, dm.d))))
@@ -317,7 +194,10 @@ impl CustomOp1 for CausalAttention {
         Ok(Some(arg.apply_op3_no_bwd(
             res,
             &g,
-            &CausalAttentionBwd { heads: self.heads },
+            &CausalAttentionBwd {
+                heads: self.heads,
+                blocked: self.blocked,
+            },
         )?))
     }
 }
@@ -325,6 +205,7 @@ impl CustomOp1 for CausalAttention {
 /// The gradient of [`CausalAttention`] with respect to its packed input.
 struct CausalAttentionBwd {
     heads: usize,
+    blocked: bool,
 }
 
 impl CustomOp3 for CausalAttentionBwd {
@@ -359,6 +240,7 @@ impl CustomOp3 for CausalAttentionBwd {
                 g: &g[ys],
                 dx: dxb,
                 dm,
+                blocked: self.blocked,
             });
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
@@ -444,6 +326,33 @@ mod tests {
     }
 
     /// The causal mask holds: changing a later token changes no earlier output.
+    /// Query rows in blocks give the bits of one row at a time (`kernel`), forward and
+    /// backward, at lengths with and without a ragged tail and a head width off the lanes.
+    #[test]
+    fn blocked_rows_give_the_bits_of_single_rows() {
+        let dev = Device::Cpu;
+        for (b, t, d, heads) in [(2, 13, 12, 3), (1, 48, 96, 4), (2, 4, 8, 1), (1, 3, 8, 2)] {
+            let qkv =
+                Var::from_tensor(&Tensor::randn(0f32, 1.5, (b, t, 3 * d), &dev).unwrap()).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (b, t, d), &dev).unwrap();
+            let run = |blocked: bool| {
+                let y = qkv
+                    .as_tensor()
+                    .apply_op1(CausalAttention { heads, blocked })
+                    .unwrap();
+                let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
+                (y, g.get(&qkv).unwrap().clone())
+            };
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|f| f.to_bits()).collect()
+            };
+            let ((yb, gb), (y1, g1)) = (run(true), run(false));
+            assert_eq!(bits(&yb), bits(&y1), "forward at {:?}", (b, t, d, heads));
+            assert_eq!(bits(&gb), bits(&g1), "backward at {:?}", (b, t, d, heads));
+        }
+    }
+
     #[test]
     fn earlier_outputs_ignore_later_tokens() {
         let dev = Device::Cpu;
