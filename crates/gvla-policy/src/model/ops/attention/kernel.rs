@@ -139,7 +139,7 @@ fn softmax_row(p: &mut [f32], n: usize, scale: f32) {
 #[inline(always)]
 fn probs<const R: usize>(hd: &Head, dm: &Dims, i0: usize, p: &mut [f32]) -> usize {
     let np = padded(i0 + R);
-    debug_assert!(R == 1 || (i0 % R == 0 && padded(i0 + 1) == np));
+    debug_assert!(R == 1 || (i0.is_multiple_of(R) && padded(i0 + 1) == np));
     rows_times_t::<R>(&hd.q[i0 * dm.dh..(i0 + R) * dm.dh], &hd.kt, dm, np, p);
     for r in 0..R {
         softmax_row(&mut p[r * dm.tp..r * dm.tp + np], i0 + r + 1, dm.scale);
