@@ -22,6 +22,11 @@ pub struct DecodeOptions {
     pub seed: u64,
     /// Cap on chain-of-thought tokens in slow mode.
     pub max_reasoning_tokens: usize,
+    /// Sample only the chain of thought at `temperature` and pick the plan's tokens greedily,
+    /// so that a rollout's plan is the policy's answer to its sampled chain (self-training
+    /// ranks chains by that plan's ADE, `train::self_train`). The micro VLA's decoder reads it;
+    /// a remote engine samples as it is told by `temperature`.
+    pub greedy_actions: bool,
     /// Stop work that cannot finish before this instant (anytime behaviour);
     /// the callee returns [`PolicyError::DeadlineExceeded`].
     #[serde(skip)]
@@ -34,6 +39,7 @@ impl Default for DecodeOptions {
             temperature: 0.0,
             seed: 0,
             max_reasoning_tokens: 96,
+            greedy_actions: false,
             deadline: None,
         }
     }
@@ -196,7 +202,8 @@ pub trait DecodeBatch: Send {
     fn step(&mut self) -> Result<Decoded, PolicyError>;
     /// Drops a running decode or a parked prefill.
     fn release(&mut self, id: SeqId);
-    /// Decodes running now (the batch size of the next step).
+    /// Rows decoding now (the batch size of the next step; a consensus decode counts its
+    /// samples).
     fn running(&self) -> usize;
 }
 

@@ -47,7 +47,9 @@ pub use train::base::{codebook_ade, cv_ade, train_base};
 pub use train::config::{EpochReport, TrainConfig, TrainReport};
 pub use train::examples::decision_context;
 pub use train::reasoner::{base_ades, train_reasoner, LongTailReport, ReasonerConfig};
+pub use train::self_train::{SelfTrainConfig, SelfTrainReport, SelfTrainRound};
 pub use vla::card::{CardData, ModelCard, MODEL_CARD_FILE};
+pub use vla::consensus::{Combine, Consensus};
 pub use vla::micro_vla::{MicroVla, PolicyMeta};
 
 #[cfg(test)]

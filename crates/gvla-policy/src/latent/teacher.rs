@@ -1,16 +1,17 @@
 //! The teacher side of the distillation: τ⁺ of each training decision — the best of N
-//! teacher rollouts by ADE (rollout 0 greedy, the others sampled; no GRPO update of the
+//! teacher rollouts by ADE (`train::rollouts`: rollout 0 greedy, the others sampled; no GRPO update of the
 //! teacher: Eq. 3's τ⁺ without Eq. 1) — and the teacher's final hidden state at `ACT` (its
 //! `<answer>` token) on τ⁺, teacher-forced. A decision where no rollout parsed takes the
 //! labeller's chain of thought as τ⁺ (what the teacher was trained on). τ⁻ is the worst
 //! parsed rollout by ADE, where it is worse than τ⁺ (L_verb's preference term).
 
-use crate::api::{model_err, DecodeOptions, Mode, PolicyError};
+use crate::api::{model_err, PolicyError};
 use crate::inputs::Prepared;
 use crate::latent::config::LatentTrainConfig;
 use crate::tokens::cot::CotLabeller;
 use crate::tokens::tokenizer::{ACT, SLOW};
 use crate::train::examples::{make_batch, Example};
+use crate::train::rollouts::{best_rollouts, RolloutSpec, Rollouts};
 use crate::vla::micro_vla::MicroVla;
 use gvla_core::{Progress, Waypoint};
 use gvla_data::Decision;
@@ -44,59 +45,6 @@ pub struct TeacherStats {
     pub with_negative: usize,
     #[serde(default)]
     pub worst_ade: Option<f64>,
-}
-
-/// A row's best rollout so far: its ADE and its thought tokens.
-type Best = Option<(f64, Vec<u32>)>;
-
-/// Rollouts of one chunk, per row.
-struct Rollouts {
-    best: Vec<Best>,
-    worst: Vec<Best>,
-    greedy: Vec<Option<f64>>,
-}
-
-/// Rollouts of one chunk: the best and worst per row, and the greedy rollout's ADE.
-fn best_rollouts(
-    teacher: &MicroVla,
-    refs: &[&Prepared],
-    future: &[Vec<Waypoint>],
-    cfg: &LatentTrainConfig,
-) -> Result<Rollouts, PolicyError> {
-    let mut best: Vec<Best> = vec![None; refs.len()];
-    let mut worst: Vec<Best> = vec![None; refs.len()];
-    let mut greedy = vec![None; refs.len()];
-    for n in 0..cfg.rollouts.max(1) {
-        let opts = DecodeOptions {
-            temperature: if n == 0 { 0.0 } else { cfg.rollout_temperature },
-            seed: cfg.train.seed.wrapping_add(n as u64),
-            ..DecodeOptions::default()
-        };
-        let g = teacher.generate(refs, Mode::Slow, &opts)?;
-        for (i, row) in g.rows.iter().enumerate() {
-            let plan = teacher
-                .book
-                .decode(&refs[i].raw_history, &row.codes)
-                .filter(|w| row.error.is_none() && w.len() == future[i].len());
-            let Some(a) = plan.and_then(|w| gvla_core::ade(&w, &future[i])) else {
-                continue;
-            };
-            if n == 0 {
-                greedy[i] = Some(a);
-            }
-            if best[i].as_ref().is_none_or(|(b, _)| a < *b) {
-                best[i] = Some((a, row.thought.clone()));
-            }
-            if worst[i].as_ref().is_none_or(|(w, _)| a > *w) {
-                worst[i] = Some((a, row.thought.clone()));
-            }
-        }
-    }
-    Ok(Rollouts {
-        best,
-        worst,
-        greedy,
-    })
 }
 
 /// The teacher's final hidden state at `ACT` after each thought, teacher-forced `[d]` each.
@@ -137,6 +85,16 @@ fn answer_states(
         .collect())
 }
 
+/// The teacher's rollouts: the plan sampled with its chain (τ⁺ is ranked by that plan).
+fn rollout_spec(cfg: &LatentTrainConfig) -> RolloutSpec {
+    RolloutSpec {
+        n: cfg.rollouts,
+        temperature: cfg.rollout_temperature,
+        seed: cfg.train.seed,
+        greedy_actions: false,
+    }
+}
+
 /// τ⁺ and the teacher's answer state for every training decision (see the module doc).
 pub(crate) fn teacher_targets(
     teacher: &MicroVla,
@@ -159,6 +117,7 @@ pub(crate) fn teacher_targets(
     };
     let (mut best_sum, mut greedy_sum, mut worst_sum) = (0.0, 0.0, 0.0);
     let idx: Vec<usize> = (0..decisions.len()).collect();
+    let spec = rollout_spec(cfg);
     for chunk in idx.chunks(64) {
         let refs: Vec<&Prepared> = chunk.iter().map(|&i| &items[i]).collect();
         let future: Vec<Vec<Waypoint>> =
@@ -167,7 +126,7 @@ pub(crate) fn teacher_targets(
             best,
             worst,
             greedy,
-        } = best_rollouts(teacher, &refs, &future, cfg)?;
+        } = best_rollouts(teacher, &refs, &future, spec)?;
         let mut thoughts = Vec::with_capacity(chunk.len());
         for g in greedy.iter().flatten() {
             out.stats.greedy_parsed += 1;

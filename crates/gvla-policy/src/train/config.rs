@@ -154,7 +154,7 @@ impl TrainConfig {
 }
 
 /// One epoch's numbers.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct EpochReport {
     pub epoch: usize,
     pub train_loss: f64,
@@ -193,6 +193,9 @@ pub struct TrainReport {
     /// The epoch whose weights were kept (checkpoint selection), 1-based.
     #[serde(default)]
     pub selected_epoch: Option<usize>,
+    /// The reasoner's self-training rounds, where it ran any (`train::self_train`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub self_train: Option<crate::train::self_train::SelfTrainReport>,
 }
 
 #[cfg(test)]

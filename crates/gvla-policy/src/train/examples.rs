@@ -68,25 +68,27 @@ pub fn fast_example(item: usize, d: &Decision, tok: &Tokenizer, book: &Codebook)
     }
 }
 
+/// An l_s example: the chain of thought as word tokens (the labeller's text encoded, or a
+/// rollout's own thought in `train::self_train`, which needs no round trip through text),
+/// `ACT`, then the expert's waypoint codes; the thought's tokens weigh `cot_weight`.
 pub fn slow_example(
     item: usize,
     d: &Decision,
-    cot: &str,
+    words: &[u32],
     tok: &Tokenizer,
     book: &Codebook,
     cot_weight: f32,
 ) -> Example {
-    let words = tok.encode_text(cot);
     let acts: Vec<u32> = book
         .encode(&d.history, &d.future)
         .into_iter()
         .map(|c| tok.action_token(c))
         .collect();
     let mut tokens = vec![SLOW];
-    tokens.extend_from_slice(&words);
+    tokens.extend_from_slice(words);
     tokens.push(ACT);
     tokens.extend_from_slice(&acts[..acts.len().saturating_sub(1)]);
-    let mut targets = words.clone();
+    let mut targets = words.to_vec();
     targets.push(ACT);
     targets.extend_from_slice(&acts);
     let mut weights = vec![cot_weight; words.len() + 1];

@@ -7,6 +7,8 @@ pub(crate) mod checkpoint;
 pub(crate) mod config;
 pub(crate) mod examples;
 pub(crate) mod reasoner;
+pub(crate) mod rollouts;
 pub(crate) mod run;
+pub(crate) mod self_train;
 pub(crate) mod shards;
 pub(crate) mod validate;

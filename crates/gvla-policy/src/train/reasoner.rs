@@ -4,18 +4,22 @@
 //! sequences on a share of all decisions (so the same weights still drive fast).
 
 use crate::api::{DecodeOptions, Mode, PolicyError};
+use crate::inputs::Prepared;
 use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::cot::CotLabeller;
 use crate::tokens::tokenizer::Tokenizer;
+use crate::tokens::tokenizer::SLOW;
 use crate::train::base::{check_nonempty, cv_ade};
 use crate::train::config::{TrainConfig, TrainReport};
 use crate::train::examples::{
     decision_context, fast_example, prepare_decisions, slow_example, Example,
 };
 use crate::train::run::{run_job, Job};
+use crate::train::self_train::SelfTrainConfig;
 use crate::train::validate::Selection;
 use crate::vla::card::CardData;
+use crate::vla::consensus::Consensus;
 use crate::vla::micro_vla::{MicroVla, WEIGHTS_FILE};
 use candle_core::Device;
 use gvla_core::{Horizons, LongTail, Progress, Waypoint};
@@ -41,6 +45,10 @@ pub struct ReasonerConfig {
     pub cot_weight: f32,
     /// Keep the epoch with the best validation slow ADE (see `train::validate::Selection`), not the last.
     pub select_checkpoint: bool,
+    /// Rounds of training on π_s's own best chains after the supervised run (`train::self_train`).
+    pub self_train: SelfTrainConfig,
+    /// How the trained π_s decodes in slow mode (saved in its `policy.json`; `vla::consensus`).
+    pub consensus: Consensus,
 }
 
 impl Default for ReasonerConfig {
@@ -64,6 +72,11 @@ impl ReasonerConfig {
             fast_frac: 0.1,
             cot_weight: 0.5,
             select_checkpoint: true,
+            self_train: SelfTrainConfig::default(),
+            consensus: Consensus {
+                samples: 8,
+                ..Consensus::default()
+            },
         }
     }
 
@@ -160,8 +173,13 @@ pub struct LongTailReport {
     pub cv_ade: f64,
 }
 
+/// A chain of thought as word tokens for training decision `i`.
+pub(crate) type ChainOf<'a> = &'a dyn Fn(usize, &Decision) -> Vec<u32>;
+
 /// The reasoner's training examples (see the module doc) and the mix in words; `ades` is
-/// the base ADE of each training decision, `thr` the long tail.
+/// the base ADE of each training decision, `thr` the long tail, `chain` the chain of thought
+/// of a slow example (the labeller's, or π_s's own in a self-training round). The decisions
+/// drawn depend on the seed only, so every round trains on the same decisions.
 #[allow(clippy::too_many_arguments)]
 fn reasoner_mix(
     cfg: &ReasonerConfig,
@@ -171,7 +189,7 @@ fn reasoner_mix(
     thr: LongTail,
     tok: &Tokenizer,
     book: &Codebook,
-    labeller: &dyn CotLabeller,
+    chain: ChainOf<'_>,
 ) -> (Vec<Example>, String) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED);
     let mut examples: Vec<Example> = Vec::new();
@@ -179,7 +197,7 @@ fn reasoner_mix(
     for (i, (d, &e)) in train.iter().zip(ades).enumerate() {
         let tail = thr.contains(e);
         if tail || rng.random_bool(cfg.cot_ordinary_frac.clamp(0.0, 1.0)) {
-            let ex = slow_example(i, d, &labeller.label(d), tok, book, cfg.cot_weight);
+            let ex = slow_example(i, d, &chain(i, d), tok, book, cfg.cot_weight);
             let reps = if tail { cfg.long_tail_repeat.max(1) } else { 1 };
             examples.extend(std::iter::repeat_n(ex, reps));
             if tail {
@@ -194,10 +212,110 @@ fn reasoner_mix(
         }
     }
     let mix = format!(
-        "{n_tail} long-tail decisions (base ADE >= eps_90 = {:.2} m) with CoT x{}, {n_cot} ordinary with CoT, {n_fast} fast (l_b) examples; {} examples per epoch; labeller {}",
-        thr.epsilon_90, cfg.long_tail_repeat, examples.len(), labeller.name()
+        "{n_tail} long-tail decisions (base ADE >= eps_90 = {:.2} m) with CoT x{}, {n_cot} ordinary with CoT, {n_fast} fast (l_b) examples; {} examples per epoch",
+        thr.epsilon_90, cfg.long_tail_repeat, examples.len()
     );
     (examples, mix)
+}
+
+/// The training decisions with a slow example in `examples`, in order.
+pub(crate) fn slow_items(examples: &[Example]) -> Vec<usize> {
+    let mut idx: Vec<usize> = examples
+        .iter()
+        .filter(|e| e.tokens.first() == Some(&SLOW))
+        .map(|e| e.item)
+        .collect();
+    idx.dedup();
+    idx
+}
+
+/// Everything the reasoner's runs share: the base, the data, the long tail.
+pub(crate) struct Runs<'a> {
+    pub(crate) cfg: &'a ReasonerConfig,
+    pub(crate) base: &'a MicroVla,
+    pub(crate) base_dir: &'a Path,
+    pub(crate) train: &'a [Decision],
+    pub(crate) ades: &'a [f64],
+    pub(crate) thr: LongTail,
+    pub(crate) labeller: &'a dyn CotLabeller,
+    pub(crate) items: &'a [Prepared],
+    pub(crate) val: &'a [Decision],
+    pub(crate) val_items: &'a [Prepared],
+    pub(crate) val_future: &'a [Vec<Waypoint>],
+    pub(crate) val_base: &'a [f64],
+}
+
+impl Runs<'_> {
+    /// The mix with `chain` for its slow examples.
+    pub(crate) fn mix(&self, seed: u64, chain: ChainOf<'_>) -> (Vec<Example>, String) {
+        let (tok, book) = (self.base.tokenizer(), self.base.codebook());
+        let (ex, mix) = reasoner_mix(
+            self.cfg, seed, self.train, self.ades, self.thr, tok, book, chain,
+        );
+        (ex, format!("{mix}; labeller {}", self.labeller.name()))
+    }
+
+    /// The labeller's chain of thought as word tokens.
+    pub(crate) fn labelled(&self, d: &Decision) -> Vec<u32> {
+        self.base.tokenizer().encode_text(&self.labeller.label(d))
+    }
+
+    /// One training run from `params` on `examples` into `out`.
+    pub(crate) fn run(
+        &self,
+        tcfg: &TrainConfig,
+        params: Params,
+        examples: Vec<Example>,
+        mix: String,
+        out: &Path,
+        progress: &dyn Progress,
+    ) -> Result<TrainReport, PolicyError> {
+        let report = TrainReport {
+            stage: "reasoner".into(),
+            train_decisions: self.train.len(),
+            train_examples: examples.len(),
+            val_decisions: self.val.len(),
+            val_cv_ade: cv_ade(self.val),
+            mix: Some(mix),
+            ..TrainReport::default()
+        };
+        let mut meta = self.base.meta().clone();
+        meta.stage = "reasoner".into();
+        meta.trained_slow = true;
+        meta.consensus = self.cfg.consensus;
+        let data = CardData::pair(self.train, self.val, &meta.horizons)?;
+        let job = Job {
+            cfg: tcfg,
+            params,
+            tok: self.base.tokenizer().clone(),
+            book: self.base.codebook().clone(),
+            meta,
+            items: self.items,
+            examples,
+            val_items: self.val_items,
+            val_future: self.val_future,
+            report,
+            stop_after: None,
+            selection: self.cfg.select_checkpoint.then_some(Selection {
+                base_ade: self.val_base.to_vec(),
+                long_tail: self.thr,
+            }),
+            data,
+        };
+        run_job(job, out, progress, true)
+    }
+
+    /// The base's weights with the word positions initialised (the supervised run's start).
+    pub(crate) fn initial_params(&self, tcfg: &TrainConfig) -> Result<Params, PolicyError> {
+        let params = Params::load(
+            &self.base_dir.join(WEIGHTS_FILE),
+            &tcfg.model.param_specs(),
+            &Device::Cpu,
+        )?;
+        crate::model::positions::init_word_positions(&params, &tcfg.model)
+            .map_err(|e| PolicyError::Model(e.to_string()))?;
+        Ok(params)
+    }
 }
 
 /// Post-trains the reasoner from `base_dir`; `scored` (optional) gives the base ADE of the
@@ -227,56 +345,41 @@ pub fn train_reasoner(
     // the training decisions, so curation, the reasoner's report and Table I agree.
     let thr =
         LongTail::fit(&ades).ok_or_else(|| PolicyError::Input("base ADE contains NaN".into()))?;
-    let (tok, book) = (base.tokenizer().clone(), base.codebook().clone());
-    let (examples, mix) = reasoner_mix(cfg, tcfg.seed, train, &ades, thr, &tok, &book, labeller);
-    tracing::info!("reasoner mix: {mix}");
-    let tcfg = tcfg.resolved(examples.len());
     let (val, val_base) = validation_subset(&base, val, thr, tcfg.val_max.max(1))?;
-    let val = val.as_slice();
     let items = prepare_decisions(train, &tcfg.model, &horizons)?;
-    let val_items = prepare_decisions(val, &tcfg.model, &horizons)?;
+    let val_items = prepare_decisions(&val, &tcfg.model, &horizons)?;
     let val_future: Vec<Vec<Waypoint>> = val.iter().map(|d| d.future.clone()).collect();
-    let params = Params::load(
-        &base_dir.join(WEIGHTS_FILE),
-        &tcfg.model.param_specs(),
-        &Device::Cpu,
-    )?;
-    crate::model::positions::init_word_positions(&params, &tcfg.model)
-        .map_err(|e| PolicyError::Model(e.to_string()))?;
-    let report = TrainReport {
-        stage: "reasoner".into(),
-        train_decisions: train.len(),
-        train_examples: examples.len(),
-        val_decisions: val.len(),
-        val_cv_ade: cv_ade(val),
-        mix: Some(mix),
-        ..TrainReport::default()
-    };
-    let mut meta = base.meta().clone();
-    meta.stage = "reasoner".into();
-    meta.trained_slow = true;
-    let data = CardData::pair(train, val, &meta.horizons)?;
-    let job = Job {
-        cfg: &tcfg,
-        params,
-        tok,
-        book,
-        meta,
+    let runs = Runs {
+        cfg,
+        base: &base,
+        base_dir,
+        train,
+        ades: &ades,
+        thr,
+        labeller,
         items: &items,
-        examples,
+        val: &val,
         val_items: &val_items,
         val_future: &val_future,
-        report,
-        stop_after: None,
-        selection: cfg.select_checkpoint.then_some(Selection {
-            base_ade: val_base.clone(),
-            long_tail: thr,
-        }),
-        data,
+        val_base: &val_base,
     };
-    let report = run_job(job, out, progress, true)?;
+    let (examples, mix) = runs.mix(tcfg.seed, &|_, d| runs.labelled(d));
+    tracing::info!("reasoner mix: {mix}");
+    let tcfg = tcfg.resolved(examples.len());
+    let report = if cfg.self_train.rounds == 0 {
+        runs.run(
+            &tcfg,
+            runs.initial_params(&tcfg)?,
+            examples,
+            mix,
+            out,
+            progress,
+        )?
+    } else {
+        crate::train::self_train::self_trained(&runs, &tcfg, out, progress)?
+    };
     let reasoner = MicroVla::load(out)?;
-    let lt = long_tail(&val_base, &reasoner, val, &val_items, &val_future, thr)?;
+    let lt = long_tail(&val_base, &reasoner, &val, &val_items, &val_future, thr)?;
     crate::train::checkpoint::write_json(&out.join("long_tail_report.json"), &lt)?;
     Ok((report, lt))
 }
@@ -315,7 +418,7 @@ fn long_tail(
     b: &[f64],
     reasoner: &MicroVla,
     val: &[Decision],
-    items: &[crate::inputs::Prepared],
+    items: &[Prepared],
     future: &[Vec<Waypoint>],
     thr: LongTail,
 ) -> Result<LongTailReport, PolicyError> {

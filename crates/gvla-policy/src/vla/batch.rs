@@ -5,14 +5,16 @@
 //! The contexts of one `prefill` call are prefilled together, in one batch on per-row
 //! caches (`MicroVlaNet::prefill_rows`): each context gets the bits it gets alone, so the
 //! governor routes on the same embedding and every decode continues the same row as in a
-//! single call.
+//! single call. A slow decode of a consensus checkpoint (`vla::consensus`) runs its
+//! samples as rows of the same batch and leaves when the last of them is done.
 
 use crate::api::{DecodeBatch, DecodeOptions, Mode, Parked, PolicyError};
 use crate::api::{Decoded, SeqId, StageTimings};
 use crate::inputs::Prepared;
 use crate::model::net::RowKv;
 use crate::tokens::tokenizer::{FAST, SLOW};
-use crate::vla::decode::{step, Row};
+use crate::vla::consensus::combine;
+use crate::vla::decode::{step, Row, RowOut};
 use crate::vla::micro_vla::MicroVla;
 use gvla_core::Context;
 use std::collections::HashMap;
@@ -35,14 +37,19 @@ struct RunInfo {
     embedding: Vec<f32>,
     prefill_ms: f64,
     started: Instant,
+    /// One slot per sample row (consensus), filled as the rows leave.
+    rows: Vec<Option<Result<RowOut, PolicyError>>>,
 }
+
+/// A running row: the decode it belongs to and its sample index.
+type RowKey = (SeqId, usize);
 
 /// The micro VLA's continuous batch.
 pub(crate) struct MicroBatch<'a> {
     vla: &'a MicroVla,
     next: SeqId,
     parked: HashMap<SeqId, ParkedRow>,
-    running: Vec<(SeqId, Row)>,
+    running: Vec<(RowKey, Row)>,
     info: HashMap<SeqId, RunInfo>,
 }
 
@@ -109,26 +116,40 @@ impl DecodeBatch for MicroBatch<'_> {
             .parked
             .get(&parked)
             .ok_or(PolicyError::Input(format!("no parked prefill {parked}")))?;
-        let row = match mode {
-            Mode::Fast => {
-                Row::after_instruction(net, tok, p.kv.clone(), p.embedding.clone(), FAST, opts)
-            }
-            Mode::Slow => {
-                let mut kv = p.kv.clone();
-                kv.truncate(self.vla.cfg.prefix_len());
-                Row::before_instruction(net, tok, kv, SLOW, opts)
-            }
-        };
+        let c = self.vla.meta.consensus;
+        let k = c.samples_for(mode, opts);
+        let rows: Vec<Row> = (0..k)
+            .map(|s| {
+                let o = c.options(opts, s);
+                match mode {
+                    Mode::Fast => Row::after_instruction(
+                        net,
+                        tok,
+                        p.kv.clone(),
+                        p.embedding.clone(),
+                        FAST,
+                        &o,
+                    ),
+                    Mode::Slow => {
+                        let mut kv = p.kv.clone();
+                        kv.truncate(self.vla.cfg.prefix_len());
+                        Row::before_instruction(net, tok, kv, SLOW, &o)
+                    }
+                }
+            })
+            .collect();
         let info = RunInfo {
             mode,
             item: Arc::clone(&p.item),
             embedding: p.embedding.clone(),
             prefill_ms: p.prefill_ms,
             started: Instant::now(),
+            rows: (0..k).map(|_| None).collect(),
         };
         let id = self.id();
         self.info.insert(id, info);
-        self.running.push((id, row));
+        self.running
+            .extend(rows.into_iter().enumerate().map(|(s, row)| ((id, s), row)));
         Ok(id)
     }
 
@@ -136,16 +157,29 @@ impl DecodeBatch for MicroBatch<'_> {
         let steps = self.vla.meta.horizons.future_steps;
         let left = step(&self.vla.net, &self.vla.tok, steps, &mut self.running)?;
         let mut out = Vec::with_capacity(left.len());
-        for (id, row) in left {
+        for ((id, s), row) in left {
+            let Some(info) = self.info.get_mut(&id) else {
+                continue;
+            };
+            if let Some(slot) = info.rows.get_mut(s) {
+                *slot = Some(row);
+            }
+            if info.rows.iter().any(Option::is_none) {
+                continue;
+            }
             let Some(info) = self.info.remove(&id) else {
                 continue;
             };
             let decode_ms = info.started.elapsed().as_secs_f64() * 1e3;
             let timings = StageTimings::sequential(info.prefill_ms, decode_ms);
-            let plan = row.and_then(|r| {
-                self.vla
-                    .to_plan(&r, &info.item, info.mode, info.embedding, timings)
-            });
+            let rows: Vec<Result<RowOut, PolicyError>> = info.rows.into_iter().flatten().collect();
+            let plan = match <[_; 1]>::try_from(rows) {
+                Ok([row]) => row.and_then(|r| {
+                    self.vla
+                        .to_plan(&r, &info.item, info.mode, info.embedding, timings)
+                }),
+                Err(rows) => combine(self.vla, rows, &info.item, &info.embedding, timings),
+            };
             out.push((id, plan));
         }
         Ok(out)
@@ -154,7 +188,7 @@ impl DecodeBatch for MicroBatch<'_> {
     fn release(&mut self, id: SeqId) {
         self.parked.remove(&id);
         self.info.remove(&id);
-        self.running.retain(|(k, _)| *k != id);
+        self.running.retain(|((k, _), _)| *k != id);
     }
 
     fn running(&self) -> usize {

@@ -85,6 +85,7 @@ pub(crate) struct Row {
     out: RowOut,
     rng: ChaCha8Rng,
     temperature: f64,
+    greedy_actions: bool,
     cap: usize,
     at_cap: AtCap,
     deadline: Option<Instant>,
@@ -111,6 +112,7 @@ impl Row {
             out: RowOut::default(),
             rng: ChaCha8Rng::seed_from_u64(opts.seed),
             temperature: opts.temperature,
+            greedy_actions: opts.greedy_actions,
             cap: opts.max_reasoning_tokens,
             at_cap: AtCap::Error,
             deadline: opts.deadline,
@@ -169,6 +171,7 @@ impl Row {
                 Some(t)
             }
             Phase::Action => {
+                let temp = if self.greedy_actions { 0.0 } else { temp };
                 let t = pick(logits, &[tok.action_range()], temp, rng);
                 self.out.codes.extend(tok.code_of(t));
                 if self.out.codes.len() >= steps {

@@ -13,6 +13,7 @@ use crate::model::params::Params;
 use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
 use crate::train::checkpoint::write_json;
+use crate::vla::consensus::{combine, Consensus};
 use crate::vla::decode::{decode_rows, run_rows, Phase, Row, RowOut};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
@@ -88,6 +89,8 @@ pub struct PolicyMeta {
     pub horizons: Horizons,
     /// Whether the checkpoint was trained on chains of thought (slow mode meaningful).
     pub trained_slow: bool,
+    /// How the slow mode decodes: one greedy chain, or several combined (`vla::consensus`).
+    pub consensus: Consensus,
 }
 
 impl Default for PolicyMeta {
@@ -97,6 +100,7 @@ impl Default for PolicyMeta {
             stage: "base".into(),
             horizons: Horizons::default(),
             trained_slow: false,
+            consensus: Consensus::default(),
         }
     }
 }
@@ -144,10 +148,17 @@ impl MicroVla {
     ) -> Result<Self, PolicyError> {
         let net = MicroVlaNet::new(&cfg, params).map_err(model_err)?;
         let cfg_json = serde_json::to_vec(&cfg).map_err(|e| PolicyError::Model(e.to_string()))?;
-        let digest = params
+        let mut digest = params
             .digest()
             .map_err(model_err)
             .map(|w| gvla_core::fnv1a64(&cfg_json, w))?;
+        // The slow mode's decoding is part of what the policy answers; one greedy chain
+        // keeps the digests of checkpoints saved before consensus existed.
+        if meta.consensus.samples > 1 {
+            let c = serde_json::to_vec(&meta.consensus)
+                .map_err(|e| PolicyError::Model(e.to_string()))?;
+            digest = gvla_core::fnv1a64(&c, digest);
+        }
         Ok(Self {
             net,
             cfg,
@@ -292,6 +303,63 @@ impl MicroVla {
         })
     }
 
+    /// [`Self::generate`] with the slow mode's consensus: `k` rows per item, item-major
+    /// (`k` = 1 for a fast or a sampling call; `vla::consensus`). The samples of all items
+    /// decode in one batch of rows.
+    pub(crate) fn generate_k(
+        &self,
+        items: &[&Prepared],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<(Generation, usize), PolicyError> {
+        let c = self.meta.consensus;
+        let k = c.samples_for(mode, opts);
+        if k == 1 {
+            return Ok((self.generate(items, mode, opts)?, 1));
+        }
+        let t0 = Instant::now();
+        let (cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
+        let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let t1 = Instant::now();
+        let states: Vec<Vec<f32>> = last.to_vec2().map_err(model_err)?;
+        let mut rows = Vec::with_capacity(items.len() * k);
+        for (kv, h) in cache.into_iter().zip(states) {
+            for s in 0..k {
+                let o = c.options(opts, s);
+                let row =
+                    Row::after_instruction(&self.net, &self.tok, kv.clone(), h.clone(), SLOW, &o);
+                rows.push((rows.len(), row));
+            }
+        }
+        let rows = run_rows(&self.net, &self.tok, self.meta.horizons.future_steps, rows)?;
+        let g = Generation {
+            rows,
+            embeddings,
+            scene,
+            prefill_ms,
+            decode_ms: t1.elapsed().as_secs_f64() * 1e3,
+        };
+        Ok((g, k))
+    }
+
+    /// One item's plan from its rows: the row's plan, or the consensus of its samples.
+    pub(crate) fn answer(
+        &self,
+        rows: &[RowOut],
+        item: &Prepared,
+        mode: Mode,
+        embedding: Vec<f32>,
+        timings: StageTimings,
+    ) -> Result<PlanOutput, PolicyError> {
+        match rows {
+            [row] => self.to_plan(row, item, mode, embedding, timings),
+            _ => {
+                let rows = rows.iter().cloned().map(Ok).collect();
+                combine(self, rows, item, &embedding, timings)
+            }
+        }
+    }
+
     /// Turns one generated row into a plan (or `Unparseable`).
     pub(crate) fn to_plan(
         &self,
@@ -346,18 +414,22 @@ impl MicroVla {
         for chunk in ctxs.chunks(batch.max(1)) {
             let prepared: Vec<Prepared> = chunk.iter().map(|c| self.prepare(c)).collect();
             let refs: Vec<&Prepared> = prepared.iter().collect();
-            let g = self.generate(&refs, mode, opts)?;
+            let (g, k) = self.generate_k(&refs, mode, opts)?;
             let n = chunk.len() as f64;
             let timings = StageTimings {
                 prefill_ms: g.prefill_ms / n,
                 decode_ms: g.decode_ms / n,
                 total_ms: (g.prefill_ms + g.decode_ms) / n,
             };
-            for (((row, item), emb), scene) in
-                g.rows.iter().zip(&prepared).zip(g.embeddings).zip(g.scene)
+            for (((rows, item), emb), scene) in g
+                .rows
+                .chunks(k)
+                .zip(&prepared)
+                .zip(g.embeddings)
+                .zip(g.scene)
             {
                 out.push(
-                    self.to_plan(row, item, mode, emb, timings)
+                    self.answer(rows, item, mode, emb, timings)
                         .map(|plan| BatchPlan {
                             plan,
                             scene_embedding: Some(scene),
@@ -366,87 +438,6 @@ impl MicroVla {
             }
         }
         Ok(out)
-    }
-}
-
-/// A context prefilled under l_b with its cache (one row). The latent tier wraps it
-/// (same prefill, same governor embedding) and continues from its cache.
-pub(crate) struct MicroPrefilled<'a> {
-    pub(crate) vla: &'a MicroVla,
-    pub(crate) item: Prepared,
-    pub(crate) cache: RowKv,
-    pub(crate) last: Tensor,
-    pub(crate) embedding: Vec<f32>,
-    pub(crate) prefill_ms: f64,
-}
-
-impl MicroVla {
-    /// Prefills one context under l_b (the [`Policy::prefill`] of this policy, unboxed).
-    pub(crate) fn prefill_one(&self, ctx: &Context) -> Result<MicroPrefilled<'_>, PolicyError> {
-        let t = Instant::now();
-        let item = self.prepare(ctx);
-        let (cache, last, emb, _) = self.prefill_batch(&[&item], Mode::Fast)?;
-        let (Some(cache), Some(embedding)) = (cache.into_iter().next(), emb.into_iter().next())
-        else {
-            return Err(PolicyError::Model("empty prefill".into()));
-        };
-        Ok(MicroPrefilled {
-            vla: self,
-            item,
-            cache,
-            last,
-            embedding,
-            prefill_ms: t.elapsed().as_secs_f64() * 1e3,
-        })
-    }
-}
-
-impl Prefilled for MicroPrefilled<'_> {
-    fn embedding(&self) -> &[f32] {
-        &self.embedding
-    }
-
-    fn prefill_ms(&self) -> f64 {
-        self.prefill_ms
-    }
-
-    fn decode_fast(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
-        let t = Instant::now();
-        let rows = decode_rows(
-            &self.vla.net,
-            &self.vla.tok,
-            vec![self.cache.clone()],
-            self.last.clone(),
-            Phase::Action,
-            self.vla.meta.horizons.future_steps,
-            opts,
-        )?;
-        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        let timings = StageTimings::sequential(self.prefill_ms, decode_ms);
-        let row = rows
-            .first()
-            .ok_or(PolicyError::Model("empty decode".into()))?;
-        self.vla
-            .to_plan(row, &self.item, Mode::Fast, self.embedding.clone(), timings)
-    }
-
-    /// Reuses the cached image+history prefix: l_s replaces l_b after it and decoding
-    /// starts there (the l_s step is the first decode step); the cache itself is kept, so
-    /// a fast decode afterwards is still exact.
-    fn decode_slow(&mut self, opts: &DecodeOptions) -> Result<PlanOutput, PolicyError> {
-        let t = Instant::now();
-        let mut kv = self.cache.clone();
-        kv.truncate(self.vla.cfg.prefix_len());
-        let row = Row::before_instruction(&self.vla.net, &self.vla.tok, kv, SLOW, opts);
-        let steps = self.vla.meta.horizons.future_steps;
-        let rows = run_rows(&self.vla.net, &self.vla.tok, steps, vec![(0, row)])?;
-        let decode_ms = t.elapsed().as_secs_f64() * 1e3;
-        let timings = StageTimings::sequential(self.prefill_ms, decode_ms);
-        let row = rows
-            .first()
-            .ok_or(PolicyError::Model("empty decode".into()))?;
-        self.vla
-            .to_plan(row, &self.item, Mode::Slow, self.embedding.clone(), timings)
     }
 }
 
@@ -470,14 +461,14 @@ impl Policy for MicroVla {
         opts: &DecodeOptions,
     ) -> Result<PlanOutput, PolicyError> {
         let item = self.prepare(ctx);
-        let g = self.generate(&[&item], mode, opts)?;
+        let (g, _) = self.generate_k(&[&item], mode, opts)?;
         let timings = StageTimings::sequential(g.prefill_ms, g.decode_ms);
-        let (row, emb) = g
-            .rows
-            .first()
-            .zip(g.embeddings.into_iter().next())
+        let emb = g
+            .embeddings
+            .into_iter()
+            .next()
             .ok_or(PolicyError::Model("empty generation".into()))?;
-        self.to_plan(row, &item, mode, emb, timings)
+        self.answer(&g.rows, &item, mode, emb, timings)
     }
 
     fn prefill(&self, ctx: &Context) -> Result<Box<dyn Prefilled + '_>, PolicyError> {

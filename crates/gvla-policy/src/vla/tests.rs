@@ -57,7 +57,7 @@ fn every_parameter_gets_a_gradient() {
         slow_example(
             1,
             &data[1],
-            &label_cot(&data[1]),
+            &vla.tokenizer().encode_text(&label_cot(&data[1])),
             vla.tokenizer(),
             vla.codebook(),
             1.0,
@@ -293,4 +293,30 @@ fn training_learns_is_seeded_saves_and_resumes() {
 fn positions_of(tokens: &[u32], vla: &MicroVla) -> Tensor {
     let pos = crate::model::positions::token_positions(tokens, vla.config(), vla.tokenizer());
     Tensor::from_vec(pos, (1, tokens.len()), &Device::Cpu).unwrap()
+}
+
+#[test]
+fn greedy_actions_sample_the_thought_only() {
+    let (vla, data, _) = tiny_vla(4);
+    let sampled = |greedy_actions| DecodeOptions {
+        temperature: 1.5,
+        seed: 3,
+        greedy_actions,
+        max_reasoning_tokens: 12,
+        ..DecodeOptions::default()
+    };
+    let cs = ctxs(&data[..4]);
+    let mut plans_differ = false;
+    for ctx in &cs {
+        // Fast mode has no thought: with greedy actions a sampled call is the greedy call.
+        let greedy = vla
+            .plan(ctx, Mode::Fast, &DecodeOptions::default())
+            .unwrap();
+        let g = vla.plan(ctx, Mode::Fast, &sampled(true)).unwrap();
+        assert_eq!(greedy.waypoints, g.waypoints);
+        let s = vla.plan(ctx, Mode::Fast, &sampled(false)).unwrap();
+        plans_differ |= s.waypoints != greedy.waypoints;
+    }
+    // At temperature 1.5 sampling moves some plan (else the check above proves nothing).
+    assert!(plans_differ);
 }
