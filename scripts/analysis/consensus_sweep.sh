@@ -45,7 +45,7 @@ for spec in ["1 mean", "5 medoid", "5 mean", "8 medoid", "8 mean"]:
     k, c = spec.split()
     cells = []
     for region in ["us", "de"]:
-        s = json.load(open(f"{out}/{region}-k{k}-{c}.parquet.summary.json"))
+        s = json.load(open(f"{out}/{region}-k{k}-{c}.summary.json"))
         rel = lambda a, b: f"{100 * (a / b - 1):+.1f} %"
         cells += [rel(s["slow_ade_mean"], s["base_ade_mean"]),
                   rel(s["long_tail_slow_ade"], s["long_tail_base_ade"])]

@@ -423,7 +423,7 @@ fn long_tail(
     thr: LongTail,
 ) -> Result<LongTailReport, PolicyError> {
     let rows = |vla: &MicroVla, mode: Mode| -> Result<Vec<Option<f64>>, PolicyError> {
-        crate::train::validate::val_rows(vla, items, future, mode)
+        crate::train::validate::deployed_rows(vla, items, future, mode)
     };
     let s: Vec<f64> = rows(reasoner, Mode::Slow)?
         .into_iter()

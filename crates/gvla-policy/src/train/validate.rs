@@ -46,7 +46,8 @@ impl Selection {
 }
 
 /// ADE of `vla` on each prepared validation item under `mode`; `None` where the output did
-/// not parse.
+/// not parse. One greedy chain per slow decision, as checkpoint selection decodes every
+/// epoch (the trained reasoner's consensus is [`deployed_rows`]).
 pub(crate) fn val_rows(
     vla: &MicroVla,
     items: &[Prepared],
@@ -64,6 +65,28 @@ pub(crate) fn val_rows(
                 .decode(&item.raw_history, &row.codes)
                 .filter(|w| row.error.is_none() && w.len() == f.len());
             out.push(w.and_then(|w| gvla_core::ade(&w, f)));
+        }
+    }
+    Ok(out)
+}
+
+/// [`val_rows`] as the policy answers a caller: a slow decision as the consensus of its
+/// samples (`vla::consensus`), the reasoner's reports after training.
+pub(crate) fn deployed_rows(
+    vla: &MicroVla,
+    items: &[Prepared],
+    future: &[Vec<Waypoint>],
+    mode: Mode,
+) -> Result<Vec<Option<f64>>, PolicyError> {
+    let opts = DecodeOptions::default();
+    let mut out = Vec::with_capacity(items.len());
+    for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
+        let refs: Vec<&Prepared> = chunk.iter().collect();
+        let (g, k) = vla.generate_k(&refs, mode, &opts)?;
+        let timings = crate::api::StageTimings::default();
+        for (((rows, item), f), emb) in g.rows.chunks(k).zip(chunk).zip(fut).zip(g.embeddings) {
+            let plan = vla.answer(rows, item, mode, emb, timings).ok();
+            out.push(plan.and_then(|p| gvla_core::ade(&p.waypoints, f)));
         }
     }
     Ok(out)

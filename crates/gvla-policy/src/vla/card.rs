@@ -135,7 +135,8 @@ impl ModelCard {
                 metres(Some(r.final_val_ade)),
             ),
             (
-                "validation ADE, slow mode".into(),
+                "validation ADE, slow mode (one greedy chain, as checkpoint selection decodes)"
+                    .into(),
                 metres(r.final_val_slow_ade),
             ),
             (
