@@ -54,20 +54,7 @@ pub(crate) fn val_rows(
     future: &[Vec<Waypoint>],
     mode: Mode,
 ) -> Result<Vec<Option<f64>>, PolicyError> {
-    let opts = DecodeOptions::default();
-    let mut out = Vec::with_capacity(items.len());
-    for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
-        let refs: Vec<&Prepared> = chunk.iter().collect();
-        let g = vla.generate(&refs, mode, &opts)?;
-        for ((row, item), f) in g.rows.iter().zip(chunk).zip(fut) {
-            let w = vla
-                .book
-                .decode(&item.raw_history, &row.codes)
-                .filter(|w| row.error.is_none() && w.len() == f.len());
-            out.push(w.and_then(|w| gvla_core::ade(&w, f)));
-        }
-    }
-    Ok(out)
+    rows_ade(vla, items, future, mode, false)
 }
 
 /// [`val_rows`] as the policy answers a caller: a slow decision as the consensus of its
@@ -78,14 +65,29 @@ pub(crate) fn deployed_rows(
     future: &[Vec<Waypoint>],
     mode: Mode,
 ) -> Result<Vec<Option<f64>>, PolicyError> {
+    rows_ade(vla, items, future, mode, true)
+}
+
+/// Plans every item, 64 at a time, with one greedy chain or (`consensus`) as deployed.
+fn rows_ade(
+    vla: &MicroVla,
+    items: &[Prepared],
+    future: &[Vec<Waypoint>],
+    mode: Mode,
+    consensus: bool,
+) -> Result<Vec<Option<f64>>, PolicyError> {
     let opts = DecodeOptions::default();
     let mut out = Vec::with_capacity(items.len());
     for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
         let refs: Vec<&Prepared> = chunk.iter().collect();
-        let (g, k) = vla.generate_k(&refs, mode, &opts)?;
-        let timings = crate::api::StageTimings::default();
+        let (g, k) = if consensus {
+            vla.generate_k(&refs, mode, &opts)?
+        } else {
+            (vla.generate(&refs, mode, &opts)?, 1)
+        };
+        let t = crate::api::StageTimings::default();
         for (((rows, item), f), emb) in g.rows.chunks(k).zip(chunk).zip(fut).zip(g.embeddings) {
-            let plan = vla.answer(rows, item, mode, emb, timings).ok();
+            let plan = vla.answer(rows, item, mode, emb, t).ok();
             out.push(plan.and_then(|p| gvla_core::ade(&p.waypoints, f)));
         }
     }
