@@ -173,7 +173,7 @@ pub(crate) fn own_chains(
 /// Copies the model files of a round's directory (not its checkpoint) into `out`, each
 /// written atomically.
 pub(crate) fn copy_model(round_dir: &Path, out: &Path) -> Result<(), PolicyError> {
-    let err = |p: &Path, e: std::io::Error| PolicyError::Input(format!("{}: {e}", p.display()));
+    let err = crate::io::io_err;
     for entry in std::fs::read_dir(round_dir).map_err(|e| err(round_dir, e))? {
         let path = entry.map_err(|e| err(round_dir, e))?.path();
         if !path.is_file() {

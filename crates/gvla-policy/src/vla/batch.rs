@@ -116,25 +116,18 @@ impl DecodeBatch for MicroBatch<'_> {
             .parked
             .get(&parked)
             .ok_or(PolicyError::Input(format!("no parked prefill {parked}")))?;
-        let c = self.vla.meta.consensus;
-        let k = c.samples_for(mode, opts);
-        let rows: Vec<Row> = (0..k)
-            .map(|s| {
-                let o = c.options(opts, s);
-                match mode {
-                    Mode::Fast => Row::after_instruction(
-                        net,
-                        tok,
-                        p.kv.clone(),
-                        p.embedding.clone(),
-                        FAST,
-                        &o,
-                    ),
-                    Mode::Slow => {
-                        let mut kv = p.kv.clone();
-                        kv.truncate(self.vla.cfg.prefix_len());
-                        Row::before_instruction(net, tok, kv, SLOW, &o)
-                    }
+        let samples = self.vla.meta.consensus.sample_options(mode, opts);
+        let k = samples.len();
+        let rows: Vec<Row> = samples
+            .iter()
+            .map(|o| match mode {
+                Mode::Fast => {
+                    Row::after_instruction(net, tok, p.kv.clone(), p.embedding.clone(), FAST, o)
+                }
+                Mode::Slow => {
+                    let mut kv = p.kv.clone();
+                    kv.truncate(self.vla.cfg.prefix_len());
+                    Row::before_instruction(net, tok, kv, SLOW, o)
                 }
             })
             .collect();

@@ -57,26 +57,23 @@ impl Default for Consensus {
 }
 
 impl Consensus {
-    /// Samples a call makes: `samples` for a deterministic slow call, else 1.
-    pub(crate) fn samples_for(&self, mode: Mode, opts: &DecodeOptions) -> usize {
-        if mode == Mode::Slow && opts.temperature == 0.0 {
+    /// The options of each sample a call with `opts` makes: `samples` of them for a
+    /// deterministic slow call (the first the call itself, the rest sampled chains with
+    /// greedy plans), else the call alone.
+    pub(crate) fn sample_options(&self, mode: Mode, opts: &DecodeOptions) -> Vec<DecodeOptions> {
+        let k = if mode == Mode::Slow && opts.temperature == 0.0 {
             self.samples.max(1)
         } else {
             1
-        }
-    }
-
-    /// The options of sample `k` of a call with `opts`: sample 0 is the call itself.
-    pub(crate) fn options(&self, opts: &DecodeOptions, k: usize) -> DecodeOptions {
-        if k == 0 {
-            return opts.clone();
-        }
-        DecodeOptions {
+        };
+        let mut out = vec![opts.clone()];
+        out.extend((1..k).map(|s| DecodeOptions {
             temperature: self.temperature,
-            seed: opts.seed ^ (0xC0_5E45 + k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            seed: opts.seed ^ (0xC0_5E45 + s as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
             greedy_actions: true,
             ..opts.clone()
-        }
+        }));
+        out
     }
 }
 
@@ -193,14 +190,13 @@ mod tests {
             temperature: 0.8,
             ..DecodeOptions::default()
         };
-        assert_eq!(c.samples_for(Mode::Slow, &greedy), 4);
-        assert_eq!(c.samples_for(Mode::Fast, &greedy), 1);
-        assert_eq!(c.samples_for(Mode::Slow, &sampled), 1);
-        let o0 = c.options(&greedy, 0);
-        let (o1, o2) = (c.options(&greedy, 1), c.options(&greedy, 2));
-        assert_eq!(o0.temperature, 0.0);
-        assert!(!o0.greedy_actions);
-        assert!(o1.greedy_actions && o1.temperature == 1.0);
-        assert_ne!(o1.seed, o2.seed);
+        assert_eq!(c.sample_options(Mode::Slow, &greedy).len(), 4);
+        assert_eq!(c.sample_options(Mode::Fast, &greedy).len(), 1);
+        assert_eq!(c.sample_options(Mode::Slow, &sampled).len(), 1);
+        let o = c.sample_options(Mode::Slow, &greedy);
+        assert_eq!(o[0].temperature, 0.0);
+        assert!(!o[0].greedy_actions);
+        assert!(o[1].greedy_actions && o[1].temperature == 1.0);
+        assert_ne!(o[1].seed, o[2].seed);
     }
 }

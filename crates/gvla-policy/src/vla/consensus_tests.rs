@@ -76,11 +76,13 @@ fn a_consensus_call_combines_the_samples_own_single_calls() {
     let mut parsed_some = false;
     for combine in [Combine::Mean, Combine::Medoid] {
         let k = reasoner(4, combine);
-        let c = k.meta.consensus;
+        let options = k.meta.consensus.sample_options(Mode::Slow, &opts);
+        assert_eq!(options.len(), 4);
         for ctx in &trained().1 {
             let got = k.plan(ctx, Mode::Slow, &opts);
-            let samples: Vec<PlanOutput> = (0..4)
-                .filter_map(|s| one.plan(ctx, Mode::Slow, &c.options(&opts, s)).ok())
+            let samples: Vec<PlanOutput> = options
+                .iter()
+                .filter_map(|o| one.plan(ctx, Mode::Slow, o).ok())
                 .collect();
             let Ok(got) = got else {
                 assert!(samples.is_empty(), "a sample parsed, the consensus did not");

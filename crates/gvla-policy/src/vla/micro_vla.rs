@@ -14,7 +14,7 @@ use crate::tokens::codebook::Codebook;
 use crate::tokens::tokenizer::{Tokenizer, FAST, SLOW};
 use crate::train::checkpoint::write_json;
 use crate::vla::consensus::{combine, Consensus};
-use crate::vla::decode::{decode_rows, run_rows, Phase, Row, RowOut};
+use crate::vla::decode::{run_rows, Row, RowOut};
 use candle_core::{DType, Device, Tensor};
 use gvla_core::{Context, Horizons};
 use serde::{Deserialize, Serialize};
@@ -265,35 +265,59 @@ impl MicroVla {
         Ok((cache, last, emb, scene))
     }
 
-    /// Prefill + decode of a batch under one mode.
+    /// Prefill + decode of a batch under one mode, one row per item.
     pub(crate) fn generate(
         &self,
         items: &[&Prepared],
         mode: Mode,
         opts: &DecodeOptions,
     ) -> Result<Generation, PolicyError> {
+        self.generate_rows(items, mode, std::slice::from_ref(opts))
+    }
+
+    /// [`Self::generate`] with the slow mode's consensus: `k` rows per item, item-major
+    /// (`k` = 1 for a fast or a sampling call; `vla::consensus`).
+    pub(crate) fn generate_k(
+        &self,
+        items: &[&Prepared],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<(Generation, usize), PolicyError> {
+        let samples = self.meta.consensus.sample_options(mode, opts);
+        Ok((self.generate_rows(items, mode, &samples)?, samples.len()))
+    }
+
+    /// One prefill per item, then a row per item and sample option, all decoded in one batch
+    /// of rows (item-major). The samples share the call's deadline.
+    fn generate_rows(
+        &self,
+        items: &[&Prepared],
+        mode: Mode,
+        samples: &[DecodeOptions],
+    ) -> Result<Generation, PolicyError> {
         let t0 = Instant::now();
         let (cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
         let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
-        if let Some(d) = opts.deadline {
+        if let Some(d) = samples.first().and_then(|o| o.deadline) {
             if Instant::now() > d {
                 return Err(PolicyError::DeadlineExceeded { stage: "prefill" });
             }
         }
         let t1 = Instant::now();
-        let start = match mode {
-            Mode::Fast => Phase::Action,
-            Mode::Slow => Phase::Thought,
+        let instr = match mode {
+            Mode::Fast => FAST,
+            Mode::Slow => SLOW,
         };
-        let rows = decode_rows(
-            &self.net,
-            &self.tok,
-            cache,
-            last,
-            start,
-            self.meta.horizons.future_steps,
-            opts,
-        )?;
+        let states: Vec<Vec<f32>> = last.to_vec2().map_err(model_err)?;
+        let mut rows = Vec::with_capacity(items.len() * samples.len());
+        for (kv, h) in cache.into_iter().zip(states) {
+            for o in samples {
+                let row =
+                    Row::after_instruction(&self.net, &self.tok, kv.clone(), h.clone(), instr, o);
+                rows.push((rows.len(), row));
+            }
+        }
+        let rows = run_rows(&self.net, &self.tok, self.meta.horizons.future_steps, rows)?;
         Ok(Generation {
             rows,
             embeddings,
@@ -301,45 +325,6 @@ impl MicroVla {
             prefill_ms,
             decode_ms: t1.elapsed().as_secs_f64() * 1e3,
         })
-    }
-
-    /// [`Self::generate`] with the slow mode's consensus: `k` rows per item, item-major
-    /// (`k` = 1 for a fast or a sampling call; `vla::consensus`). The samples of all items
-    /// decode in one batch of rows.
-    pub(crate) fn generate_k(
-        &self,
-        items: &[&Prepared],
-        mode: Mode,
-        opts: &DecodeOptions,
-    ) -> Result<(Generation, usize), PolicyError> {
-        let c = self.meta.consensus;
-        let k = c.samples_for(mode, opts);
-        if k == 1 {
-            return Ok((self.generate(items, mode, opts)?, 1));
-        }
-        let t0 = Instant::now();
-        let (cache, last, embeddings, scene) = self.prefill_batch(items, mode)?;
-        let prefill_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let t1 = Instant::now();
-        let states: Vec<Vec<f32>> = last.to_vec2().map_err(model_err)?;
-        let mut rows = Vec::with_capacity(items.len() * k);
-        for (kv, h) in cache.into_iter().zip(states) {
-            for s in 0..k {
-                let o = c.options(opts, s);
-                let row =
-                    Row::after_instruction(&self.net, &self.tok, kv.clone(), h.clone(), SLOW, &o);
-                rows.push((rows.len(), row));
-            }
-        }
-        let rows = run_rows(&self.net, &self.tok, self.meta.horizons.future_steps, rows)?;
-        let g = Generation {
-            rows,
-            embeddings,
-            scene,
-            prefill_ms,
-            decode_ms: t1.elapsed().as_secs_f64() * 1e3,
-        };
-        Ok((g, k))
     }
 
     /// One item's plan from its rows: the row's plan, or the consensus of its samples.

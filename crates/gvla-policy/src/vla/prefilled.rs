@@ -81,13 +81,16 @@ impl Prefilled for MicroPrefilled<'_> {
         let vla = self.vla;
         let mut kv = self.cache.clone();
         kv.truncate(vla.cfg.prefix_len());
-        let c = vla.meta.consensus;
-        let rows = (0..c.samples_for(Mode::Slow, opts))
-            .map(|s| {
-                let o = c.options(opts, s);
+        let rows = vla
+            .meta
+            .consensus
+            .sample_options(Mode::Slow, opts)
+            .iter()
+            .enumerate()
+            .map(|(s, o)| {
                 (
                     s,
-                    Row::before_instruction(&vla.net, &vla.tok, kv.clone(), SLOW, &o),
+                    Row::before_instruction(&vla.net, &vla.tok, kv.clone(), SLOW, o),
                 )
             })
             .collect();
