@@ -5,6 +5,7 @@
 use crate::{DataError, Region};
 use gvla_core::Horizons;
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// The front-view raster: ego at the bottom centre, heading up.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,6 +119,16 @@ pub struct SimConfig {
     pub raster: RasterConfig,
     pub us: RegionProfile,
     pub de: RegionProfile,
+    /// How far the withheld region moves from the training region: `de` scenes are generated
+    /// from `us + region_shift · (de − us)`, field by field ([`RegionProfile::between`]).
+    /// 1 (the default) = the `de` profile as written; 0 = `de` drawn like `us` (its own scene
+    /// seeds). Written only when it is not 1, so the fingerprints of earlier runs hold.
+    #[serde(skip_serializing_if = "is_full_shift")]
+    pub region_shift: f64,
+}
+
+fn is_full_shift(s: &f64) -> bool {
+    *s == 1.0
 }
 
 impl Default for SimConfig {
@@ -129,15 +140,31 @@ impl Default for SimConfig {
             raster: RasterConfig::default(),
             us: RegionProfile::us(),
             de: RegionProfile::de(),
+            region_shift: 1.0,
         }
     }
 }
 
 impl SimConfig {
-    pub fn profile(&self, region: Region) -> &RegionProfile {
+    /// The profile scenes of `region` are drawn from (`de` moved by `region_shift`).
+    pub fn profile(&self, region: Region) -> Cow<'_, RegionProfile> {
         match region {
-            Region::Us => &self.us,
-            Region::De => &self.de,
+            Region::Us => Cow::Borrowed(&self.us),
+            Region::De if self.region_shift == 1.0 => Cow::Borrowed(&self.de),
+            Region::De => Cow::Owned(RegionProfile::between(
+                &self.us,
+                &self.de,
+                self.region_shift,
+            )),
+        }
+    }
+
+    /// The settings `us` scenes depend on: everything but `region_shift` (reset to 1), so a
+    /// run that only moves `de` keeps its `us` scenes and everything trained on them.
+    pub fn for_training_region(&self) -> Self {
+        Self {
+            region_shift: 1.0,
+            ..self.clone()
         }
     }
 
@@ -155,6 +182,12 @@ impl SimConfig {
             return Err(DataError::Config(format!(
                 "log_hz = {} is outside [4, 1000]",
                 self.log_hz
+            )));
+        }
+        if !(0.0..=1.0).contains(&self.region_shift) {
+            return Err(DataError::Config(format!(
+                "region_shift = {} is outside [0, 1]",
+                self.region_shift
             )));
         }
         let r = &self.raster;

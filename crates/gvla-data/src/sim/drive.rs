@@ -92,7 +92,7 @@ impl SceneDriver {
         seed: u64,
     ) -> Result<Self, DataError> {
         cfg.validate()?;
-        let profile = cfg.profile(region).clone();
+        let profile = cfg.profile(region).into_owned();
         let mut rng = ChaCha8Rng::seed_from_u64(super::scene_seed(seed, region, index));
         let (mut world, mut plan) = set_up(cfg, &profile, &mut rng);
         warm_up(cfg, &mut world);

@@ -11,6 +11,7 @@ mod road;
 mod run;
 mod scene;
 mod setup;
+mod shift;
 mod topdown;
 mod world;
 

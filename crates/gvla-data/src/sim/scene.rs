@@ -67,9 +67,9 @@ pub fn simulate_scene(
     let mut rng = ChaCha8Rng::seed_from_u64(scene_seed(seed, region, index));
     // One RNG stream, drawn in a fixed order: set-up, then the event's updates while the
     // scene runs. The helpers below keep that order (scenes are byte-identical for a seed).
-    let (mut world, mut plan) = set_up(cfg, profile, &mut rng);
+    let (mut world, mut plan) = set_up(cfg, &profile, &mut rng);
     warm_up(cfg, &mut world);
-    let log = run_logged(cfg, profile, &mut rng, &mut world, &mut plan)?;
+    let log = run_logged(cfg, &profile, &mut rng, &mut world, &mut plan)?;
     let decisions = cut_decisions(cfg, region, index, log)?;
     Ok(SceneOutput {
         decisions,

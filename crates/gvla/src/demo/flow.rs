@@ -50,9 +50,11 @@ impl Ctx<'_> {
                 )?)
             }
         };
+        // `us` scenes do not depend on how far `de` is shifted: a run that only moves `de`
+        // keeps π_b, π_s and the governor.
         let us = st.run(
             "simulate-us",
-            &(&cfg.sim, cfg.us_scenes, cfg.seed),
+            &(&cfg.sim.for_training_region(), cfg.us_scenes, cfg.seed),
             sim(Region::Us, cfg.us_scenes, cfg.seed),
         )?;
         let de_seed = de_seed(cfg);

@@ -88,9 +88,10 @@ impl Report<'_> {
         let mut s = String::new();
         let _ = writeln!(
             s,
-            "\nTable I — routing strategies on the `de` test split (n = {}; the other {:.0}% of the `de` scenes are the governor's `de` calibration split)\n",
+            "\nTable I — routing strategies on the `de` test split (n = {}; the other {:.0}% of the `de` scenes are the governor's `de` calibration split; region shift {:.2}, docs/data.md)\n",
             self.eval_summary.n_test,
-            self.config.de_calibration_fraction * 100.0
+            self.config.de_calibration_fraction * 100.0,
+            self.config.sim.region_shift
         );
         s.push_str(&self.eval_summary.table_markdown);
         s.push('\n');
