@@ -68,7 +68,9 @@ impl ReasonerConfig {
                 ..TrainConfig::full()
             },
             long_tail_repeat: 2,
-            cot_ordinary_frac: 0.2,
+            // 0.2 until session 16; 0.5 chosen on `us` validation (seed 1: π_s +4.1 % → −2.3 %
+            // population, −16.2 % → −16.4 % long tail; docs/policy.md "Reasoner data mix").
+            cot_ordinary_frac: 0.5,
             fast_frac: 0.1,
             cot_weight: 0.5,
             select_checkpoint: true,
@@ -423,7 +425,7 @@ fn long_tail(
     thr: LongTail,
 ) -> Result<LongTailReport, PolicyError> {
     let rows = |vla: &MicroVla, mode: Mode| -> Result<Vec<Option<f64>>, PolicyError> {
-        crate::train::validate::deployed_rows(vla, items, future, mode)
+        crate::train::validate::val_rows(vla, items, future, mode)
     };
     let s: Vec<f64> = rows(reasoner, Mode::Slow)?
         .into_iter()

@@ -46,45 +46,22 @@ impl Selection {
 }
 
 /// ADE of `vla` on each prepared validation item under `mode`; `None` where the output did
-/// not parse. One greedy chain per slow decision, as checkpoint selection decodes every
-/// epoch (the trained reasoner's consensus is [`deployed_rows`]).
+/// not parse. Decoded as the policy answers a caller — a slow decision as the consensus of
+/// its samples (`vla::consensus`) — so checkpoint selection keeps the epoch whose deployed
+/// slow mode is best: selected on one greedy chain, an early epoch whose sampled chains were
+/// still poor could be kept (session 16: seed 2's kept epoch 1 was +9 % on its selection rows
+/// as deployed against −0.5 % with one chain). 64 items at a time.
 pub(crate) fn val_rows(
     vla: &MicroVla,
     items: &[Prepared],
     future: &[Vec<Waypoint>],
     mode: Mode,
 ) -> Result<Vec<Option<f64>>, PolicyError> {
-    rows_ade(vla, items, future, mode, false)
-}
-
-/// [`val_rows`] as the policy answers a caller: a slow decision as the consensus of its
-/// samples (`vla::consensus`), the reasoner's reports after training.
-pub(crate) fn deployed_rows(
-    vla: &MicroVla,
-    items: &[Prepared],
-    future: &[Vec<Waypoint>],
-    mode: Mode,
-) -> Result<Vec<Option<f64>>, PolicyError> {
-    rows_ade(vla, items, future, mode, true)
-}
-
-/// Plans every item, 64 at a time, with one greedy chain or (`consensus`) as deployed.
-fn rows_ade(
-    vla: &MicroVla,
-    items: &[Prepared],
-    future: &[Vec<Waypoint>],
-    mode: Mode,
-    consensus: bool,
-) -> Result<Vec<Option<f64>>, PolicyError> {
     let opts = DecodeOptions::default();
     let mut out = Vec::with_capacity(items.len());
     for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
         let refs: Vec<&Prepared> = chunk.iter().collect();
-        let (g, k) = if consensus {
-            vla.generate_k(&refs, mode, &opts)?
-        } else {
-            (vla.generate(&refs, mode, &opts)?, 1)
-        };
+        let (g, k) = vla.generate_k(&refs, mode, &opts)?;
         let t = crate::api::StageTimings::default();
         for (((rows, item), f), emb) in g.rows.chunks(k).zip(chunk).zip(fut).zip(g.embeddings) {
             let plan = vla.answer(rows, item, mode, emb, t).ok();

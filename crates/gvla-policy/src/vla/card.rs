@@ -135,8 +135,7 @@ impl ModelCard {
                 metres(Some(r.final_val_ade)),
             ),
             (
-                "validation ADE, slow mode (one greedy chain, as checkpoint selection decodes)"
-                    .into(),
+                "validation ADE, slow mode (as deployed, the consensus of its chains)".into(),
                 metres(r.final_val_slow_ade),
             ),
             (

@@ -168,3 +168,31 @@ fn every_path_gives_the_single_calls_consensus() {
         same(s, &got[id], "continuous batch");
     }
 }
+
+/// The rows checkpoint selection scores are the deployed call's, bit for bit. (This tiny
+/// reasoner's plans do not differ between one chain and three, so one chain would pass too
+/// here; the full demo's seed 2 is where the two differ: docs/policy.md.)
+#[test]
+fn checkpoint_selection_decodes_the_slow_mode_as_deployed() {
+    let h = Horizons::default();
+    let ctxs = &trained().1;
+    let future = vec![Waypoint::default(); h.future_steps];
+    let futures = vec![future.clone(); ctxs.len()];
+    let k = reasoner(3, Combine::Mean);
+    let items: Vec<_> = ctxs.iter().map(|c| k.prepare(c)).collect();
+    let opts = DecodeOptions::default();
+    let deployed: Vec<Option<f64>> = ctxs
+        .iter()
+        .map(|c| {
+            k.plan(c, Mode::Slow, &opts)
+                .ok()
+                .and_then(|p| gvla_core::ade(&p.waypoints, &future))
+        })
+        .collect();
+    let got = crate::train::validate::val_rows(&k, &items, &futures, Mode::Slow).unwrap();
+    assert_eq!(got, deployed);
+    assert!(
+        got.iter().any(Option::is_some),
+        "nothing parsed: proves nothing"
+    );
+}
