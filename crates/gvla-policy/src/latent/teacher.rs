@@ -1,7 +1,7 @@
 //! The teacher side of the distillation: τ⁺ of each training decision — the best of N
 //! teacher rollouts by ADE (`train::rollouts`: rollout 0 greedy, the others sampled; no GRPO
-//! update of the teacher: Eq. 3's τ⁺ without Eq. 1) — and the teacher's final hidden state at `ACT` (its
-//! `<answer>` token) on τ⁺, teacher-forced. A decision where no rollout parsed takes the
+//! update of the teacher: Eq. 3's τ⁺ without Eq. 1) — and the teacher's final hidden state at
+//! `ACT` (its `<answer>` token) on τ⁺, teacher-forced. A decision where no rollout parsed takes the
 //! labeller's chain of thought as τ⁺ (what the teacher was trained on). τ⁻ is the worst
 //! parsed rollout by ADE, where it is worse than τ⁺ (L_verb's preference term).
 

@@ -60,13 +60,13 @@ pub(crate) fn val_rows(
     let opts = DecodeOptions::default();
     let mut out = Vec::with_capacity(items.len());
     for (chunk, fut) in items.chunks(64).zip(future.chunks(64)) {
-        let refs: Vec<&Prepared> = chunk.iter().collect();
-        let (g, k) = vla.generate_k(&refs, mode, &opts)?;
-        let t = crate::api::StageTimings::default();
-        for (((rows, item), f), emb) in g.rows.chunks(k).zip(chunk).zip(fut).zip(g.embeddings) {
-            let plan = vla.answer(rows, item, mode, emb, t).ok();
-            out.push(plan.and_then(|p| gvla_core::ade(&p.waypoints, f)));
-        }
+        let plans = vla.plan_prepared(chunk, mode, &opts)?;
+        out.extend(
+            plans
+                .into_iter()
+                .zip(fut)
+                .map(|(p, f)| p.ok().and_then(|p| gvla_core::ade(&p.plan.waypoints, f))),
+        );
     }
     Ok(out)
 }

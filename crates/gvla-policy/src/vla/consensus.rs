@@ -7,8 +7,8 @@
 //!
 //! Why: π_s's plan follows its chain, and its chains vary (on the slow decisions of the full
 //! demo's reasoner mix, the best of four sampled chains' greedy plans has a mean ADE of 2.84 m
-//! against the greedy chain's 4.24 m; docs/policy.md). One greedy chain is one draw from that spread; the mean over
-//! several is the plan π_s expects under its own reasoning. All samples of a decision decode
+//! against the greedy chain's 4.24 m; docs/policy.md). One greedy chain is one draw from that
+//! spread; the mean over several is the plan π_s expects under its own reasoning. All samples of a decision decode
 //! in one batch of rows (the shared-weight row step), so K chains cost well under K single
 //! calls; every generated token is counted in the plan's token counts, and every latency
 //! reported is measured with them.

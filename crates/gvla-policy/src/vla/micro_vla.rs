@@ -396,33 +396,45 @@ impl MicroVla {
         batch: usize,
     ) -> Result<Vec<Result<BatchPlan, PolicyError>>, PolicyError> {
         let mut out = Vec::with_capacity(ctxs.len());
+        // Prepared a batch at a time: a whole table's images at once would hold them all.
         for chunk in ctxs.chunks(batch.max(1)) {
             let prepared: Vec<Prepared> = chunk.iter().map(|c| self.prepare(c)).collect();
-            let refs: Vec<&Prepared> = prepared.iter().collect();
-            let (g, k) = self.generate_k(&refs, mode, opts)?;
-            let n = chunk.len() as f64;
-            let timings = StageTimings {
-                prefill_ms: g.prefill_ms / n,
-                decode_ms: g.decode_ms / n,
-                total_ms: (g.prefill_ms + g.decode_ms) / n,
-            };
-            for (((rows, item), emb), scene) in g
-                .rows
-                .chunks(k)
-                .zip(&prepared)
-                .zip(g.embeddings)
-                .zip(g.scene)
-            {
-                out.push(
-                    self.answer(rows, item, mode, emb, timings)
-                        .map(|plan| BatchPlan {
-                            plan,
-                            scene_embedding: Some(scene),
-                        }),
-                );
-            }
+            out.extend(self.plan_prepared(&prepared, mode, opts)?);
         }
         Ok(out)
+    }
+
+    /// Plans prepared items as one batch, each as a caller gets it (a slow decision as the
+    /// consensus of its samples): scoring's batches and the training's validation rows.
+    pub(crate) fn plan_prepared(
+        &self,
+        prepared: &[Prepared],
+        mode: Mode,
+        opts: &DecodeOptions,
+    ) -> Result<Vec<Result<BatchPlan, PolicyError>>, PolicyError> {
+        let refs: Vec<&Prepared> = prepared.iter().collect();
+        let (g, k) = self.generate_k(&refs, mode, opts)?;
+        let n = prepared.len().max(1) as f64;
+        let timings = StageTimings {
+            prefill_ms: g.prefill_ms / n,
+            decode_ms: g.decode_ms / n,
+            total_ms: (g.prefill_ms + g.decode_ms) / n,
+        };
+        let rows = g
+            .rows
+            .chunks(k)
+            .zip(prepared)
+            .zip(g.embeddings)
+            .zip(g.scene);
+        Ok(rows
+            .map(|(((rows, item), emb), scene)| {
+                self.answer(rows, item, mode, emb, timings)
+                    .map(|plan| BatchPlan {
+                        plan,
+                        scene_embedding: Some(scene),
+                    })
+            })
+            .collect())
     }
 }
 
