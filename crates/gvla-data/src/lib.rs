@@ -35,9 +35,10 @@ pub use scored::{
 };
 pub use show::{fact_lines, show_decisions};
 pub use sim::{
-    audit, audit_on_threads, scene_seed, simulate_scene, simulate_scenes, simulate_to_dir, Agent,
-    AuditReport, Contact, ContactKind, EgoCommand, EgoState, EventMix, MarkingStyle, RasterConfig,
-    RegionProfile, RoadBox, RoadLayout, RoadProfile, SceneDriver, SceneOutput, SimConfig, TopDown,
+    audit, audit_on_threads, scene_seed, simulate_range_to_dir, simulate_scene,
+    simulate_scene_range, simulate_scenes, simulate_to_dir, Agent, AuditReport, Contact,
+    ContactKind, EgoCommand, EgoState, EventMix, MarkingStyle, RasterConfig, RegionProfile,
+    RoadBox, RoadLayout, RoadProfile, SceneDriver, SceneOutput, SimConfig, TopDown,
 };
 pub use split::{is_val_scene, scene_fold, split_by_scene, ScenePart, PART_SEED};
 pub use stats::{dataset_stats, DatasetStats, Share, Summary};

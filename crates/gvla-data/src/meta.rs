@@ -66,6 +66,10 @@ pub struct ImportInfo {
     pub scene_tags: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 /// The contents of `meta.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DatasetMeta {
@@ -80,6 +84,11 @@ pub struct DatasetMeta {
     /// Master seed of the generator (`None` for imported logs).
     pub seed: Option<u64>,
     pub scenes: usize,
+    /// Index of the first generated scene (scenes `first_scene..first_scene + scenes` of the
+    /// seed's stream; ids `REGION-{index:06}`). Written only when not 0, so datasets from
+    /// before it read and fingerprint as they did.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub first_scene: usize,
     pub decisions: usize,
     /// The full generator configuration (simulated datasets).
     pub generator: Option<SimConfig>,
@@ -113,6 +122,7 @@ impl DatasetMeta {
             image_height,
             seed: None,
             scenes: scenes.len(),
+            first_scene: 0,
             decisions: decisions.len(),
             generator: None,
             import: Some(import),

@@ -4,7 +4,8 @@
 
 use gvla_core::{EventKind, LightState, NoProgress};
 use gvla_data::{
-    audit, dataset_stats, simulate_scene, simulate_scenes, DatasetMeta, Region, SimConfig,
+    audit, dataset_stats, load_decisions, simulate_range_to_dir, simulate_scene,
+    simulate_scene_range, simulate_scenes, simulate_to_dir, DatasetMeta, Region, SimConfig,
     SCHEMA_VERSION,
 };
 
@@ -30,6 +31,32 @@ fn parallel_generation_equals_scene_by_scene() {
     assert_ne!(all[0].decisions[0].future, all[1].decisions[0].future);
 }
 
+#[test]
+fn a_scene_range_continues_the_stream_without_repeating_an_id() {
+    let cfg = SimConfig::default();
+    let first = simulate_scenes(&cfg, Region::Us, 3, 9, &NoProgress).unwrap();
+    let later = simulate_scene_range(&cfg, Region::Us, 2..5, 9, &NoProgress).unwrap();
+    // Scene 2 is the same scene in either range, with the same id.
+    assert_eq!(first[2].decisions, later[0].decisions);
+    assert_eq!(later[2].decisions[0].scene_id, "us-000004");
+
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    simulate_to_dir(&cfg, Region::Us, 3, 9, &a, &NoProgress).unwrap();
+    let meta = simulate_range_to_dir(&cfg, Region::Us, 3..5, 9, &b, &NoProgress).unwrap();
+    assert_eq!((meta.first_scene, meta.scenes), (3, 2));
+    let ids = |p: &std::path::Path| -> std::collections::BTreeSet<String> {
+        let ds = load_decisions(p).unwrap();
+        ds.decisions.into_iter().map(|d| d.scene_id).collect()
+    };
+    assert!(ids(&a).is_disjoint(&ids(&b)));
+    // A dataset from scene 0 writes no `first_scene`, as before the field existed.
+    let text = std::fs::read_to_string(a.join("meta.json")).unwrap();
+    assert!(!text.contains("first_scene"), "{text}");
+    let text = std::fs::read_to_string(b.join("meta.json")).unwrap();
+    assert!(text.contains("\"first_scene\": 3"), "{text}");
+}
+
 fn stats(region: Region, scenes: usize) -> (gvla_data::DatasetStats, Vec<gvla_data::Decision>) {
     let cfg = SimConfig::default();
     let decisions: Vec<_> = simulate_scenes(&cfg, region, scenes, 5, &NoProgress)
@@ -46,6 +73,7 @@ fn stats(region: Region, scenes: usize) -> (gvla_data::DatasetStats, Vec<gvla_da
         image_height: 96,
         seed: Some(5),
         scenes,
+        first_scene: 0,
         decisions: decisions.len(),
         generator: Some(cfg),
         import: None,

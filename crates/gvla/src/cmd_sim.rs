@@ -16,6 +16,10 @@ pub struct Args {
     /// Master seed; the same seed gives byte-identical output.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Index of the first scene: scenes FIRST..FIRST+SCENES of the seed's stream, so a later
+    /// run draws more scenes of the same distribution with no scene or id repeated.
+    #[arg(long, default_value_t = 0, conflicts_with = "audit")]
+    pub first_scene: usize,
     /// Output dataset directory (required unless --audit).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -104,7 +108,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let out = args.out.context("--out DIR is required (or use --audit)")?;
     let start = std::time::Instant::now();
-    let meta = gvla_data::simulate_to_dir(&cfg, region, args.scenes, args.seed, &out, &*progress)?;
+    let scenes = args.first_scene..args.first_scene.saturating_add(args.scenes);
+    let meta = gvla_data::simulate_range_to_dir(&cfg, region, scenes, args.seed, &out, &*progress)?;
     eprintln!(
         "wrote {} decisions from {} {} scenes to {} in {:.1} s",
         meta.decisions,

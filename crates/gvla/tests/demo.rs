@@ -73,6 +73,20 @@ fn quick_preset_writes_a_complete_report() {
             "{f} missing or empty"
         );
     }
+    // The governor trained on the training scenes (out-of-fold errors) and on its own fresh
+    // `us` scenes, whose ids no training or validation scene has.
+    let fresh = read_scored(&out.join("scored/us_governor.parquet")).unwrap();
+    let us = read_scored(&out.join("scored/us_fast.parquet")).unwrap();
+    let scenes = |rows: &[gvla_data::ScoredDecision]| -> std::collections::HashSet<String> {
+        rows.iter().map(|r| r.scene_id.clone()).collect()
+    };
+    assert_eq!(scenes(&fresh).len(), 480);
+    assert!(scenes(&fresh).is_disjoint(&scenes(&us)));
+    let training = &json(&out.join("governor/governor.json"))["training"];
+    let rows = training["n_train"].as_u64().unwrap() + training["n_val"].as_u64().unwrap();
+    let oof = read_scored(&out.join("scored/us_oof.parquet")).unwrap();
+    assert_eq!(rows as usize, oof.len() + fresh.len(), "{training}");
+
     let m = json(&out.join("metrics.json"));
     let strategies = m["eval"]["strategies"].as_array().unwrap();
     let names: Vec<&str> = strategies
@@ -195,6 +209,7 @@ fn same_seed_same_table() {
         "reasoner": { "train": { "epochs": 1, "min_steps": 0, "batch_size": 16, "warmup_steps": 5, "val_max": 32 } },
         "latent": null,
         "governor": { "epochs": 5, "hidden": 32 },
+        "governor_scenes": 10,
         "score": { "calibration_calls": 2 },
         "examples": 1,
         "closed_loop": { "scenes": 2, "curve_rates": [], "resamples": 20, "pictures": false }

@@ -7,6 +7,7 @@ use gvla_core::{EventKind, Progress};
 use rayon::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::Path;
 use std::time::Instant;
 
@@ -19,9 +20,22 @@ pub fn simulate_scenes(
     seed: u64,
     progress: &dyn Progress,
 ) -> Result<Vec<SceneOutput>, DataError> {
+    simulate_scene_range(cfg, region, 0..scenes, seed, progress)
+}
+
+/// Simulates scenes `range` of the seed's stream (scene `i` is the same scene in any range
+/// that holds it), so more scenes of one distribution can be drawn later without repeating
+/// a scene or an id.
+pub fn simulate_scene_range(
+    cfg: &SimConfig,
+    region: Region,
+    range: Range<usize>,
+    seed: u64,
+    progress: &dyn Progress,
+) -> Result<Vec<SceneOutput>, DataError> {
     cfg.validate()?;
-    let task = progress.task(region.as_str(), scenes as u64);
-    let out: Result<Vec<SceneOutput>, DataError> = (0..scenes)
+    let task = progress.task(region.as_str(), range.len() as u64);
+    let out: Result<Vec<SceneOutput>, DataError> = range
         .into_par_iter()
         .map(|i| {
             let r = simulate_scene(cfg, region, i, seed);
@@ -41,7 +55,20 @@ pub fn simulate_to_dir(
     out: &Path,
     progress: &dyn Progress,
 ) -> Result<DatasetMeta, DataError> {
-    let results = simulate_scenes(cfg, region, scenes, seed, progress)?;
+    simulate_range_to_dir(cfg, region, 0..scenes, seed, out, progress)
+}
+
+/// Generates the decision dataset of scenes `range` of the seed's stream into `out`.
+pub fn simulate_range_to_dir(
+    cfg: &SimConfig,
+    region: Region,
+    range: Range<usize>,
+    seed: u64,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<DatasetMeta, DataError> {
+    let (first_scene, scenes) = (range.start, range.len());
+    let results = simulate_scene_range(cfg, region, range, seed, progress)?;
     let collisions: usize = results.iter().map(|r| r.collisions.len()).sum();
     if collisions > 0 {
         tracing::warn!(
@@ -59,6 +86,7 @@ pub fn simulate_to_dir(
         image_height: cfg.raster.height,
         seed: Some(seed),
         scenes,
+        first_scene,
         decisions: decisions.len(),
         generator: Some(cfg.clone()),
         import: None,

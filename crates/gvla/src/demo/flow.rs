@@ -5,12 +5,15 @@ use super::crossfit::{self, CrossFit};
 use super::latent;
 use super::pipeline::{
     governor_train_rows, load, score_into, split_de, train_rows, us_split, Curation, Layout,
+    GOVERNOR_SCENES,
 };
 use super::preset::DemoConfig;
 use super::report;
 use super::stages::{Done, Stages};
 use anyhow::Result;
-use gvla_data::{read_scored, simulate_to_dir, write_scored, DatasetMeta, Region};
+use gvla_data::{
+    read_scored, simulate_range_to_dir, simulate_to_dir, write_scored, DatasetMeta, Region,
+};
 use gvla_governor::{
     train_governor, Calibration, CalibrationTarget, Governor, GovernorConfig,
     TrainReport as GovernorReport,
@@ -264,12 +267,56 @@ impl Ctx<'_> {
         )
     }
 
-    /// The governor r_φ on the `us` training rows.
+    /// `governor_scenes` fresh `us` scenes (the indices after the training region's, same
+    /// seed), scored by the deployed π_b: errors on scenes no policy trained on.
+    pub fn governor_scenes(
+        &self,
+        st: &mut Stages,
+        base: &Done<TrainReport>,
+    ) -> Result<Done<Option<ScoreSummary>>> {
+        let (l, cfg) = (self.l, self.cfg);
+        let n = cfg.governor_scenes;
+        let deps = (
+            &cfg.sim.for_training_region(),
+            (cfg.us_scenes, n, cfg.seed),
+            &base.fingerprint,
+            self.fast_opts,
+        );
+        let outputs = [l.data(GOVERNOR_SCENES), l.shards(GOVERNOR_SCENES)];
+        st.run_with_outputs("score-governor-scenes", &deps, &outputs, || {
+            if n == 0 {
+                return Ok(None);
+            }
+            let dir = l.data(GOVERNOR_SCENES);
+            let scenes = cfg.us_scenes..cfg.us_scenes + n;
+            let bars = crate::progress::progress(!self.progress);
+            simulate_range_to_dir(&cfg.sim, Region::Us, scenes, cfg.seed, &dir, &*bars)?;
+            let policy = MicroVla::load(&l.model("base"))?;
+            let ds = load(&dir)?;
+            let h = ds.horizons();
+            let p = (self.progress, None);
+            let s = score_into(
+                l,
+                GOVERNOR_SCENES,
+                &policy,
+                None,
+                &ds.decisions,
+                h,
+                self.fast_opts,
+                p,
+            )?;
+            Ok(Some(s))
+        })
+    }
+
+    /// The governor r_φ on the `us` training rows (with their out-of-fold errors) and the
+    /// governor's own fresh scenes.
     pub fn train_governor(
         &self,
         st: &mut Stages,
         crossfit: &Done<Option<CrossFit>>,
         curate: &Done<Curation>,
+        extra: &Done<Option<ScoreSummary>>,
     ) -> Result<Done<GovernorReport>> {
         let l = self.l;
         st.run(
@@ -278,11 +325,15 @@ impl Ctx<'_> {
                 &crossfit.fingerprint,
                 &curate.fingerprint,
                 &self.cfg.governor,
+                &extra.fingerprint,
             ),
             || {
                 let mut rows = governor_train_rows(self.cfg, l)?;
                 if crossfit.summary.is_some() {
                     rows = crossfit::with_oof_errors(rows, &read_scored(&l.scored("us_oof"))?)?;
+                }
+                if extra.summary.is_some() {
+                    rows.extend(read_scored(&l.scored(GOVERNOR_SCENES))?);
                 }
                 // Labels against the deployed base's in-sample ε_90 (one long-tail definition).
                 let gcfg = GovernorConfig {
@@ -350,6 +401,8 @@ impl Ctx<'_> {
         );
         st.run("evaluate-de", &eval_deps, || {
             let g = Governor::load(&l.root.join("governor"))?;
+            // The training scenes: ε_90 (one long-tail definition) and the anomaly
+            // detectors' rows and thresholds (§V-A), as in the paper.
             let train = governor_train_rows(self.cfg, l)?;
             // With a latent tier the tables carry its columns (π_z and three-tier rows).
             let de = read_scored(&l.scored(&latent::table_name(self, "de")))?;

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Stages `run` walks through (the progress lines count `[k/STAGES]`).
-const STAGES: usize = 15;
+const STAGES: usize = 16;
 
 /// Where every artifact of a demo run lives.
 pub struct Layout {
@@ -125,7 +125,8 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     let score_eval = cx.score_eval(&mut st, (&us, &de), &reasoner, long_tail)?;
     let score_z = cx.score_latent(&mut st, &us, &latent, (&score_eval, long_tail))?;
     let crossfit = cx.crossfit(&mut st, &us, &score_us)?;
-    let gov = cx.train_governor(&mut st, &crossfit, &curate)?;
+    let gov_scenes = cx.governor_scenes(&mut st, &base)?;
+    let gov = cx.train_governor(&mut st, &crossfit, &curate, &gov_scenes)?;
     let cal = cx.calibrate(&mut st, &gov, &score_eval)?;
     let eval = cx.evaluate(&mut st, &cal, &score_z)?;
 
@@ -193,11 +194,15 @@ pub(super) fn split_de(
         .partition(|r| is_val_scene(&r.scene_id, cfg.de_calibration_fraction, seed))
 }
 
-/// The governor trains on the `us` scenes the base policy trained on; the held-out `us`
-/// scenes stay unseen by every model and are used to calibrate α.
+/// The `us` scenes the base policy trained on: ε_90's rows, the anomaly detectors' rows, and
+/// the governor's first rows (its own fresh scenes follow, `Ctx::train_governor`); the
+/// held-out `us` scenes stay unseen by every model and are used to calibrate α.
 pub(super) fn governor_train_rows(cfg: &DemoConfig, l: &Layout) -> Result<Vec<ScoredDecision>> {
     train_rows(l, &us_split(cfg, l)?.0)
 }
+
+/// Dataset and scored-table name of the governor's fresh `us` scenes (`governor_scenes`).
+pub(super) const GOVERNOR_SCENES: &str = "us_governor";
 
 /// The fast scores of `train` (the `us` training split), in table order.
 pub(super) fn train_rows(l: &Layout, train: &[Decision]) -> Result<Vec<ScoredDecision>> {

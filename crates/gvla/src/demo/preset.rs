@@ -45,6 +45,11 @@ pub struct DemoConfig {
     /// Folds of the cross-fitted (out-of-fold) base errors the governor's labels come from
     /// (`crossfit.rs`); 0 or 1: the deployed base's in-sample errors (the paper's recipe).
     pub governor_label_folds: usize,
+    /// Fresh `us` scenes drawn for the routers alone (scene indices after the training
+    /// region's, same seed): π_b's errors on scenes no policy trained on join the training
+    /// scenes' out-of-fold errors as the governor's rows (docs/governor.md "Training rows");
+    /// 0: the training scenes only (the paper's rows).
+    pub governor_scenes: usize,
     /// The closed-loop stage (after the report; no earlier stage depends on it).
     pub closed_loop: ClosedLoopPreset,
 }
@@ -92,6 +97,7 @@ impl DemoConfig {
             de_score_batch: 1,
             examples: 4,
             governor_label_folds: 2,
+            governor_scenes: 3200,
             closed_loop: ClosedLoopPreset::default(),
         }
     }
@@ -114,6 +120,7 @@ impl DemoConfig {
                 ..ScoreOptions::default()
             },
             examples: 2,
+            governor_scenes: 480,
             closed_loop: ClosedLoopPreset::quick(),
             ..Self::full()
         }

@@ -1,0 +1,114 @@
+#!/usr/bin/env python3
+"""How the governor's AUROC grows with its fresh `us` scenes (`DemoConfig::governor_scenes`).
+
+For one finished full-demo seed folder: draws the scenes after the training region's
+(`gvla sim --first-scene us_scenes`, the run's seed and generator config: the scenes the
+demo's `score-governor-scenes` stage draws), scores them with the run's deployed π_b
+(`gvla score --mode fast`), and for each count N trains the governor exactly as the demo's
+`train-governor` stage does (the run's GovernorConfig and ε_90; rows = the training scenes
+with their out-of-fold errors, then the first N fresh scenes) with `gvla governor train`.
+Prints AUROC on `us` validation (the selection set) and on `de` test (reported, never used to
+choose), the governor read with numpy from its safetensors.
+
+Usage: python3 scripts/analysis/governor_rows_sweep.py RUN/seed-1 WORK [--counts 0,800,...]
+       [--also-test OTHER_RUN/seed-1]
+Needs: numpy, pyarrow, safetensors, scikit-learn (for roc_auc_score); GVLA_BIN or `gvla` on PATH.
+"""
+import argparse
+import json
+import os
+import subprocess
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from safetensors.numpy import load_file
+from sklearn.metrics import roc_auc_score
+
+GVLA = os.environ.get("GVLA_BIN", "gvla")
+
+
+def gvla(*args):
+    subprocess.run([GVLA, *map(str, args)], check=True, stdout=subprocess.DEVNULL)
+
+
+def governor_scores(gdir, x):
+    w = load_file(f"{gdir}/governor.safetensors")
+    z = (x - w["norm.mean"]) / w["norm.std"]
+    h = np.maximum(z @ w["fc1.weight"].T + w["fc1.bias"], 0)
+    h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0)
+    return (h @ w["fc3.weight"].T + w["fc3.bias"])[:, 0]
+
+
+def auroc(gdir, table, eps):
+    t = pq.read_table(table, columns=["embedding", "base_ade"])
+    x = np.asarray(t["embedding"].to_pylist(), dtype=np.float32)
+    y = np.asarray(t["base_ade"].to_pylist()) >= eps
+    return roc_auc_score(y, governor_scores(gdir, x))
+
+
+def training_rows(run):
+    """The training scenes' rows as the demo's governor reads them: the deployed π_b's
+    embeddings with the out-of-fold errors."""
+    fast = pq.read_table(f"{run}/scored/us_fast.parquet")
+    oof = pq.read_table(f"{run}/scored/us_oof.parquet", columns=["decision_id", "base_ade"])
+    err = dict(zip(oof["decision_id"].to_pylist(), oof["base_ade"].to_pylist()))
+    t = fast.filter(pc.is_in(fast["decision_id"], value_set=oof["decision_id"]))
+    ade = pa.array([err[d] for d in t["decision_id"].to_pylist()], pa.float64())
+    return t.set_column(t.schema.get_field_index("base_ade"), "base_ade", ade)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("run")
+    ap.add_argument("work")
+    ap.add_argument("--counts", default="0,800,1600,3200,4800")
+    ap.add_argument("--also-test", action="append", default=[],
+                    help="another run folder of the same models (e.g. another region shift) "
+                         "whose de test split is scored too")
+    a = ap.parse_args()
+    counts = [int(c) for c in a.counts.split(",")]
+    os.makedirs(a.work, exist_ok=True)
+    cfg = json.load(open(f"{a.run}/demo_config.json"))
+    gov = json.load(open(f"{a.run}/governor/governor.json"))
+    eps = gov["epsilon_90"]
+    gcfg = dict(gov["config"], epsilon_90=eps)
+    with open(f"{a.work}/governor_config.json", "w") as f:
+        json.dump(gcfg, f)
+    sim = dict(cfg["sim"])
+    sim.pop("region_shift", None)  # `us` scenes do not depend on it
+    with open(f"{a.work}/sim.json", "w") as f:
+        json.dump(sim, f)
+    fresh_table = f"{a.work}/fresh.parquet"
+    if max(counts) > 0 and not os.path.exists(fresh_table):
+        data = f"{a.work}/fresh"
+        gvla("sim", "--region", "us", "--scenes", max(counts), "--first-scene", cfg["us_scenes"],
+             "--seed", cfg["seed"], "--config", f"{a.work}/sim.json", "--out", data, "--quiet")
+        gvla("score", "--policy", f"{a.run}/models/base", "--mode", "fast", "--data", data,
+             "--out", fresh_table)
+    base = training_rows(a.run)
+    fresh = pq.read_table(fresh_table).cast(base.schema) if max(counts) > 0 else None
+    first = cfg["us_scenes"]
+    for n in counts:
+        parts = [base]
+        if n > 0:
+            scene_index = pc.cast(pc.utf8_slice_codeunits(fresh["scene_id"], 3), pa.int64())
+            parts.append(fresh.filter(pc.less(scene_index, first + n)))
+        rows = pa.concat_tables(parts)
+        table, gdir = f"{a.work}/rows_{n}.parquet", f"{a.work}/governor_{n}"
+        pq.write_table(rows, table)
+        gvla("governor", "train", "--scored", table, "--out", gdir,
+             "--config", f"{a.work}/governor_config.json", "--quiet")
+        val = auroc(gdir, f"{a.run}/scored/us_val.parquet", eps)
+        test = auroc(gdir, f"{a.run}/scored/de_test.parquet", eps)
+        out = {"run": a.run, "governor_scenes": n, "rows": rows.num_rows,
+               "us_val_auroc": round(val, 4), "de_test_auroc": round(test, 4)}
+        for other in a.also_test:
+            out[f"de_test_auroc {other}"] = round(
+                auroc(gdir, f"{other}/scored/de_test.parquet", eps), 4)
+        print(json.dumps(out), flush=True)
+
+
+if __name__ == "__main__":
+    main()
