@@ -44,19 +44,26 @@ pub struct Args {
     /// Hide progress bars (logs only).
     #[arg(long)]
     pub no_progress: bool,
+    /// Reuse a cached stage that another build of `gvla` wrote when its settings match (by
+    /// default such a stage reruns: the cache keys on settings, not on code). Use it only
+    /// when the code change does not touch those stages; the report marks them.
+    #[arg(long)]
+    pub reuse_other_builds: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
     let cfg = config(&args)?;
+    let build = stages::Build::current(args.reuse_other_builds)?;
     if args.seeds == 1 && !args.aggregate_only {
-        return pipeline::run(&cfg, &args.out, !args.no_progress);
+        return pipeline::run(&cfg, &args.out, !args.no_progress, &build);
     }
     let list: Vec<u64> = (0..args.seeds).map(|k| cfg.seed + k).collect();
     if !args.aggregate_only {
         for &s in &list {
             println!("== seed {s} ==");
             let c = cfg.clone().with_seed(s);
-            pipeline::run(&c, &seeds::seed_dir(&args.out, s), !args.no_progress)?;
+            let dir = seeds::seed_dir(&args.out, s);
+            pipeline::run(&c, &dir, !args.no_progress, &build)?;
         }
     }
     println!("{}", seeds::aggregate(&args.out, &list)?);

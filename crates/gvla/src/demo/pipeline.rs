@@ -2,7 +2,7 @@
 
 use super::flow::Ctx;
 use super::preset::DemoConfig;
-use super::stages::Stages;
+use super::stages::{Build, Stages};
 use super::{closed_loop, examples, latent, report, summary};
 use anyhow::{Context as _, Result};
 use gvla_core::{Horizons, LongTail};
@@ -86,7 +86,7 @@ pub(super) fn score_into(
     Ok(s)
 }
 
-pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
+pub fn run(cfg: &DemoConfig, out: &Path, progress: bool, build: &Build) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     // A killed earlier run may have left temp files anywhere in the tree.
     gvla_data::remove_stale_temps_below(out)?;
@@ -97,7 +97,7 @@ pub fn run(cfg: &DemoConfig, out: &Path, progress: bool) -> Result<()> {
     let l = Layout {
         root: out.to_path_buf(),
     };
-    let mut st = Stages::new(out, STAGES)?;
+    let mut st = Stages::new(out, STAGES, build.clone())?;
     let fast_opts = ScoreOptions {
         mode: ScoreMode::Fast,
         ..cfg.score.clone()

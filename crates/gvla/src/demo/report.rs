@@ -158,7 +158,11 @@ impl Report<'_> {
             "## Stages\n\n| stage | seconds | this run |\n|---|---|---|"
         );
         for st in self.stages {
-            let how = if st.cached { "cached" } else { "ran" };
+            let how = match (st.cached, st.other_build) {
+                (false, _) => "ran",
+                (true, false) => "cached",
+                (true, true) => "cached, another build",
+            };
             let _ = writeln!(s, "| {} | {:.1} | {how} |", st.stage, st.seconds);
         }
         let _ = writeln!(s, "\n## Example decisions (`de`)\n");

@@ -1,7 +1,10 @@
 //! Stage caching for the demo: each stage records a fingerprint of everything it depends
 //! on (its own settings and the fingerprints of the stages before it) next to a small JSON
 //! summary. A rerun whose fingerprint matches skips the stage and prints the stored summary,
-//! so an interrupted demo resumes where it stopped.
+//! so an interrupted demo resumes where it stopped. The fingerprint covers settings, not
+//! code, so each record also names the build that wrote it ([`Build`]): a record of another
+//! build is rerun unless the caller asks to reuse it (`gvla demo --reuse-other-builds`), and
+//! the report says which stages came from another build.
 
 use anyhow::{Context as _, Result};
 use gvla_data::write_atomic;
@@ -13,7 +16,36 @@ use std::time::Instant;
 struct Record<T> {
     fingerprint: String,
     seconds: f64,
+    /// [`Build::id`] of the binary that ran the stage (`None`: written before builds were
+    /// recorded).
+    #[serde(default)]
+    build: Option<String>,
     summary: T,
+}
+
+/// The running binary, and whether records that another build wrote may be reused.
+#[derive(Debug, Clone)]
+pub struct Build {
+    /// Package version and a hash of the executable's bytes: any code change moves it.
+    pub id: String,
+    /// Reuse a record of another build when its settings match (the caller vouches that the
+    /// code change does not touch that stage).
+    pub reuse_other: bool,
+}
+
+impl Build {
+    /// The running executable's identity.
+    pub fn current(reuse_other: bool) -> Result<Self> {
+        let exe = std::env::current_exe().context("locating the running executable")?;
+        let bytes =
+            std::fs::read(&exe).with_context(|| format!("reading {} to hash it", exe.display()))?;
+        let id = format!(
+            "{} {:016x}",
+            env!("CARGO_PKG_VERSION"),
+            gvla_core::fnv1a64(&bytes, 0)
+        );
+        Ok(Self { id, reuse_other })
+    }
 }
 
 /// The outcome of a stage: its summary and the fingerprint later stages chain on.
@@ -22,18 +54,22 @@ pub struct Done<T> {
     pub fingerprint: String,
 }
 
-/// How long a stage took when it ran, and whether this run took it from the cache.
+/// How long a stage took when it ran, whether this run took it from the cache, and whether
+/// another build wrote that record.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct StageLog {
     pub stage: String,
     pub seconds: f64,
     pub cached: bool,
+    #[serde(default)]
+    pub other_build: bool,
 }
 
 pub struct Stages {
     dir: PathBuf,
     total: usize,
     index: usize,
+    build: Build,
     log: Vec<StageLog>,
 }
 
@@ -44,13 +80,14 @@ pub fn fingerprint(parts: &impl Serialize) -> Result<String> {
 }
 
 impl Stages {
-    pub fn new(out: &Path, total: usize) -> Result<Self> {
+    pub fn new(out: &Path, total: usize, build: Build) -> Result<Self> {
         let dir = out.join("stages");
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         Ok(Self {
             dir,
             total,
             index: 0,
+            build,
             log: Vec::new(),
         })
     }
@@ -79,10 +116,19 @@ impl Stages {
         T: Serialize + DeserializeOwned,
         F: FnOnce() -> Result<T>,
     {
-        self.index += 1;
         let fp = fingerprint(&(name, deps))?;
         let path = self.dir.join(format!("{name}.json"));
-        let stale = read_fingerprint(&path).is_some_and(|old| old != fp);
+        let other_build = self.other_build(&path, &fp);
+        if other_build && !self.build.reuse_other {
+            eprintln!(
+                "[{}/{}] {name}: recorded by another build; rerunning (--reuse-other-builds keeps it)",
+                self.index + 1,
+                self.total
+            );
+        }
+        let stale = read_fingerprint(&path).is_some_and(|old| old != fp)
+            || (other_build && !self.build.reuse_other);
+        self.index += 1;
         if stale {
             std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
             for out in outputs {
@@ -90,14 +136,16 @@ impl Stages {
             }
         }
         if let Some(rec) = read_record::<T>(&path).filter(|r| r.fingerprint == fp) {
+            let from = if other_build { ", another build" } else { "" };
             eprintln!(
-                "[{}/{}] {name}: cached ({:.1} s when it ran)",
+                "[{}/{}] {name}: cached ({:.1} s when it ran{from})",
                 self.index, self.total, rec.seconds
             );
             self.log.push(StageLog {
                 stage: name.into(),
                 seconds: rec.seconds,
                 cached: true,
+                other_build,
             });
             return Ok(Done {
                 summary: rec.summary,
@@ -111,6 +159,7 @@ impl Stages {
         let rec = Record {
             fingerprint: fp.clone(),
             seconds,
+            build: Some(self.build.id.clone()),
             summary,
         };
         write_atomic(&path, &serde_json::to_vec_pretty(&rec)?)?;
@@ -122,6 +171,7 @@ impl Stages {
             stage: name.into(),
             seconds,
             cached: false,
+            other_build: false,
         });
         Ok(Done {
             summary: rec.summary,
@@ -133,12 +183,27 @@ impl Stages {
     pub fn log(&self) -> &[StageLog] {
         &self.log
     }
+
+    /// Whether the record at `path` has the settings `fp` but another build (or none) wrote it.
+    fn other_build(&self, path: &Path, fp: &str) -> bool {
+        let Some(v) = read_json(path) else {
+            return false;
+        };
+        let same_settings = v.get("fingerprint").and_then(|f| f.as_str()) == Some(fp);
+        let build = v.get("build").and_then(|b| b.as_str());
+        same_settings && build != Some(self.build.id.as_str())
+    }
+}
+
+fn read_json(path: &Path) -> Option<serde_json::Value> {
+    serde_json::from_slice(&std::fs::read(path).ok()?).ok()
 }
 
 fn read_fingerprint(path: &Path) -> Option<String> {
-    let bytes = std::fs::read(path).ok()?;
-    let v: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
-    v.get("fingerprint")?.as_str().map(str::to_string)
+    read_json(path)?
+        .get("fingerprint")?
+        .as_str()
+        .map(str::to_string)
 }
 
 fn remove_path(p: &Path) -> Result<()> {
@@ -161,11 +226,49 @@ fn read_record<T: DeserializeOwned>(path: &Path) -> Option<Record<T>> {
 mod tests {
     use super::*;
 
+    fn build(id: &str, reuse_other: bool) -> Build {
+        Build {
+            id: id.into(),
+            reuse_other,
+        }
+    }
+
+    #[test]
+    fn a_record_of_another_build_reruns_unless_reuse_is_asked() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = |b: Build, value: u32| -> (u32, StageLog) {
+            let mut s = Stages::new(dir.path(), 1, b).unwrap();
+            let d: Done<u32> = s.run("a", &1, || Ok(value)).unwrap();
+            (d.summary, s.log()[0].clone())
+        };
+        let (v, log) = run(build("a", false), 1);
+        assert_eq!((v, log.cached), (1, false));
+        // Same build: cached.
+        let (v, log) = run(build("a", false), 2);
+        assert_eq!((v, log.cached, log.other_build), (1, true, false));
+        // Another build, reuse asked: cached, and the log says whose record it is.
+        let (v, log) = run(build("b", true), 3);
+        assert_eq!((v, log.cached, log.other_build), (1, true, true));
+        // Another build by default: rerun, and the new record is this build's.
+        let (v, log) = run(build("b", false), 4);
+        assert_eq!((v, log.cached), (4, false));
+        let (v, log) = run(build("b", false), 5);
+        assert_eq!((v, log.cached, log.other_build), (4, true, false));
+        // A record written before builds were recorded counts as another build's.
+        let path = dir.path().join("stages").join("a.json");
+        let mut rec: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        rec.as_object_mut().unwrap().remove("build");
+        std::fs::write(&path, serde_json::to_vec(&rec).unwrap()).unwrap();
+        let (v, log) = run(build("b", false), 6);
+        assert_eq!((v, log.cached), (6, false));
+    }
+
     #[test]
     fn cached_stage_is_skipped_and_changed_settings_rerun() {
         let dir = tempfile::tempdir().unwrap();
         let mut calls = 0;
-        let mut s = Stages::new(dir.path(), 3).unwrap();
+        let mut s = Stages::new(dir.path(), 3, build("a", false)).unwrap();
         let a: Done<u32> = s
             .run("a", &1, || {
                 calls += 1;
@@ -173,7 +276,7 @@ mod tests {
             })
             .unwrap();
         assert!(!s.log()[0].cached);
-        let mut s = Stages::new(dir.path(), 3).unwrap();
+        let mut s = Stages::new(dir.path(), 3, build("a", false)).unwrap();
         let b: Done<u32> = s
             .run("a", &1, || {
                 calls += 1;
@@ -200,7 +303,7 @@ mod tests {
         let out = dir.path().join("model");
         std::fs::create_dir_all(&out).unwrap();
         std::fs::write(out.join("checkpoint"), b"partial").unwrap();
-        let mut s = Stages::new(dir.path(), 2).unwrap();
+        let mut s = Stages::new(dir.path(), 2, build("a", false)).unwrap();
         // No record yet (an interrupted first run): the partial checkpoint stays for resume.
         let _: Done<u8> = s
             .run_with_outputs("t", &1, std::slice::from_ref(&out), || {
