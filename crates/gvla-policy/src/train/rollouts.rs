@@ -51,10 +51,7 @@ pub(crate) fn best_rollouts(
         };
         let g = policy.generate(refs, Mode::Slow, &opts)?;
         for (i, row) in g.rows.iter().enumerate() {
-            let plan = policy
-                .book
-                .decode(&refs[i].raw_history, &row.codes)
-                .filter(|w| row.error.is_none() && w.len() == future[i].len());
+            let plan = policy.row_waypoints(row, refs[i]);
             let Some(a) = plan.and_then(|w| gvla_core::ade(&w, &future[i])) else {
                 continue;
             };

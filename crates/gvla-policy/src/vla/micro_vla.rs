@@ -16,7 +16,7 @@ use crate::train::checkpoint::write_json;
 use crate::vla::consensus::{combine, Consensus};
 use crate::vla::decode::{run_rows, Row, RowOut};
 use candle_core::{DType, Device, Tensor};
-use gvla_core::{Context, Horizons};
+use gvla_core::{Context, Horizons, Waypoint};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::time::Instant;
@@ -345,6 +345,14 @@ impl MicroVla {
         }
     }
 
+    /// A row's waypoints through the codebook, `None` where the row failed or holds another
+    /// number than the horizon: the one parse rule of plans and rollouts.
+    pub(crate) fn row_waypoints(&self, row: &RowOut, item: &Prepared) -> Option<Vec<Waypoint>> {
+        let codes = row.error.is_none().then_some(&row.codes)?;
+        let w = self.book.decode(&item.raw_history, codes)?;
+        (w.len() == self.meta.horizons.future_steps).then_some(w)
+    }
+
     /// Turns one generated row into a plan (or `Unparseable`).
     pub(crate) fn to_plan(
         &self,
@@ -365,9 +373,7 @@ impl MicroVla {
             });
         }
         let waypoints = self
-            .book
-            .decode(&item.raw_history, &row.codes)
-            .filter(|w| w.len() == self.meta.horizons.future_steps)
+            .row_waypoints(row, item)
             .ok_or_else(|| PolicyError::Unparseable {
                 reason: format!("{} waypoint tokens decoded", row.codes.len()),
                 text: reasoning.clone().unwrap_or_default(),
