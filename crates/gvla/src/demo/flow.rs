@@ -245,7 +245,7 @@ impl Ctx<'_> {
             &(&score_us.fingerprint, &self.cfg.base, folds, self.fast_opts),
             &crossfit_out,
             || {
-                if folds < 2 {
+                if !self.cfg.cross_fits() {
                     return Ok(None);
                 }
                 let (train, val) = us_split(self.cfg, l)?;

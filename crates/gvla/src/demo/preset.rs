@@ -126,6 +126,12 @@ impl DemoConfig {
         }
     }
 
+    /// Whether the governor's labels are cross-fitted (out-of-fold) errors: K ≥ 2 folds; else
+    /// the deployed base's in-sample errors (the paper's recipe).
+    pub fn cross_fits(&self) -> bool {
+        self.governor_label_folds >= 2
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "full" => Some(Self::full()),

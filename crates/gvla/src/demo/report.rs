@@ -149,7 +149,7 @@ impl Report<'_> {
             self.curation.long_tail, self.curation.population,
             self.governor.n_train + self.governor.n_val,
             self.governor.train_scenes + self.governor.val_scenes,
-            if self.config.governor_label_folds >= 2 { "out-of-fold" } else { "in-sample" },
+            if self.config.cross_fits() { "out-of-fold" } else { "in-sample" },
             self.config.governor_scenes,
             self.governor.epochs_run, self.governor.best_val_auroc, self.governor.best_epoch, self.governor.seconds,
         );

@@ -116,26 +116,14 @@ impl Stages {
         T: Serialize + DeserializeOwned,
         F: FnOnce() -> Result<T>,
     {
+        self.index += 1;
         let fp = fingerprint(&(name, deps))?;
         let path = self.dir.join(format!("{name}.json"));
-        let other_build = self.other_build(&path, &fp);
-        if other_build && !self.build.reuse_other {
-            eprintln!(
-                "[{}/{}] {name}: recorded by another build; rerunning (--reuse-other-builds keeps it)",
-                self.index + 1,
-                self.total
-            );
-        }
-        let stale = read_fingerprint(&path).is_some_and(|old| old != fp)
-            || (other_build && !self.build.reuse_other);
-        self.index += 1;
-        if stale {
-            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
-            for out in outputs {
-                remove_path(out)?;
-            }
-        }
-        if let Some(rec) = read_record::<T>(&path).filter(|r| r.fingerprint == fp) {
+        let (found, other_build) = self.reusable(name, &path, &fp, outputs)?;
+        let cached = found
+            .and_then(|v| serde_json::from_value::<Record<T>>(v).ok())
+            .filter(|r| r.fingerprint == fp);
+        if let Some(rec) = cached {
             let from = if other_build { ", another build" } else { "" };
             eprintln!(
                 "[{}/{}] {name}: cached ({:.1} s when it ran{from})",
@@ -179,31 +167,47 @@ impl Stages {
         })
     }
 
+    /// The record at `path` (one read: its settings, the build that wrote it, its summary)
+    /// where it may be reused, and whether another build wrote it. A record of other
+    /// settings — or of another build, unless reuse was asked — is removed with `outputs`.
+    fn reusable(
+        &self,
+        name: &str,
+        path: &Path,
+        fp: &str,
+        outputs: &[PathBuf],
+    ) -> Result<(Option<serde_json::Value>, bool)> {
+        let found = read_json(path);
+        let field = |k: &str| found.as_ref()?.get(k)?.as_str().map(str::to_string);
+        let (recorded_fp, recorded_build) = (field("fingerprint"), field("build"));
+        let other_settings = recorded_fp.as_deref().is_some_and(|f| f != fp);
+        let other_build = recorded_fp.as_deref() == Some(fp)
+            && recorded_build.as_deref() != Some(self.build.id.as_str());
+        let rerun_build = other_build && !self.build.reuse_other;
+        if rerun_build {
+            eprintln!(
+                "[{}/{}] {name}: recorded by another build; rerunning (--reuse-other-builds keeps it)",
+                self.index, self.total
+            );
+        }
+        if !(other_settings || rerun_build) {
+            return Ok((found, other_build));
+        }
+        std::fs::remove_file(path).with_context(|| format!("removing {}", path.display()))?;
+        for out in outputs {
+            remove_path(out)?;
+        }
+        Ok((None, other_build))
+    }
+
     /// Every stage run so far, in order.
     pub fn log(&self) -> &[StageLog] {
         &self.log
-    }
-
-    /// Whether the record at `path` has the settings `fp` but another build (or none) wrote it.
-    fn other_build(&self, path: &Path, fp: &str) -> bool {
-        let Some(v) = read_json(path) else {
-            return false;
-        };
-        let same_settings = v.get("fingerprint").and_then(|f| f.as_str()) == Some(fp);
-        let build = v.get("build").and_then(|b| b.as_str());
-        same_settings && build != Some(self.build.id.as_str())
     }
 }
 
 fn read_json(path: &Path) -> Option<serde_json::Value> {
     serde_json::from_slice(&std::fs::read(path).ok()?).ok()
-}
-
-fn read_fingerprint(path: &Path) -> Option<String> {
-    read_json(path)?
-        .get("fingerprint")?
-        .as_str()
-        .map(str::to_string)
 }
 
 fn remove_path(p: &Path) -> Result<()> {
@@ -215,11 +219,6 @@ fn remove_path(p: &Path) -> Result<()> {
         Ok(())
     };
     res.with_context(|| format!("removing stale {}", p.display()))
-}
-
-fn read_record<T: DeserializeOwned>(path: &Path) -> Option<Record<T>> {
-    let bytes = std::fs::read(path).ok()?;
-    serde_json::from_slice(&bytes).ok()
 }
 
 #[cfg(test)]
