@@ -5,7 +5,8 @@
 #
 #   scripts/torch_bench/interleave.sh [ROUNDS] [STEPS] > runs.jsonl
 #
-# Needs target/release/gvla (cargo build --release -p gvla) and torch (pip install torch).
+# Needs target/release/gvla (cargo build --release -p gvla; GVLA_BIN=PATH runs another
+# build instead) and torch (pip install torch).
 # Sizes: `full` (the full preset: width 96, 3 layers, sequence 48) and `big` (width 128,
 # 4 layers, sequence 160: 16 image + 8 history + 136 tokens). Threads 2 and 1 for both.
 # Ours runs at the preset's defaults (libm-free GELU, 2 gradient shards, fused attention).
@@ -16,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROUNDS=${1:-5}
 STEPS=${2:-15}
-G=target/release/gvla
+G=${GVLA_BIN:-target/release/gvla}
 TORCH=scripts/torch_bench/bench_train.py
 COMMON=(--image-tokens 16 --patch-dim 432 --batch 32 --vocab 196 --steps "$STEPS")
 

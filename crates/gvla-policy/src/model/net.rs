@@ -3,7 +3,7 @@
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
 use crate::model::ops::{
-    causal_attention, fast_gelu, gelu, layer_norm_gain, linear, softmax_last_dim, Linear,
+    causal_attention, fast_gelu, gelu, layer_norm_gain, linear, mlp, softmax_last_dim, Linear,
 };
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
@@ -285,27 +285,48 @@ impl MicroVlaNet {
             .pos_embed
             .index_select(&pos.flatten_all()?, 0)?
             .reshape((b, t, d))?;
-        let mut h = (x + pe)?;
-        let fused = cache.is_none() && self.cfg.fused_attention;
-        let mask = if t > 1 && !fused {
+        let h = (x + pe)?;
+        if cache.is_none() && self.cfg.fused_attention {
+            // The training forward: activations as `[B·T, d]` rows from here on, so no
+            // block adds reshape nodes to the graph (`ops::causal_attention`).
+            let h = self.blocks_on_rows(h.reshape((b * t, d))?, t)?;
+            return h.reshape((b, t, d));
+        }
+        let mask = if t > 1 {
             Some(causal_mask(t, offset, x.device())?)
         } else {
             None
         };
+        let mut h = h;
         for (li, blk) in self.blocks.iter().enumerate() {
             let a_in = self.norm(&h, &blk.ln1)?;
             let qkv = blk.qkv.forward(&a_in)?;
-            let y = if fused {
-                causal_attention(&qkv, self.cfg.n_heads)?
-            } else {
-                self.composed_attention(&qkv, li, cache.as_deref_mut(), mask.as_ref())?
-            };
+            let y = self.composed_attention(&qkv, li, cache.as_deref_mut(), mask.as_ref())?;
             h = (h + blk.proj.forward(&y)?)?;
-            let m_in = self.norm(&h, &blk.ln2)?;
-            let m = blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?;
-            h = (h + m)?;
+            h = self.mlp_residual(&h, blk)?;
         }
         self.norm(&h, &self.ln_f)
+    }
+
+    /// The blocks and the final norm on rows `h [B·T, d]` of sequences of `t` tokens, with
+    /// the fused attention and MLP and no cache.
+    fn blocks_on_rows(&self, mut h: Tensor, t: usize) -> Result<Tensor> {
+        for blk in &self.blocks {
+            let a_in = self.norm(&h, &blk.ln1)?;
+            let y = causal_attention(&blk.qkv.forward(&a_in)?, t, self.cfg.n_heads)?;
+            h = (h + blk.proj.forward(&y)?)?;
+            let m_in = self.norm(&h, &blk.ln2)?;
+            let (w1, w2) = (blk.fc.weight(), blk.fc_proj.weight());
+            h = (h + mlp(&m_in, w1, w2, self.cfg.fast_gelu)?)?;
+        }
+        self.norm(&h, &self.ln_f)
+    }
+
+    /// `h + MLP(norm(h))`, the second half of a block.
+    fn mlp_residual(&self, h: &Tensor, blk: &Block) -> Result<Tensor> {
+        let m_in = self.norm(h, &blk.ln2)?;
+        let m = blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?;
+        h + m
     }
 
     /// Attention of layer `li` from candle ops on `qkv [B, T, 3d]`, through `cache` when

@@ -21,7 +21,9 @@ use rayon::prelude::*;
 mod attention;
 mod exp;
 mod fast_gelu;
+mod lanes;
 mod matvec;
+mod mlp;
 mod norm;
 mod unary;
 pub use attention::causal_attention;
@@ -166,6 +168,17 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
     unary::<ExactGelu>(x)
 }
 
+/// A block's MLP `GELU(x W₁ᵀ) W₂ᵀ` on rows `x [N, d]` (`w1 [h, d]`, `w2 [d, h]`) as one
+/// differentiable op with the composed ops' bits (`ops/mlp.rs` says why); the libm-free
+/// GELU where `fast` (`ModelConfig::fast_gelu`).
+pub fn mlp(x: &Tensor, w1: &Tensor, w2: &Tensor, fast: bool) -> Result<Tensor> {
+    if fast {
+        mlp::fused_mlp::<fast_gelu::FastGelu>(x, w1, w2)
+    } else {
+        mlp::fused_mlp::<ExactGelu>(x, w1, w2)
+    }
+}
+
 /// Softmax over the last dimension, differentiable.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
@@ -181,6 +194,15 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// (BENCHMARKS.md, session 14). Here the weight gradient is one `B·T`-deep product. A 2-D
 /// input takes the same single matmul as `Linear` did.
 pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    // A 2-D input needs no reshape: each reshape is a graph node whose backward costs a
+    // zero-filled buffer and an add (`causal_attention` says why that matters).
+    if let [_, last] = x.dims() {
+        let (out, inner) = w.dims2()?;
+        if *last != inner {
+            candle_core::bail!("linear: input width {last}, weight [{out}, {inner}]");
+        }
+        return x.matmul(&w.t()?);
+    }
     let dims = x.dims();
     let (out, inner) = w.dims2()?;
     let Some((&last, lead)) = dims.split_last() else {

@@ -1,6 +1,6 @@
-//! Fused causal self-attention, forward and backward, as one candle custom op on the
-//! network's packed projection `qkv [B, T, 3·d]` (per token `[q | k | v]`, each
-//! `[heads][d/heads]`), giving `y [B, T, d]` (per token `[heads][d/heads]`).
+//! Fused causal self-attention, forward and backward, as one candle custom op on the rows
+//! of the network's packed projection `qkv [B·T, 3·d]` (per token `[q | k | v]`, each
+//! `[heads][d/heads]`), giving `y [B·T, d]` (per token `[heads][d/heads]`).
 //!
 //! Why: composed from candle ops, one attention layer is three strided copies out of the
 //! packed projection, two batched matmuls, a scale, a mask add, a softmax and a transpose
@@ -11,9 +11,9 @@
 //! Σ_j p_ij·dp_ij = dy_i · y_i, so it needs nothing saved but the op's input and output.
 //!
 //! Every inner loop is an axpy or a reduction in a fixed set of 8 lanes, over keys padded
-//! to whole lanes, compiled for the CPU's widest vector unit through `pulp`'s runtime
-//! dispatch; the order of operations is fixed by the code, so the values do not depend on
-//! which unit ran them. Work is split over the batch, one batch element per
+//! to whole lanes, written in the 8-lane vector of `ops::lanes` (AVX2 registers where the
+//! CPU has them, plain arrays elsewhere); the order of operations is fixed by the code, so
+//! the values do not depend on which one ran them. Work is split over the batch, one batch element per
 //! task, so a gradient shard's one-thread pool runs it in order. The softmax uses the
 //! libm-free `exp` of the GELU (≈ 2e-7 relative), so values differ from the composed ops
 //! by float rounding only (tests below: forward, and gradients of q, k and v).
@@ -24,18 +24,27 @@ use pulp::{Simd, WithSimd};
 use super::{contiguous_f32, map_rows};
 
 mod kernel;
+use super::lanes;
 use kernel::{backward_one, forward_one};
 
-/// Causal self-attention over `qkv [B, T, 3·d]` with `heads` heads, differentiable.
-pub fn causal_attention(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+/// Causal self-attention over the rows of `qkv [B·T, 3·d]` (sequences of `seq` tokens
+/// one after another) with `heads` heads, giving `y [B·T, d]`, differentiable.
+///
+/// Rows, not `[B, T, 3d]`: the training forward keeps its activations as 2-D rows
+/// (`MicroVlaNet::run`), because every reshape is a node of candle's graph whose backward
+/// allocates a zero-filled gradient and adds into it (BENCHMARKS.md, session 18).
+pub fn causal_attention(qkv: &Tensor, seq: usize, heads: usize) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1(CausalAttention {
         heads,
+        seq,
         blocked: true,
     })
 }
 
 struct CausalAttention {
     heads: usize,
+    /// Tokens per sequence of the rows.
+    seq: usize,
     /// Query rows in blocks (`kernel`); false only in the test of the blocks' bits.
     blocked: bool,
 }
@@ -68,8 +77,13 @@ impl Dims {
         (self.t * 3 * self.d, self.t * self.d)
     }
 
-    fn of(l: &Layout, heads: usize, op: &str) -> Result<Self> {
-        let (b, t, three_d) = l.shape().dims3()?;
+    /// The shape of rows `[B·T, 3d]` of sequences of `t` tokens.
+    fn of(l: &Layout, heads: usize, t: usize, op: &str) -> Result<Self> {
+        let (rows, three_d) = l.shape().dims2()?;
+        if t == 0 || !rows.is_multiple_of(t) {
+            candle_core::bail!("{op}: {rows} rows are not whole sequences of {t}");
+        }
+        let b = rows / t;
         let d = three_d / 3;
         if heads == 0 || three_d != 3 * d || d == 0 || !d.is_multiple_of(heads) {
             candle_core::bail!(
@@ -121,12 +135,6 @@ impl Head {
             }
         }
     }
-
-    /// Row `c` of kᵀ (or vᵀ) up to key `n` (a multiple of [`LANES`]).
-    #[inline(always)]
-    fn key_row(m: &[f32], tp: usize, c: usize, n: usize) -> &[f32] {
-        &m[c * tp..c * tp + n]
-    }
 }
 
 /// [`forward_one`] as a `pulp` kernel: `with_simd` is inlined into a function compiled for
@@ -144,7 +152,11 @@ impl WithSimd for Forward<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _simd: S) {
-        forward_one(self.x, self.y, &self.dm, self.blocked);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            return forward_one(lanes::Avx2(v3), self.x, self.y, &self.dm, self.blocked);
+        }
+        forward_one(lanes::Portable, self.x, self.y, &self.dm, self.blocked);
     }
 }
 
@@ -163,7 +175,12 @@ impl WithSimd for Backward<'_> {
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, _simd: S) {
-        backward_one(self.x, self.y, self.g, self.dx, &self.dm, self.blocked);
+        let (x, y, g, dm) = (self.x, self.y, self.g, &self.dm);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            return backward_one(lanes::Avx2(v3), x, y, g, self.dx, dm, self.blocked);
+        }
+        backward_one(lanes::Portable, x, y, g, self.dx, dm, self.blocked);
     }
 }
 
@@ -174,7 +191,7 @@ impl CustomOp1 for CausalAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, self.name())?;
-        let dm = Dims::of(l, self.heads, self.name())?;
+        let dm = Dims::of(l, self.heads, self.seq, self.name())?;
         let (tx, ty) = dm.per_batch();
         let mut y = vec![0f32; dm.b * ty];
         let arch = pulp::Arch::new();
@@ -186,7 +203,7 @@ impl CustomOp1 for CausalAttention {
                 blocked: self.blocked,
             });
         });
-        Ok((CpuStorage::F32(y), Shape::from((dm.b, dm.t, dm.d))))
+        Ok((CpuStorage::F32(y), Shape::from((dm.b * dm.t, dm.d))))
     }
 
     fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -196,6 +213,7 @@ impl CustomOp1 for CausalAttention {
             &g,
             &CausalAttentionBwd {
                 heads: self.heads,
+                seq: self.seq,
                 blocked: self.blocked,
             },
         )?))
@@ -205,6 +223,7 @@ impl CustomOp1 for CausalAttention {
 /// The gradient of [`CausalAttention`] with respect to its packed input.
 struct CausalAttentionBwd {
     heads: usize,
+    seq: usize,
     blocked: bool,
 }
 
@@ -225,10 +244,10 @@ impl CustomOp3 for CausalAttentionBwd {
         let x = contiguous_f32(s1, l1, self.name())?;
         let y = contiguous_f32(s2, l2, self.name())?;
         let g = contiguous_f32(s3, l3, self.name())?;
-        let dm = Dims::of(l1, self.heads, self.name())?;
+        let dm = Dims::of(l1, self.heads, self.seq, self.name())?;
         let (tx, ty) = dm.per_batch();
         if y.len() != dm.b * ty || g.len() != dm.b * ty {
-            candle_core::bail!("{}: output or gradient is not [B, T, d]", self.name());
+            candle_core::bail!("{}: output or gradient is not [B·T, d]", self.name());
         }
         let mut dx = vec![0f32; dm.b * tx];
         let arch = pulp::Arch::new();
@@ -253,6 +272,12 @@ mod tests {
     use crate::model::net::{attend, causal_mask, split_heads};
     use crate::model::ops::tests::max_abs_diff;
     use candle_core::{Device, Var};
+
+    /// The op on `qkv [B, T, 3d]` (reshaped to rows and back), as the composed ops take it.
+    fn causal_attention_3d(qkv: &Tensor, heads: usize) -> Result<Tensor> {
+        let (b, t, three_d) = qkv.dims3()?;
+        causal_attention(&qkv.reshape((b * t, three_d))?, t, heads)?.reshape((b, t, three_d / 3))
+    }
 
     /// The composed ops the network runs without this op (`MicroVlaNet::composed_attention`).
     fn composed(qkv: &Tensor, heads: usize) -> Result<Tensor> {
@@ -287,7 +312,7 @@ mod tests {
                 Var::from_tensor(&Tensor::randn(0f32, 1.5, (b, t, 3 * d), &dev).unwrap()).unwrap();
             let w = Tensor::randn(0f32, 1.0, (b, t, d), &dev).unwrap();
             let (yf, yc) = (
-                causal_attention(qkv.as_tensor(), heads).unwrap(),
+                causal_attention_3d(qkv.as_tensor(), heads).unwrap(),
                 composed(qkv.as_tensor(), heads).unwrap(),
             );
             assert_eq!(yf.dims(), yc.dims());
@@ -333,12 +358,16 @@ mod tests {
         let dev = Device::Cpu;
         for (b, t, d, heads) in [(2, 13, 12, 3), (1, 48, 96, 4), (2, 4, 8, 1), (1, 3, 8, 2)] {
             let qkv =
-                Var::from_tensor(&Tensor::randn(0f32, 1.5, (b, t, 3 * d), &dev).unwrap()).unwrap();
-            let w = Tensor::randn(0f32, 1.0, (b, t, d), &dev).unwrap();
+                Var::from_tensor(&Tensor::randn(0f32, 1.5, (b * t, 3 * d), &dev).unwrap()).unwrap();
+            let w = Tensor::randn(0f32, 1.0, (b * t, d), &dev).unwrap();
             let run = |blocked: bool| {
                 let y = qkv
                     .as_tensor()
-                    .apply_op1(CausalAttention { heads, blocked })
+                    .apply_op1(CausalAttention {
+                        heads,
+                        seq: t,
+                        blocked,
+                    })
                     .unwrap();
                 let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
                 (y, g.get(&qkv).unwrap().clone())
@@ -362,8 +391,8 @@ mod tests {
         v[last..].iter_mut().for_each(|e| *e += 3.0);
         let x2 = Tensor::from_vec(v, (1, 9, 3 * 8), &dev).unwrap();
         let (a, b) = (
-            causal_attention(&x, 2).unwrap(),
-            causal_attention(&x2, 2).unwrap(),
+            causal_attention_3d(&x, 2).unwrap(),
+            causal_attention_3d(&x2, 2).unwrap(),
         );
         let early = |y: &Tensor| {
             y.narrow(1, 0, 8)
@@ -383,6 +412,87 @@ mod tests {
     #[test]
     fn a_width_that_does_not_split_into_heads_is_an_error() {
         let x = Tensor::zeros((1, 2, 3 * 10), candle_core::DType::F32, &Device::Cpu).unwrap();
-        assert!(causal_attention(&x, 3).is_err());
+        assert!(causal_attention_3d(&x, 3).is_err());
+        let rows = Tensor::zeros((7, 3 * 8), candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(
+            causal_attention(&rows, 2, 2).is_err(),
+            "7 rows are not pairs"
+        );
+        assert!(causal_attention(&rows, 0, 2).is_err());
     }
+}
+
+#[cfg(test)]
+mod golden {
+    use super::*;
+    use candle_core::Device;
+
+    /// A fixed pseudo-random input (an LCG in [−1.5, 1.5)), the same on every machine.
+    fn lcg(n: usize, seed: u64) -> Vec<f32> {
+        let mut x = seed;
+        (0..n)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((x >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 3.0
+            })
+            .collect()
+    }
+
+    /// FNV-1a over a tensor's bits.
+    fn bit_hash(t: &Tensor) -> u64 {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.iter().fold(0xcbf2_9ce4_8422_2325, |h, f| {
+            (h ^ u64::from(f.to_bits())).wrapping_mul(0x0100_0000_01b3)
+        })
+    }
+
+    /// The output's and the input gradient's hashes at `(B, T, d, heads)`.
+    fn hashes(b: usize, t: usize, d: usize, heads: usize) -> (u64, u64) {
+        let dev = Device::Cpu;
+        let qkv = Tensor::from_vec(lcg(b * t * 3 * d, 1), (b * t, 3 * d), &dev).unwrap();
+        let g = Tensor::from_vec(lcg(b * t * d, 2), (b * t, d), &dev).unwrap();
+        let y = causal_attention(&qkv, t, heads).unwrap();
+        let bw = CausalAttentionBwd {
+            heads,
+            seq: t,
+            blocked: true,
+        };
+        let dx = qkv.apply_op3_no_bwd(&y, &g, &bw).unwrap();
+        (bit_hash(&y), bit_hash(&dx))
+    }
+
+    const SHAPES: [(usize, usize, usize, usize); 3] =
+        [(2, 48, 96, 4), (3, 37, 40, 8), (1, 160, 128, 4)];
+
+    /// Output and input-gradient bits equal those of the kernels before they were written
+    /// in `ops::lanes` (commit 43d2dc0's arrays left to the compiler; the hashes printed by
+    /// `print_hashes` there): the full preset's width, a ragged sequence with an odd head
+    /// width, and the benchmark's long sequence. Trained weights, so every reported number,
+    /// do not move with the rewrite.
+    #[test]
+    fn kernels_give_the_bits_of_the_array_kernels() {
+        let want: [(u64, u64); 3] = GOLDEN;
+        for (shape, want) in SHAPES.iter().zip(want) {
+            let (b, t, d, heads) = *shape;
+            assert_eq!(hashes(b, t, d, heads), want, "at {shape:?}");
+        }
+    }
+
+    /// Prints the hashes (how `GOLDEN` was recorded).
+    #[test]
+    #[ignore]
+    fn print_hashes() {
+        for (b, t, d, heads) in SHAPES {
+            let (y, dx) = hashes(b, t, d, heads);
+            eprintln!("GOLDEN ({y:#018x}, {dx:#018x}),");
+        }
+    }
+
+    const GOLDEN: [(u64, u64); 3] = [
+        (0x6b0a_08f7_76da_8d93, 0x6b0b_91b6_afc2_e09c),
+        (0xe6a0_5bad_e679_b62b, 0xb4f4_a788_e782_8e8c),
+        (0xe6b1_81c5_bcac_5a13, 0xe314_61fd_ffda_3801),
+    ];
 }

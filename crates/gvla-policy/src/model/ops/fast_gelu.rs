@@ -7,6 +7,7 @@
 
 use candle_core::{Result, Tensor};
 
+use super::lanes::Lanes;
 use super::{exp_poly, unary, UnaryFn, SQRT_TWO_OVER_PI_F32};
 
 /// (the tanh argument u, du/dx) at x.
@@ -26,8 +27,25 @@ fn half_one_plus_tanh(u: f32) -> f32 {
     1.0 / (1.0 + exp_poly(-2.0 * u))
 }
 
+/// [`inner`] on eight lanes, the same operations in the same order.
+#[inline(always)]
+fn inner_lanes<L: Lanes>(l: L, x: L::V) -> (L::V, L::V) {
+    let (c, one) = (l.splat(SQRT_TWO_OVER_PI_F32), l.splat(1.0));
+    let x2 = l.mul(x, x);
+    let u = l.mul(l.mul(c, x), l.add(one, l.mul(l.splat(0.044715), x2)));
+    let du = l.mul(c, l.add(one, l.mul(l.splat(3.0 * 0.044715), x2)));
+    (u, du)
+}
+
+/// [`half_one_plus_tanh`] on eight lanes.
+#[inline(always)]
+fn half_one_plus_tanh_lanes<L: Lanes>(l: L, u: L::V) -> L::V {
+    let one = l.splat(1.0);
+    l.div(one, l.add(one, l.exp(l.mul(l.splat(-2.0), u))))
+}
+
 /// The libm-free GELU as an elementwise op.
-struct FastGelu;
+pub(super) struct FastGelu;
 
 impl UnaryFn for FastGelu {
     const NAME: &'static str = "gvla-fast-gelu";
@@ -44,6 +62,20 @@ impl UnaryFn for FastGelu {
         let (u, du) = inner(x);
         let s = half_one_plus_tanh(u);
         g * (s + 2.0 * x * s * (1.0 - s) * du)
+    }
+
+    #[inline(always)]
+    fn value_lanes<L: Lanes>(l: L, x: L::V) -> L::V {
+        l.mul(x, half_one_plus_tanh_lanes(l, inner_lanes(l, x).0))
+    }
+
+    #[inline(always)]
+    fn grad_lanes<L: Lanes>(l: L, x: L::V, g: L::V) -> L::V {
+        let (u, du) = inner_lanes(l, x);
+        let s = half_one_plus_tanh_lanes(l, u);
+        let two_x_s = l.mul(l.mul(l.splat(2.0), x), s);
+        let slope = l.mul(l.mul(two_x_s, l.sub(l.splat(1.0), s)), du);
+        l.mul(g, l.add(s, slope))
     }
 }
 
@@ -143,6 +175,40 @@ mod tests {
         let par = fast_gelu(&big).unwrap().to_vec1::<f32>().unwrap();
         for (i, &x) in xs.iter().enumerate() {
             assert_eq!(par[i].to_bits(), FastGelu::value(x).to_bits());
+        }
+    }
+
+    /// The lane versions give the scalar versions' bits, on plain arrays and in AVX2
+    /// registers (where the CPU has them), across the grid and its saturated tails.
+    #[test]
+    fn lane_versions_give_the_scalar_bits() {
+        fn check<L: Lanes>(l: L, xs: &[f32]) {
+            for w in xs.chunks_exact(8) {
+                let a: [f32; 8] = std::array::from_fn(|i| w[i]);
+                let g: [f32; 8] = std::array::from_fn(|i| 0.5 - i as f32 * 0.3);
+                let v = l.array(FastGelu::value_lanes(l, l.load(&a)));
+                let d = l.array(FastGelu::grad_lanes(l, l.load(&a), l.load(&g)));
+                for i in 0..8 {
+                    assert_eq!(
+                        v[i].to_bits(),
+                        FastGelu::value(a[i]).to_bits(),
+                        "at {}",
+                        a[i]
+                    );
+                    assert_eq!(
+                        d[i].to_bits(),
+                        FastGelu::grad(a[i], g[i]).to_bits(),
+                        "at {}",
+                        a[i]
+                    );
+                }
+            }
+        }
+        let xs = grid();
+        check(crate::model::ops::lanes::Portable, &xs);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            check(crate::model::ops::lanes::Avx2(v3), &xs);
         }
     }
 }

@@ -1,14 +1,16 @@
 //! One differentiable elementwise op for any [`UnaryFn`] (its value and its gradient at
-//! one element): the forward and the backward are a single pass each, in parallel
-//! chunks for large tensors, monomorphised per function so each loop inlines it (and the
-//! compiler can vectorise it where the function has no libm call). Both GELUs are
-//! [`UnaryFn`]s.
+//! one element, and optionally on eight lanes at once): the forward and the backward are
+//! a single pass each, in parallel chunks for large tensors, monomorphised per function so
+//! each loop inlines it. A function with lane versions (the libm-free GELU) runs them in
+//! AVX2 registers where the CPU has them (`lanes`: the same bits as the scalar version);
+//! the rest run element by element. Both GELUs are [`UnaryFn`]s.
 
 use std::marker::PhantomData;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::lanes::{Lanes, Portable};
 use super::{contiguous_f32, PAR_MIN_ELEMS};
 
 /// Elements per parallel chunk (long enough for the vector loop, short enough to balance).
@@ -21,16 +23,96 @@ pub(crate) trait UnaryFn: Send + Sync + 'static {
     fn value(x: f32) -> f32;
     /// `g · f′(x)`.
     fn grad(x: f32, g: f32) -> f32;
+
+    /// [`Self::value`] on eight lanes; it must give the scalar version's bits.
+    #[inline(always)]
+    fn value_lanes<L: Lanes>(l: L, x: L::V) -> L::V {
+        l.load(&l.array(x).map(Self::value))
+    }
+
+    /// [`Self::grad`] on eight lanes; it must give the scalar version's bits.
+    #[inline(always)]
+    fn grad_lanes<L: Lanes>(l: L, x: L::V, g: L::V) -> L::V {
+        let (x, g) = (l.array(x), l.array(g));
+        l.load(&std::array::from_fn(|i| Self::grad(x[i], g[i])))
+    }
 }
 
-/// `out[i] = f(a[i], b[i])` chunk by chunk, in parallel for large tensors; element by
-/// element, so the values do not depend on the split.
-fn zip_map(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) -> Vec<f32> {
-    let mut out = vec![0.0f32; a.len()];
-    let run = |(o, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
-        for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
-            *o = f(a, b);
+/// What a pass computes: the value, the gradient, or the gradient as candle's graph
+/// accumulates it on both sides (`0 + g` in, `0 + grad` out: a `-0.0` becomes `+0.0`, as
+/// where each gradient is added into a zero-filled buffer), for fused ops that keep the
+/// graph's bits without its buffers (`ops::mlp`).
+#[derive(Clone, Copy)]
+pub(super) enum Pass {
+    Value,
+    Grad,
+    GradAccumulated,
+}
+
+/// `out[i] = F(a[i], b[i])` on whole lanes, then the remainder element by element.
+#[inline(always)]
+fn lanes_pass<F: UnaryFn, L: Lanes>(l: L, pass: Pass, o: &mut [f32], a: &[f32], b: &[f32]) {
+    let (oc, orest) = o.as_chunks_mut::<8>();
+    let (ac, arest) = a.as_chunks::<8>();
+    let (bc, brest) = b.as_chunks::<8>();
+    for ((o, a), b) in oc.iter_mut().zip(ac).zip(bc) {
+        let v = match pass {
+            Pass::Value => F::value_lanes(l, l.load(a)),
+            Pass::Grad => F::grad_lanes(l, l.load(a), l.load(b)),
+            Pass::GradAccumulated => {
+                let zero = l.splat(0.0);
+                let g = l.add(zero, l.load(b));
+                l.add(zero, F::grad_lanes(l, l.load(a), g))
+            }
+        };
+        *o = l.array(v);
+    }
+    for ((o, &a), &b) in orest.iter_mut().zip(arest).zip(brest) {
+        *o = match pass {
+            Pass::Value => F::value(a),
+            Pass::Grad => F::grad(a, b),
+            Pass::GradAccumulated => 0.0 + F::grad(a, 0.0 + b),
+        };
+    }
+}
+
+/// [`lanes_pass`] as a `pulp` kernel: compiled for the detected vector unit, AVX2
+/// registers where there are some.
+struct LanesKernel<'a, F> {
+    pass: Pass,
+    o: &'a mut [f32],
+    a: &'a [f32],
+    b: &'a [f32],
+    f: PhantomData<F>,
+}
+
+impl<F: UnaryFn> pulp::WithSimd for LanesKernel<'_, F> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            let l = super::lanes::Avx2(v3);
+            return lanes_pass::<F, _>(l, self.pass, self.o, self.a, self.b);
         }
+        lanes_pass::<F, _>(Portable, self.pass, self.o, self.a, self.b);
+    }
+}
+
+/// One pass of `F` over `a` (and `b` for the gradient), in parallel chunks for large
+/// tensors; every element's value is its own, so the split changes no bit.
+pub(super) fn pass<F: UnaryFn>(pass: Pass, a: &[f32], b: &[f32]) -> Vec<f32> {
+    let mut out = vec![0.0f32; a.len()];
+    let arch = pulp::Arch::new();
+    let run = |(o, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
+        arch.dispatch(LanesKernel::<F> {
+            pass,
+            o,
+            a,
+            b,
+            f: PhantomData,
+        });
     };
     if a.len() >= PAR_MIN_ELEMS {
         out.par_chunks_mut(CHUNK)
@@ -51,17 +133,21 @@ impl<F: UnaryFn> CustomOp1 for Unary<F> {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, F::NAME)?;
-        let out = zip_map(x, x, |v, _| F::value(v));
+        let out = pass::<F>(Pass::Value, x, x);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let g = grad.contiguous()?;
-        Ok(Some(arg.apply_op2_no_bwd(&g, &UnaryBwd::<F>(PhantomData))?))
+        Ok(Some(arg.apply_op2_no_bwd(
+            &g,
+            &UnaryBwd::<F>(Pass::Grad, PhantomData),
+        )?))
     }
 }
 
-struct UnaryBwd<F>(PhantomData<F>);
+/// `g · F′(x)` elementwise, as [`Pass`] says (the gradient, or as the graph accumulates it).
+struct UnaryBwd<F>(Pass, PhantomData<F>);
 
 impl<F: UnaryFn> CustomOp2 for UnaryBwd<F> {
     fn name(&self) -> &'static str {
@@ -80,8 +166,17 @@ impl<F: UnaryFn> CustomOp2 for UnaryBwd<F> {
         if x.len() != g.len() {
             candle_core::bail!("{}: {} inputs, {} gradients", F::BWD_NAME, x.len(), g.len());
         }
-        Ok((CpuStorage::F32(zip_map(x, g, F::grad)), l1.shape().clone()))
+        Ok((CpuStorage::F32(pass::<F>(self.0, x, g)), l1.shape().clone()))
     }
+}
+
+/// `0 + F′(x) · (0 + g)` elementwise, not differentiable: `F`'s gradient as candle's graph
+/// accumulates it ([`Pass::GradAccumulated`]).
+pub(super) fn grad_accumulated<F: UnaryFn>(x: &Tensor, g: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2_no_bwd(
+        &g.contiguous()?,
+        &UnaryBwd::<F>(Pass::GradAccumulated, PhantomData),
+    )
 }
 
 /// `F` applied to every element of `x`, differentiable.

@@ -6,6 +6,13 @@
 //! training step at sequence 160, BENCHMARKS.md). A block of [`BLOCK`] rows loads each key
 //! row once for `BLOCK` rows, their partial scores held in registers.
 //!
+//! **A block's scores live chunk-major** ([`Blk`]: keys `8m..8m + 8` of all `R` rows, then
+//! the next 8 keys), so every loop over keys walks one pointer through the block and one
+//! through a key row, and nothing else: with each row a slice of its own, the loops held
+//! `2R` more pointers than the x86 registers and reloaded them from the stack on every
+//! step (BENCHMARKS.md, session 18). Products over the head dimension run two columns at
+//! a time, loading the block's probabilities once for both.
+//!
 //! **The same bits as one row at a time**: every output element is computed with the same
 //! f32 operations in the same order — a score from 0 adding the head dimensions in order,
 //! a dot product in 8 interleaved lanes summed in lane order, a key gradient adding the
@@ -14,41 +21,17 @@
 //! of one. A test runs every row as a block of one and compares every bit.
 
 use super::{padded, Dims, Head, LANES};
-use crate::model::ops::exp_poly;
+use crate::model::ops::lanes::{Lane, Lanes};
 
 /// Query rows per block.
 pub(super) const BLOCK: usize = 4;
 const _: () = assert!(LANES.is_multiple_of(BLOCK));
 
-/// Eight consecutive floats from `s`, as one vector load.
-#[inline(always)]
-fn lane(s: &[f32]) -> [f32; LANES] {
-    let mut a = [0.0; LANES];
-    a.copy_from_slice(&s[..LANES]);
-    a
-}
+/// A block's scores (or probabilities, or their gradients) over its `np` keys,
+/// chunk-major: entry `m·R + r` holds keys `8m..8m + 8` of the block's row `r`.
+type Blk = [Lane];
 
-/// A reduction over 8 interleaved lanes, then across them: the lanes are plain arrays, so
-/// the loop vectorises (a single running value would be one serial chain), and the order of
-/// operations, so the result, is the same on every vector unit.
-#[inline(always)]
-pub(super) fn lanes(x: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
-    let mut acc = [init; LANES];
-    let chunks = x.chunks_exact(LANES);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, &v) in acc.iter_mut().zip(c) {
-            *a = f(*a, v);
-        }
-    }
-    let mut r = acc.into_iter().fold(init, &f);
-    for &v in rest {
-        r = f(r, v);
-    }
-    r
-}
-
-/// `a · b` over 8 interleaved lanes (see [`lanes`]); `a` and `b` of one length.
+/// `a · b` over 8 interleaved lanes summed in lane order; `a` and `b` of one length.
 #[inline(always)]
 pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; LANES];
@@ -66,85 +49,160 @@ pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
     r
 }
 
-/// `out[r][..np] = Σ_c a[r][c] · m[c][..np]` for `R` rows `a` (`dh` each, contiguous) and
-/// a transposed matrix `m [dh][tp]`; `out` rows `tp` apart. Each sum starts at 0 and adds
-/// the head dimensions in order.
+/// Row `c` of a transposed `[dh][tp]` matrix as whole lanes.
 #[inline(always)]
-fn rows_times_t<const R: usize>(a: &[f32], m: &[f32], dm: &Dims, np: usize, out: &mut [f32]) {
-    let (tp, dh) = (dm.tp, dm.dh);
-    for j in (0..np).step_by(LANES) {
-        let mut acc = [[0.0f32; LANES]; R];
-        for c in 0..dh {
-            let mv = lane(&m[c * tp + j..]);
-            for (r, acc) in acc.iter_mut().enumerate() {
-                let s = a[r * dh + c];
-                for (o, &v) in acc.iter_mut().zip(&mv) {
-                    *o += s * v;
-                }
+fn key_lanes(m: &[f32], tp: usize, c: usize) -> &[Lane] {
+    m[c * tp..(c + 1) * tp].as_chunks::<LANES>().0
+}
+
+/// `out[r] = Σ_c a[c][r] · m[c][..]` for the block's `R` rows, `a` transposed (`[dh][R]`)
+/// and `m [dh][tp]`; `out` chunk-major over `out.len() / R` chunks. Each sum starts at 0
+/// and adds the head dimensions in order.
+#[inline(always)]
+fn rows_times_t<L: Lanes, const R: usize>(
+    l: L,
+    a: &[[f32; R]],
+    m: &[f32],
+    tp: usize,
+    out: &mut Blk,
+) {
+    for (j, outm) in out.chunks_exact_mut(R).enumerate() {
+        let mut acc = [l.splat(0.0); R];
+        for (row, ac) in m.chunks_exact(tp).zip(a) {
+            let Some(mv) = row.as_chunks::<LANES>().0.get(j) else {
+                return;
+            };
+            let mv = l.load(mv);
+            for (acc, &s) in acc.iter_mut().zip(ac) {
+                *acc = l.mul_acc(*acc, l.splat(s), mv);
             }
         }
-        for (r, acc) in acc.iter().enumerate() {
-            out[r * tp + j..r * tp + j + LANES].copy_from_slice(acc);
+        for (o, acc) in outm.iter_mut().zip(acc) {
+            *o = l.array(acc);
         }
     }
 }
 
-/// `R` dot products `p[r][..np] · k` ([`dot`]'s lanes and order), `p` rows `tp` apart.
+/// Dot products of the block's rows with key rows `c` and `c + 1` of `k [dh][tp]`
+/// ([`dot`]'s lanes and order for each), over the block's chunks.
 #[inline(always)]
-fn dots<const R: usize>(p: &[f32], tp: usize, k: &[f32]) -> [f32; R] {
-    let mut acc = [[0.0f32; LANES]; R];
-    for j in (0..k.len()).step_by(LANES) {
-        let kv = lane(&k[j..]);
-        for (r, acc) in acc.iter_mut().enumerate() {
-            let pv = lane(&p[r * tp + j..]);
-            for ((s, &u), &v) in acc.iter_mut().zip(&pv).zip(&kv) {
-                *s += u * v;
-            }
+fn dots2<L: Lanes, const R: usize>(l: L, p: &Blk, k: &[f32], tp: usize, c: usize) -> [[f32; R]; 2] {
+    let (k0, k1) = (key_lanes(k, tp, c), key_lanes(k, tp, c + 1));
+    let mut acc = [[l.splat(0.0); R]; 2];
+    for ((pm, a), b) in p.chunks_exact(R).zip(k0).zip(k1) {
+        let (a, b) = (l.load(a), l.load(b));
+        for (r, pv) in pm.iter().enumerate() {
+            let pv = l.load(pv);
+            acc[0][r] = l.mul_acc(acc[0][r], pv, a);
+            acc[1][r] = l.mul_acc(acc[1][r], pv, b);
         }
     }
-    acc.map(|a| a.into_iter().sum::<f32>())
+    acc.map(|rows| rows.map(|a| l.array(a).into_iter().sum::<f32>()))
 }
 
-/// `y += Σ_r coef[r] · x[r][..y.len()]`, the rows added in order, `x` rows `tp` apart.
+/// One column's [`dots2`] (an odd head width's last column).
 #[inline(always)]
-fn axpy_rows<const R: usize>(y: &mut [f32], coef: [f32; R], x: &[f32], tp: usize) {
-    for j in (0..y.len()).step_by(LANES) {
-        let mut yv = lane(&y[j..]);
-        for (r, &a) in coef.iter().enumerate() {
-            let xv = lane(&x[r * tp + j..]);
-            for (o, &v) in yv.iter_mut().zip(&xv) {
-                *o += a * v;
-            }
+fn dots1<L: Lanes, const R: usize>(l: L, p: &Blk, k: &[f32], tp: usize, c: usize) -> [f32; R] {
+    let mut acc = [l.splat(0.0); R];
+    for (pm, a) in p.chunks_exact(R).zip(key_lanes(k, tp, c)) {
+        let a = l.load(a);
+        for (acc, pv) in acc.iter_mut().zip(pm) {
+            *acc = l.mul_acc(*acc, l.load(pv), a);
         }
-        y[j..j + LANES].copy_from_slice(&yv);
+    }
+    acc.map(|a| l.array(a).into_iter().sum::<f32>())
+}
+
+/// `y[c] += Σ_r coef[r] · x[r]` over the block's chunks of key row `c` of `y [dh][tp]`,
+/// the rows added in order.
+#[inline(always)]
+fn axpy_rows<L: Lanes, const R: usize>(
+    l: L,
+    y: &mut [f32],
+    tp: usize,
+    c: usize,
+    coef: [f32; R],
+    x: &Blk,
+) {
+    let yc = y[c * tp..(c + 1) * tp].as_chunks_mut::<LANES>().0;
+    let coef = coef.map(|a| l.splat(a));
+    for (yv, xm) in yc.iter_mut().zip(x.chunks_exact(R)) {
+        let mut acc = l.load(yv);
+        for (&a, xv) in coef.iter().zip(xm) {
+            acc = l.mul_acc(acc, a, l.load(xv));
+        }
+        *yv = l.array(acc);
     }
 }
 
-/// `p[..np]` (scores of keys `j < n`) ← their softmax at `scale`, exactly 0 from key `n` on
-/// (so the padding adds nothing wherever `p` multiplies).
+/// Row `r` of the block ← its softmax at `scale` over keys `j < n`, exactly 0 from key `n`
+/// on (so the padding adds nothing wherever it multiplies). The order of [`lanes`] on the
+/// row's first `n` keys (max) and on all its keys (sum).
 #[inline(always)]
-fn softmax_row(p: &mut [f32], n: usize, scale: f32) {
-    let m = lanes(&p[..n], f32::NEG_INFINITY, f32::max);
-    // Exponentials in a loop of their own (no running sum in it), so it vectorises.
-    for s in p.iter_mut() {
-        *s = exp_poly((*s - m) * scale);
+fn softmax_row<L: Lanes, const R: usize>(l: L, p: &mut Blk, r: usize, n: usize, scale: f32) {
+    let (full, rest) = (n / LANES, n % LANES);
+    let mut acc = l.splat(f32::NEG_INFINITY);
+    for pm in p.chunks_exact(R).take(full) {
+        acc = l.max(acc, l.load(&pm[r]));
     }
-    p[n..].fill(0.0);
-    let inv = 1.0 / lanes(p, 0.0, |a, b| a + b);
-    p.iter_mut().for_each(|s| *s *= inv);
+    let mut m = l.array(acc).into_iter().fold(f32::NEG_INFINITY, f32::max);
+    if rest > 0 {
+        if let Some(pm) = p.chunks_exact(R).nth(full) {
+            m = pm[r][..rest].iter().fold(m, |a, &v| a.max(v));
+        }
+    }
+    let (mv, sv) = (l.splat(m), l.splat(scale));
+    let mut sum = l.splat(0.0);
+    for (j, pm) in p.chunks_exact_mut(R).enumerate() {
+        // Exponentials of every key, then the causal mask: keys from `n` on are 0.
+        let mut e = l.array(l.exp(l.mul(l.sub(l.load(&pm[r]), mv), sv)));
+        if (j + 1) * LANES > n {
+            e.iter_mut()
+                .skip(n.saturating_sub(j * LANES))
+                .for_each(|v| *v = 0.0);
+        }
+        pm[r] = e;
+        sum = l.add(sum, l.load(&e));
+    }
+    let inv = l.splat(1.0 / l.array(sum).into_iter().fold(0.0, |a, b| a + b));
+    for pm in p.chunks_exact_mut(R) {
+        pm[r] = l.array(l.mul(l.load(&pm[r]), inv));
+    }
 }
 
-/// Rows `i0..i0 + R` of `p` (`tp` apart) ← the softmax over keys `j ≤ i` of `scale · q_i ·
-/// k_j`. Returns the rows' shared padded key count.
+/// The block's `R` query rows from `i0` ← the softmax over keys `j ≤ i` of `scale · q_i ·
+/// k_j`, chunk-major into `p`, with `qt` the rows' q transposed. Returns the block's padded
+/// key count.
 #[inline(always)]
-fn probs<const R: usize>(hd: &Head, dm: &Dims, i0: usize, p: &mut [f32]) -> usize {
+fn probs<L: Lanes, const R: usize>(
+    l: L,
+    hd: &Head,
+    dm: &Dims,
+    i0: usize,
+    qt: &mut [f32],
+    p: &mut [Lane],
+) -> usize {
     let np = padded(i0 + R);
     debug_assert!(R == 1 || (i0.is_multiple_of(R) && padded(i0 + 1) == np));
-    rows_times_t::<R>(&hd.q[i0 * dm.dh..(i0 + R) * dm.dh], &hd.kt, dm, np, p);
+    let qt = transpose_rows::<R>(&hd.q[i0 * dm.dh..(i0 + R) * dm.dh], dm.dh, qt);
+    let p = &mut p[..np / LANES * R];
+    rows_times_t::<L, R>(l, qt, &hd.kt, dm.tp, p);
     for r in 0..R {
-        softmax_row(&mut p[r * dm.tp..r * dm.tp + np], i0 + r + 1, dm.scale);
+        softmax_row::<L, R>(l, p, r, i0 + r + 1, dm.scale);
     }
     np
+}
+
+/// `R` rows of `dh` floats transposed into `[dh][R]` in `out`.
+#[inline(always)]
+fn transpose_rows<'a, const R: usize>(a: &[f32], dh: usize, out: &'a mut [f32]) -> &'a [[f32; R]] {
+    let at = out[..dh * R].as_chunks_mut::<R>().0;
+    for (c, col) in at.iter_mut().enumerate() {
+        for (r, v) in col.iter_mut().enumerate() {
+            *v = a[r * dh + c];
+        }
+    }
+    at
 }
 
 /// The rows of `0..t` that run in [`BLOCK`]-row blocks (the rest run as blocks of one);
@@ -158,49 +216,69 @@ fn whole_blocks(t: usize, blocked: bool) -> usize {
     }
 }
 
+/// A head's forward scratch: the block's probabilities and its q transposed.
+struct FwdScratch {
+    p: Vec<Lane>,
+    qt: Vec<f32>,
+}
+
 /// Forward of rows `i0..i0 + R` of head `h`: `y [T, d]`.
 #[inline(always)]
-fn forward_rows<const R: usize>(
+fn forward_rows<L: Lanes, const R: usize>(
+    l: L,
     hd: &Head,
     dm: &Dims,
     h: usize,
     i0: usize,
-    p: &mut [f32],
+    s: &mut FwdScratch,
     y: &mut [f32],
 ) {
-    let (d, dh) = (dm.d, dm.dh);
-    let np = probs::<R>(hd, dm, i0, p);
-    for c in 0..dh {
-        let o = dots::<R>(p, dm.tp, Head::key_row(&hd.vt, dm.tp, c, np));
+    let (d, dh, tp) = (dm.d, dm.dh, dm.tp);
+    let np = probs::<L, R>(l, hd, dm, i0, &mut s.qt, &mut s.p);
+    let p = &s.p[..np / LANES * R];
+    let mut put = |c: usize, o: [f32; R]| {
         for (r, &v) in o.iter().enumerate() {
             y[(i0 + r) * d + h * dh + c] = v;
         }
+    };
+    for c in (0..dh - dh % 2).step_by(2) {
+        let [a, b] = dots2::<L, R>(l, p, &hd.vt, tp, c);
+        put(c, a);
+        put(c + 1, b);
+    }
+    if dh % 2 == 1 {
+        put(dh - 1, dots1::<L, R>(l, p, &hd.vt, tp, dh - 1));
     }
 }
 
 /// Forward for one batch element: `x [T, 3d]` → `y [T, d]`.
 #[inline(always)]
-pub(super) fn forward_one(x: &[f32], y: &mut [f32], dm: &Dims, blocked: bool) {
+pub(super) fn forward_one<L: Lanes>(l: L, x: &[f32], y: &mut [f32], dm: &Dims, blocked: bool) {
     let mut hd = Head::new(dm);
-    let mut p = vec![0.0f32; BLOCK * dm.tp];
+    let mut s = FwdScratch {
+        p: vec![[0.0; LANES]; dm.tp / LANES * BLOCK],
+        qt: vec![0.0; dm.dh * BLOCK],
+    };
     for h in 0..dm.heads {
         hd.load(x, dm, h);
         let whole = whole_blocks(dm.t, blocked);
         for i in (0..whole).step_by(BLOCK) {
-            forward_rows::<BLOCK>(&hd, dm, h, i, &mut p, y);
+            forward_rows::<L, BLOCK>(l, &hd, dm, h, i, &mut s, y);
         }
         for i in whole..dm.t {
-            forward_rows::<1>(&hd, dm, h, i, &mut p, y);
+            forward_rows::<L, 1>(l, &hd, dm, h, i, &mut s, y);
         }
     }
 }
 
-/// A head's backward scratch: probabilities and score gradients of a block (rows `tp`
-/// apart), the block's upstream gradients `[R][dh]`, dq `[T][dh]`, dkᵀ and dvᵀ `[dh][tp]`.
+/// A head's backward scratch: probabilities and score gradients of a block (chunk-major),
+/// the block's q and upstream gradients transposed (`[dh][R]`), dq `[T][dh]`, dkᵀ and dvᵀ
+/// `[dh][tp]`.
 struct Grads {
-    p: Vec<f32>,
-    ds: Vec<f32>,
-    gb: Vec<f32>,
+    p: Vec<Lane>,
+    ds: Vec<Lane>,
+    qt: Vec<f32>,
+    gt: Vec<f32>,
     dq: Vec<f32>,
     dkt: Vec<f32>,
     dvt: Vec<f32>,
@@ -208,7 +286,8 @@ struct Grads {
 
 /// Backward of rows `i0..i0 + R` of head `h`: dq rows, and their terms of dk and dv.
 #[inline(always)]
-fn backward_rows<const R: usize>(
+fn backward_rows<L: Lanes, const R: usize>(
+    l: L,
     hd: &Head,
     dm: &Dims,
     h: usize,
@@ -218,39 +297,73 @@ fn backward_rows<const R: usize>(
 ) {
     let (y, g) = yg;
     let (tp, d, dh) = (dm.tp, dm.d, dm.dh);
-    let np = probs::<R>(hd, dm, i0, &mut s.p);
+    let np = probs::<L, R>(l, hd, dm, i0, &mut s.qt, &mut s.p);
+    let n = np / LANES * R;
     let mut gy = [0.0f32; R];
+    let rows = (i0 * d + h * dh)..((i0 + R - 1) * d + (h + 1) * dh);
+    let gb = &g[rows.clone()];
     for (r, gy) in gy.iter_mut().enumerate() {
-        let row = (i0 + r) * d + h * dh..(i0 + r) * d + (h + 1) * dh;
+        let row = r * d..r * d + dh;
         // Σ_j p_ij · dp_ij = g_i · y_i (y_i = Σ_j p_ij v_j).
-        *gy = dot(&g[row.clone()], &y[row.clone()]);
-        s.gb[r * dh..(r + 1) * dh].copy_from_slice(&g[row]);
-    }
-    rows_times_t::<R>(&s.gb[..R * dh], &hd.vt, dm, np, &mut s.ds);
-    for (r, &gy) in gy.iter().enumerate() {
-        let (ds, p) = (&mut s.ds[r * tp..r * tp + np], &s.p[r * tp..r * tp + np]);
-        for (v, &pj) in ds.iter_mut().zip(p) {
-            *v = pj * (*v - gy) * dm.scale;
-        }
-    }
-    for c in 0..dh {
-        let o = dots::<R>(&s.ds, tp, Head::key_row(&hd.kt, tp, c, np));
-        for (r, &v) in o.iter().enumerate() {
-            s.dq[(i0 + r) * dh + c] = v;
-        }
-        let (gc, qc) = (
-            std::array::from_fn(|r| s.gb[r * dh + c]),
-            std::array::from_fn(|r| hd.q[(i0 + r) * dh + c]),
+        *gy = dot(
+            &gb[row.clone()],
+            &y[rows.start + row.start..rows.start + row.end],
         );
-        axpy_rows::<R>(&mut s.dvt[c * tp..c * tp + np], gc, &s.p, tp);
-        axpy_rows::<R>(&mut s.dkt[c * tp..c * tp + np], qc, &s.ds, tp);
     }
+    let gt = transpose_strided::<R>(gb, d, dh, &mut s.gt);
+    let ds = &mut s.ds[..n];
+    rows_times_t::<L, R>(l, gt, &hd.vt, tp, ds);
+    let (gy, sc) = (gy.map(|v| l.splat(v)), l.splat(dm.scale));
+    for (dm_, pm) in ds.chunks_exact_mut(R).zip(s.p[..n].chunks_exact(R)) {
+        for ((dr, pr), &gy) in dm_.iter_mut().zip(pm).zip(&gy) {
+            // p · (dp − g·y) · scale, in that order.
+            *dr = l.array(l.mul(l.mul(l.load(pr), l.sub(l.load(dr), gy)), sc));
+        }
+    }
+    let (ds, p) = (&s.ds[..n], &s.p[..n]);
+    let qt = s.qt[..dh * R].as_chunks::<R>().0;
+    for c in (0..dh - dh % 2).step_by(2) {
+        let o = dots2::<L, R>(l, ds, &hd.kt, tp, c);
+        for (k, o) in o.iter().enumerate() {
+            for (r, &v) in o.iter().enumerate() {
+                s.dq[(i0 + r) * dh + c + k] = v;
+            }
+        }
+    }
+    if dh % 2 == 1 {
+        let o = dots1::<L, R>(l, ds, &hd.kt, tp, dh - 1);
+        for (r, &v) in o.iter().enumerate() {
+            s.dq[(i0 + r) * dh + dh - 1] = v;
+        }
+    }
+    for (c, (gc, qc)) in gt.iter().zip(qt).enumerate() {
+        axpy_rows::<L, R>(l, &mut s.dvt, tp, c, *gc, p);
+        axpy_rows::<L, R>(l, &mut s.dkt, tp, c, *qc, ds);
+    }
+}
+
+/// `R` rows of `dh` floats, `stride` apart in `a`, transposed into `[dh][R]` in `out`.
+#[inline(always)]
+fn transpose_strided<'a, const R: usize>(
+    a: &[f32],
+    stride: usize,
+    dh: usize,
+    out: &'a mut [f32],
+) -> &'a [[f32; R]] {
+    let at = out[..dh * R].as_chunks_mut::<R>().0;
+    for (c, col) in at.iter_mut().enumerate() {
+        for (r, v) in col.iter_mut().enumerate() {
+            *v = a[r * stride + c];
+        }
+    }
+    at
 }
 
 /// Backward for one batch element: `dx [T, 3d]` from the input `x`, the output `y` and its
 /// gradient `g` (both `[T, d]`). dq row by row; dk and dv accumulate transposed, along keys.
 #[inline(always)]
-pub(super) fn backward_one(
+pub(super) fn backward_one<L: Lanes>(
+    l: L,
     x: &[f32],
     y: &[f32],
     g: &[f32],
@@ -261,9 +374,10 @@ pub(super) fn backward_one(
     let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
     let mut hd = Head::new(dm);
     let mut s = Grads {
-        p: vec![0.0; BLOCK * tp],
-        ds: vec![0.0; BLOCK * tp],
-        gb: vec![0.0; BLOCK * dh],
+        p: vec![[0.0; LANES]; tp / LANES * BLOCK],
+        ds: vec![[0.0; LANES]; tp / LANES * BLOCK],
+        qt: vec![0.0; BLOCK * dh],
+        gt: vec![0.0; BLOCK * dh],
         dq: vec![0.0; t * dh],
         dkt: vec![0.0; tp * dh],
         dvt: vec![0.0; tp * dh],
@@ -274,10 +388,10 @@ pub(super) fn backward_one(
         s.dvt.fill(0.0);
         let whole = whole_blocks(t, blocked);
         for i in (0..whole).step_by(BLOCK) {
-            backward_rows::<BLOCK>(&hd, dm, h, i, (y, g), &mut s);
+            backward_rows::<L, BLOCK>(l, &hd, dm, h, i, (y, g), &mut s);
         }
         for i in whole..t {
-            backward_rows::<1>(&hd, dm, h, i, (y, g), &mut s);
+            backward_rows::<L, 1>(l, &hd, dm, h, i, (y, g), &mut s);
         }
         for i in 0..t {
             let tok = &mut dx[i * 3 * d..(i + 1) * 3 * d];

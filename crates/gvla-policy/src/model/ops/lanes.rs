@@ -1,0 +1,193 @@
+//! The 8-lane vector the fused ops' loops (attention, the libm-free GELU) are written in,
+//! behind one trait with two implementations: AVX2 registers (`pulp`'s `V3` token, where
+//! the CPU has them) and plain arrays (every other machine).
+//!
+//! Why explicit vectors: written over `[f32; 8]` arrays and left to the compiler, the
+//! attention's loops were vectorised along the wrong axis where a loop over whole lanes
+//! looked countable — eight scalar loads gathered into each vector — and the GELU's ran
+//! at SSE2 width (BENCHMARKS.md, session 18).
+//! Both implementations compute each lane with the same f32 operations as the scalar code
+//! (`exp` is [`exp_poly`] lane by lane), so which one runs changes no bit of a result, for
+//! any input without NaN (AVX2's `max` and `min` return their second operand at a NaN).
+
+use crate::model::ops::exp_poly;
+
+/// Eight floats of one row.
+pub(crate) type Lane = [f32; 8];
+
+/// The vector operations of the attention kernels.
+pub(crate) trait Lanes: Copy {
+    type V: Copy;
+    fn splat(self, x: f32) -> Self::V;
+    fn load(self, a: &Lane) -> Self::V;
+    fn array(self, v: Self::V) -> Lane;
+    fn add(self, a: Self::V, b: Self::V) -> Self::V;
+    fn sub(self, a: Self::V, b: Self::V) -> Self::V;
+    fn mul(self, a: Self::V, b: Self::V) -> Self::V;
+    fn max(self, a: Self::V, b: Self::V) -> Self::V;
+    fn div(self, a: Self::V, b: Self::V) -> Self::V;
+    /// [`exp_poly`] of every lane.
+    fn exp(self, x: Self::V) -> Self::V;
+
+    /// `acc + a · b`, the multiply rounded before the add (no fused multiply-add, so the
+    /// bits equal the scalar `acc += a * b`).
+    #[inline(always)]
+    fn mul_acc(self, acc: Self::V, a: Self::V, b: Self::V) -> Self::V {
+        self.add(acc, self.mul(a, b))
+    }
+}
+
+/// Plain arrays: the loops as scalar code, for machines without AVX2.
+#[derive(Clone, Copy)]
+pub(crate) struct Portable;
+
+impl Lanes for Portable {
+    type V = Lane;
+    #[inline(always)]
+    fn splat(self, x: f32) -> Lane {
+        [x; 8]
+    }
+    #[inline(always)]
+    fn load(self, a: &Lane) -> Lane {
+        *a
+    }
+    #[inline(always)]
+    fn array(self, v: Lane) -> Lane {
+        v
+    }
+    #[inline(always)]
+    fn add(self, a: Lane, b: Lane) -> Lane {
+        std::array::from_fn(|l| a[l] + b[l])
+    }
+    #[inline(always)]
+    fn sub(self, a: Lane, b: Lane) -> Lane {
+        std::array::from_fn(|l| a[l] - b[l])
+    }
+    #[inline(always)]
+    fn mul(self, a: Lane, b: Lane) -> Lane {
+        std::array::from_fn(|l| a[l] * b[l])
+    }
+    #[inline(always)]
+    fn max(self, a: Lane, b: Lane) -> Lane {
+        std::array::from_fn(|l| a[l].max(b[l]))
+    }
+    #[inline(always)]
+    fn div(self, a: Lane, b: Lane) -> Lane {
+        std::array::from_fn(|l| a[l] / b[l])
+    }
+    #[inline(always)]
+    fn exp(self, x: Lane) -> Lane {
+        x.map(exp_poly)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) use avx::Avx2;
+
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use super::{Lane, Lanes};
+    use pulp::x86::V3;
+    use pulp::{f32x8, i32x8};
+
+    /// AVX2 registers through `pulp`'s safe `V3` wrappers; the caller runs inside a function
+    /// compiled for AVX2 (the kernels' `pulp` dispatch), so every operation inlines.
+    #[derive(Clone, Copy)]
+    pub(crate) struct Avx2(pub V3);
+
+    impl Lanes for Avx2 {
+        type V = f32x8;
+        #[inline(always)]
+        fn splat(self, x: f32) -> f32x8 {
+            self.0.splat_f32x8(x)
+        }
+        #[inline(always)]
+        fn load(self, a: &Lane) -> f32x8 {
+            pulp::cast(*a)
+        }
+        #[inline(always)]
+        fn array(self, v: f32x8) -> Lane {
+            pulp::cast(v)
+        }
+        #[inline(always)]
+        fn add(self, a: f32x8, b: f32x8) -> f32x8 {
+            self.0.add_f32x8(a, b)
+        }
+        #[inline(always)]
+        fn sub(self, a: f32x8, b: f32x8) -> f32x8 {
+            self.0.sub_f32x8(a, b)
+        }
+        #[inline(always)]
+        fn mul(self, a: f32x8, b: f32x8) -> f32x8 {
+            self.0.mul_f32x8(a, b)
+        }
+        #[inline(always)]
+        fn max(self, a: f32x8, b: f32x8) -> f32x8 {
+            self.0.max_f32x8(a, b)
+        }
+        #[inline(always)]
+        fn div(self, a: f32x8, b: f32x8) -> f32x8 {
+            self.0.div_f32x8(a, b)
+        }
+        /// [`super::exp_poly`]'s operations in its order, on eight lanes.
+        #[inline(always)]
+        fn exp(self, x: f32x8) -> f32x8 {
+            let s = self.0;
+            let c = |v: f32| s.splat_f32x8(v);
+            let x = s.min_f32x8(s.max_f32x8(x, c(-87.0)), c(88.0));
+            const SHIFT: f32 = 12_582_912.0;
+            let n = s.sub_f32x8(
+                s.add_f32x8(s.mul_f32x8(x, c(std::f32::consts::LOG2_E)), c(SHIFT)),
+                c(SHIFT),
+            );
+            let r = s.sub_f32x8(
+                s.sub_f32x8(x, s.mul_f32x8(n, c(0.693_359_4))),
+                s.mul_f32x8(n, c(-2.121_944_4e-4)),
+            );
+            let step = |p: f32x8, k: f32| s.add_f32x8(s.mul_f32x8(p, r), c(k));
+            let p = step(c(1.987_569_1e-4), 1.398_199_9e-3);
+            let p = step(p, 8.333_452e-3);
+            let p = step(p, 4.166_579_6e-2);
+            let p = step(p, 1.666_666_5e-1);
+            let p = step(p, 0.5);
+            let e = s.add_f32x8(s.add_f32x8(s.mul_f32x8(s.mul_f32x8(p, r), r), r), c(1.0));
+            let bits: i32x8 = s.shl_const_i32x8::<23>(
+                s.wrapping_add_i32x8(s.convert_f32x8_to_i32x8(n), s.splat_i32x8(127)),
+            );
+            s.mul_f32x8(e, pulp::cast(bits))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every lane operation gives the portable version's bits, `exp` across its range.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_lanes_give_the_bits_of_the_portable_ones() {
+        let Some(v3) = pulp::x86::V3::try_new() else {
+            return;
+        };
+        let (a, p) = (Avx2(v3), Portable);
+        let xs: Vec<f32> = (-1000..1000).map(|i| i as f32 * 0.11 + 0.003).collect();
+        for w in xs.chunks_exact(16) {
+            let (x, y): (Lane, Lane) = (
+                std::array::from_fn(|l| w[l]),
+                std::array::from_fn(|l| w[8 + l] * 0.37),
+            );
+            let bits = |v: Lane| v.map(f32::to_bits);
+            let (ax, ay, px, py) = (a.load(&x), a.load(&y), p.load(&x), p.load(&y));
+            assert_eq!(bits(a.array(a.exp(ax))), bits(p.exp(px)));
+            assert_eq!(
+                bits(a.array(a.mul_acc(ax, ay, ax))),
+                bits(p.mul_acc(px, py, px))
+            );
+            assert_eq!(bits(a.array(a.sub(ax, ay))), bits(p.sub(px, py)));
+            assert_eq!(bits(a.array(a.max(ax, ay))), bits(p.max(px, py)));
+            assert_eq!(bits(a.array(a.div(ax, ay))), bits(p.div(px, py)));
+            assert_eq!(bits(a.array(a.splat(w[3]))), bits(p.splat(w[3])));
+        }
+    }
+}
