@@ -6,12 +6,15 @@
 //! training step at sequence 160, BENCHMARKS.md). A block of [`BLOCK`] rows loads each key
 //! row once for `BLOCK` rows, their partial scores held in registers.
 //!
-//! **A block's scores live chunk-major** ([`Blk`]: keys `8m..8m + 8` of all `R` rows, then
-//! the next 8 keys), so every loop over keys walks one pointer through the block and one
-//! through a key row, and nothing else: with each row a slice of its own, the loops held
-//! `2R` more pointers than the x86 registers and reloaded them from the stack on every
-//! step (BENCHMARKS.md, session 18). Products over the head dimension run two columns at
-//! a time, loading the block's probabilities once for both.
+//! **Explicit vectors** (`ops::lanes`): written over `[f32; 8]` arrays and left to LLVM,
+//! these loops reloaded their slice pointers from the stack on every step and, where a loop
+//! over whole lanes looked countable, were vectorised across its iterations — eight scalar
+//! loads gathered into each vector (BENCHMARKS.md, session 18: 1.25–1.3× the training step
+//! at sequence 160 together with the other changes there). A block's scores live
+//! chunk-major ([`Blk`]: keys `8m..8m + 8` of all `R` rows, then the next 8 keys), so a loop
+//! over keys walks one pointer through the block and one through a key row; products over
+//! the head dimension run two columns at a time, loading the block's probabilities once for
+//! both.
 //!
 //! **The same bits as one row at a time**: every output element is computed with the same
 //! f32 operations in the same order — a score from 0 adding the head dimensions in order,
