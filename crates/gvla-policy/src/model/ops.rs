@@ -194,15 +194,6 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 /// (BENCHMARKS.md, session 14). Here the weight gradient is one `B·T`-deep product. A 2-D
 /// input takes the same single matmul as `Linear` did.
 pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
-    // A 2-D input needs no reshape: each reshape is a graph node whose backward costs a
-    // zero-filled buffer and an add (`causal_attention` says why that matters).
-    if let [_, last] = x.dims() {
-        let (out, inner) = w.dims2()?;
-        if *last != inner {
-            candle_core::bail!("linear: input width {last}, weight [{out}, {inner}]");
-        }
-        return x.matmul(&w.t()?);
-    }
     let dims = x.dims();
     let (out, inner) = w.dims2()?;
     let Some((&last, lead)) = dims.split_last() else {
@@ -210,6 +201,11 @@ pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     };
     if last != inner {
         candle_core::bail!("linear: input width {last}, weight [{out}, {inner}]");
+    }
+    if lead.len() == 1 {
+        // A 2-D input needs no reshape: each reshape is a graph node whose backward costs a
+        // zero-filled buffer and an add (`causal_attention` says why that matters).
+        return x.matmul(&w.t()?);
     }
     let rows = lead.iter().product::<usize>();
     let y = x.reshape((rows, inner))?.matmul(&w.t()?)?;

@@ -15,7 +15,7 @@ use crate::model::ops::exp_poly;
 /// Eight floats of one row.
 pub(crate) type Lane = [f32; 8];
 
-/// The vector operations of the attention kernels.
+/// The vector operations of the fused ops' loops.
 pub(crate) trait Lanes: Copy {
     type V: Copy;
     fn splat(self, x: f32) -> Self::V;
