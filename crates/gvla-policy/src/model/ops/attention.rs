@@ -480,6 +480,43 @@ mod golden {
         }
     }
 
+    /// The kernels on plain arrays (what a CPU without AVX2 runs) give the same bits as
+    /// the op (AVX2 registers on this CI's machines) and the golden hashes, at the ragged
+    /// shape.
+    #[test]
+    fn portable_kernels_give_the_golden_bits() {
+        let (b, t, d, heads) = SHAPES[1];
+        let (x, g) = (lcg(b * t * 3 * d, 1), lcg(b * t * d, 2));
+        let dm = Dims::of(&Layout::contiguous((b * t, 3 * d)), heads, t, "test").unwrap();
+        let (tx, ty) = dm.per_batch();
+        let (mut y, mut dx) = (vec![0f32; b * ty], vec![0f32; b * tx]);
+        for bi in 0..b {
+            let (xs, ys) = (bi * tx..(bi + 1) * tx, bi * ty..(bi + 1) * ty);
+            forward_one(
+                lanes::Portable,
+                &x[xs.clone()],
+                &mut y[ys.clone()],
+                &dm,
+                true,
+            );
+            let (yb, gb) = (&y[ys.clone()], &g[ys]);
+            backward_one(
+                lanes::Portable,
+                &x[xs.clone()],
+                yb,
+                gb,
+                &mut dx[xs],
+                &dm,
+                true,
+            );
+        }
+        let dev = Device::Cpu;
+        let y = Tensor::from_vec(y, b * ty, &dev).unwrap();
+        let dx = Tensor::from_vec(dx, b * tx, &dev).unwrap();
+        assert_eq!((bit_hash(&y), bit_hash(&dx)), GOLDEN[1]);
+        assert_eq!(hashes(b, t, d, heads), GOLDEN[1]);
+    }
+
     /// Prints the hashes (how `GOLDEN` was recorded).
     #[test]
     #[ignore]
