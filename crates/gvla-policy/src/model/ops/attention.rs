@@ -19,12 +19,11 @@
 //! by float rounding only (tests below: forward, and gradients of q, k and v).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
-use pulp::{Simd, WithSimd};
 
 use super::{contiguous_f32, map_rows};
 
 mod kernel;
-use super::lanes;
+use super::lanes::{self, Lanes, LanesFn};
 use kernel::{backward_one, forward_one};
 
 /// Causal self-attention over the rows of `qkv [B·T, 3·d]` (sequences of `seq` tokens
@@ -137,9 +136,7 @@ impl Head {
     }
 }
 
-/// [`forward_one`] as a `pulp` kernel: `with_simd` is inlined into a function compiled for
-/// the detected vector unit, and with it every `#[inline(always)]` loop below (a closure
-/// passed to `dispatch` is not inlined, and its loops stay at the baseline's SSE2).
+/// [`forward_one`] as a [`lanes::LanesFn`].
 struct Forward<'a> {
     x: &'a [f32],
     y: &'a mut [f32],
@@ -147,20 +144,16 @@ struct Forward<'a> {
     blocked: bool,
 }
 
-impl WithSimd for Forward<'_> {
+impl LanesFn for Forward<'_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _simd: S) {
-        #[cfg(target_arch = "x86_64")]
-        if let Some(v3) = pulp::x86::V3::try_new() {
-            return forward_one(lanes::Avx2(v3), self.x, self.y, &self.dm, self.blocked);
-        }
-        forward_one(lanes::Portable, self.x, self.y, &self.dm, self.blocked);
+    fn run<L: Lanes>(self, l: L) {
+        forward_one(l, self.x, self.y, &self.dm, self.blocked);
     }
 }
 
-/// [`backward_one`] as a `pulp` kernel (see [`Forward`]).
+/// [`backward_one`] as a [`lanes::LanesFn`].
 struct Backward<'a> {
     x: &'a [f32],
     y: &'a [f32],
@@ -170,17 +163,12 @@ struct Backward<'a> {
     blocked: bool,
 }
 
-impl WithSimd for Backward<'_> {
+impl LanesFn for Backward<'_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _simd: S) {
-        let (x, y, g, dm) = (self.x, self.y, self.g, &self.dm);
-        #[cfg(target_arch = "x86_64")]
-        if let Some(v3) = pulp::x86::V3::try_new() {
-            return backward_one(lanes::Avx2(v3), x, y, g, self.dx, dm, self.blocked);
-        }
-        backward_one(lanes::Portable, x, y, g, self.dx, dm, self.blocked);
+    fn run<L: Lanes>(self, l: L) {
+        backward_one(l, self.x, self.y, self.g, self.dx, &self.dm, self.blocked);
     }
 }
 
@@ -196,12 +184,15 @@ impl CustomOp1 for CausalAttention {
         let mut y = vec![0f32; dm.b * ty];
         let arch = pulp::Arch::new();
         map_rows(&mut y, ty.max(1), |bi, yb| {
-            arch.dispatch(Forward {
-                x: &x[bi * tx..(bi + 1) * tx],
-                y: yb,
-                dm,
-                blocked: self.blocked,
-            });
+            lanes::dispatch(
+                arch,
+                Forward {
+                    x: &x[bi * tx..(bi + 1) * tx],
+                    y: yb,
+                    dm,
+                    blocked: self.blocked,
+                },
+            );
         });
         Ok((CpuStorage::F32(y), Shape::from((dm.b * dm.t, dm.d))))
     }
@@ -253,14 +244,17 @@ impl CustomOp3 for CausalAttentionBwd {
         let arch = pulp::Arch::new();
         map_rows(&mut dx, tx.max(1), |bi, dxb| {
             let (xs, ys) = (bi * tx..(bi + 1) * tx, bi * ty..(bi + 1) * ty);
-            arch.dispatch(Backward {
-                x: &x[xs],
-                y: &y[ys.clone()],
-                g: &g[ys],
-                dx: dxb,
-                dm,
-                blocked: self.blocked,
-            });
+            lanes::dispatch(
+                arch,
+                Backward {
+                    x: &x[xs],
+                    y: &y[ys.clone()],
+                    g: &g[ys],
+                    dx: dxb,
+                    dm,
+                    blocked: self.blocked,
+                },
+            );
         });
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }

@@ -81,6 +81,37 @@ impl Lanes for Portable {
     }
 }
 
+/// A kernel written once over [`Lanes`]: [`dispatch`] runs it with the implementation the
+/// CPU has.
+pub(crate) trait LanesFn {
+    type Output;
+    /// The kernel; implementations mark it `#[inline(always)]`, so it is compiled inside the
+    /// function `pulp` compiled for the detected vector unit (a closure passed to pulp's
+    /// `dispatch` is not inlined, and its loops would stay at the baseline's SSE2).
+    fn run<L: Lanes>(self, l: L) -> Self::Output;
+}
+
+/// `pulp`'s runtime dispatch of a [`LanesFn`]: AVX2 registers where the CPU has them, plain
+/// arrays elsewhere. The one place that picks the implementation.
+pub(crate) fn dispatch<K: LanesFn>(arch: pulp::Arch, k: K) -> K::Output {
+    arch.dispatch(Dispatch(k))
+}
+
+struct Dispatch<K>(K);
+
+impl<K: LanesFn> pulp::WithSimd for Dispatch<K> {
+    type Output = K::Output;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> K::Output {
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            return self.0.run(Avx2(v3));
+        }
+        self.0.run(Portable)
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 pub(crate) use avx::Avx2;
 

@@ -10,7 +10,7 @@ use std::marker::PhantomData;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::lanes::{Lanes, Portable};
+use super::lanes::{dispatch, Lanes, LanesFn};
 use super::{contiguous_f32, PAR_MIN_ELEMS};
 
 /// Elements per parallel chunk (long enough for the vector loop, short enough to balance).
@@ -76,8 +76,7 @@ fn lanes_pass<F: UnaryFn, L: Lanes>(l: L, pass: Pass, o: &mut [f32], a: &[f32], 
     }
 }
 
-/// [`lanes_pass`] as a `pulp` kernel: compiled for the detected vector unit, AVX2
-/// registers where there are some.
+/// [`lanes_pass`] as a [`LanesFn`].
 struct LanesKernel<'a, F> {
     pass: Pass,
     o: &'a mut [f32],
@@ -86,17 +85,12 @@ struct LanesKernel<'a, F> {
     f: PhantomData<F>,
 }
 
-impl<F: UnaryFn> pulp::WithSimd for LanesKernel<'_, F> {
+impl<F: UnaryFn> LanesFn for LanesKernel<'_, F> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        #[cfg(target_arch = "x86_64")]
-        if let Some(v3) = pulp::x86::V3::try_new() {
-            let l = super::lanes::Avx2(v3);
-            return lanes_pass::<F, _>(l, self.pass, self.o, self.a, self.b);
-        }
-        lanes_pass::<F, _>(Portable, self.pass, self.o, self.a, self.b);
+    fn run<L: Lanes>(self, l: L) {
+        lanes_pass::<F, L>(l, self.pass, self.o, self.a, self.b);
     }
 }
 
@@ -106,13 +100,16 @@ pub(super) fn pass<F: UnaryFn>(pass: Pass, a: &[f32], b: &[f32]) -> Vec<f32> {
     let mut out = vec![0.0f32; a.len()];
     let arch = pulp::Arch::new();
     let run = |(o, (a, b)): (&mut [f32], (&[f32], &[f32]))| {
-        arch.dispatch(LanesKernel::<F> {
-            pass,
-            o,
-            a,
-            b,
-            f: PhantomData,
-        });
+        dispatch(
+            arch,
+            LanesKernel::<F> {
+                pass,
+                o,
+                a,
+                b,
+                f: PhantomData,
+            },
+        );
     };
     if a.len() >= PAR_MIN_ELEMS {
         out.par_chunks_mut(CHUNK)
