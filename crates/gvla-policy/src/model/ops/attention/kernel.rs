@@ -187,25 +187,13 @@ fn probs<L: Lanes, const R: usize>(
 ) -> usize {
     let np = padded(i0 + R);
     debug_assert!(R == 1 || (i0.is_multiple_of(R) && padded(i0 + 1) == np));
-    let qt = transpose_rows::<R>(&hd.q[i0 * dm.dh..(i0 + R) * dm.dh], dm.dh, qt);
+    let qt = transpose_rows::<R>(&hd.q[i0 * dm.dh..(i0 + R) * dm.dh], dm.dh, dm.dh, qt);
     let p = &mut p[..np / LANES * R];
     rows_times_t::<L, R>(l, qt, &hd.kt, dm.tp, p);
     for r in 0..R {
         softmax_row::<L, R>(l, p, r, i0 + r + 1, dm.scale);
     }
     np
-}
-
-/// `R` rows of `dh` floats transposed into `[dh][R]` in `out`.
-#[inline(always)]
-fn transpose_rows<'a, const R: usize>(a: &[f32], dh: usize, out: &'a mut [f32]) -> &'a [[f32; R]] {
-    let at = out[..dh * R].as_chunks_mut::<R>().0;
-    for (c, col) in at.iter_mut().enumerate() {
-        for (r, v) in col.iter_mut().enumerate() {
-            *v = a[r * dh + c];
-        }
-    }
-    at
 }
 
 /// The rows of `0..t` that run in [`BLOCK`]-row blocks (the rest run as blocks of one);
@@ -313,7 +301,7 @@ fn backward_rows<L: Lanes, const R: usize>(
             &y[rows.start + row.start..rows.start + row.end],
         );
     }
-    let gt = transpose_strided::<R>(gb, d, dh, &mut s.gt);
+    let gt = transpose_rows::<R>(gb, d, dh, &mut s.gt);
     let ds = &mut s.ds[..n];
     rows_times_t::<L, R>(l, gt, &hd.vt, tp, ds);
     let (gy, sc) = (gy.map(|v| l.splat(v)), l.splat(dm.scale));
@@ -347,7 +335,7 @@ fn backward_rows<L: Lanes, const R: usize>(
 
 /// `R` rows of `dh` floats, `stride` apart in `a`, transposed into `[dh][R]` in `out`.
 #[inline(always)]
-fn transpose_strided<'a, const R: usize>(
+fn transpose_rows<'a, const R: usize>(
     a: &[f32],
     stride: usize,
     dh: usize,
