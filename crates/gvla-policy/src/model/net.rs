@@ -303,7 +303,7 @@ impl MicroVlaNet {
             let qkv = blk.qkv.forward(&a_in)?;
             let y = self.composed_attention(&qkv, li, cache.as_deref_mut(), mask.as_ref())?;
             h = (h + blk.proj.forward(&y)?)?;
-            h = self.mlp_residual(&h, blk)?;
+            h = self.mlp_residual(&h, blk, false)?;
         }
         self.norm(&h, &self.ln_f)
     }
@@ -315,17 +315,26 @@ impl MicroVlaNet {
             let a_in = self.norm(&h, &blk.ln1)?;
             let y = causal_attention(&blk.qkv.forward(&a_in)?, t, self.cfg.n_heads)?;
             h = (h + blk.proj.forward(&y)?)?;
-            let m_in = self.norm(&h, &blk.ln2)?;
-            let (w1, w2) = (blk.fc.weight(), blk.fc_proj.weight());
-            h = (h + mlp(&m_in, w1, w2, self.cfg.fast_gelu)?)?;
+            h = self.mlp_residual(&h, blk, true)?;
         }
         self.norm(&h, &self.ln_f)
     }
 
-    /// `h + MLP(norm(h))`, the second half of a block.
-    fn mlp_residual(&self, h: &Tensor, blk: &Block) -> Result<Tensor> {
+    /// `h + MLP(norm(h))`, the second half of a block: on rows `[B·T, d]` as one op where
+    /// `fused` (`ops::mlp`, the composed ops' bits without their gradient buffers), from the
+    /// composed ops otherwise.
+    fn mlp_residual(&self, h: &Tensor, blk: &Block, fused: bool) -> Result<Tensor> {
         let m_in = self.norm(h, &blk.ln2)?;
-        let m = blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?;
+        let m = if fused {
+            mlp(
+                &m_in,
+                blk.fc.weight(),
+                blk.fc_proj.weight(),
+                self.cfg.fast_gelu,
+            )?
+        } else {
+            blk.fc_proj.forward(&self.act(&blk.fc.forward(&m_in)?)?)?
+        };
         h + m
     }
 
