@@ -248,6 +248,12 @@ pub(crate) mod tests {
         xc.broadcast_div(&(var + eps)?.sqrt()?)
     }
 
+    /// Every element's bits (the bit-for-bit tests of the fused ops and the row decoder).
+    pub(crate) fn bits(t: &Tensor) -> Vec<u32> {
+        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        v.iter().map(|f| f.to_bits()).collect()
+    }
+
     pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
@@ -310,13 +316,6 @@ pub(crate) mod tests {
         let x = Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
         let (yf, yc) = (gelu(x.as_tensor()).unwrap(), x.as_tensor().gelu().unwrap());
-        let bits = |t: &Tensor| -> Vec<u32> {
-            t.to_vec1::<f32>()
-                .unwrap()
-                .iter()
-                .map(|f| f.to_bits())
-                .collect()
-        };
         assert_eq!(bits(&yf), bits(&yc));
         let gf = (yf * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let gc = (yc * &w).unwrap().sum_all().unwrap().backward().unwrap();

@@ -69,15 +69,10 @@ impl MicroVlaNet {
 #[cfg(test)]
 mod tests {
     use crate::model::net::{KvCache, MicroVlaNet, ModelConfig};
-    use crate::model::ops::tests::max_abs_diff;
+    use crate::model::ops::tests::{bits, max_abs_diff};
     use crate::model::params::Params;
     use crate::train::config::TrainConfig;
     use candle_core::{Device, Tensor};
-
-    fn bits(t: &Tensor) -> Vec<u32> {
-        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-        v.iter().map(|x| x.to_bits()).collect()
-    }
 
     fn inputs(cfg: &ModelConfig, b: usize, seed: u64) -> (Tensor, Tensor, Tensor, Tensor) {
         let dev = &Device::Cpu;

@@ -1,14 +1,10 @@
 //! Tests of the row step on slices (`row_step.rs`) against the candle row path.
 
 use crate::model::net::{MicroVlaNet, ModelConfig, RowKv};
+use crate::model::ops::tests::bits;
 use crate::model::params::Params;
 use crate::train::config::TrainConfig;
 use candle_core::{Device, Tensor};
-
-fn bits(t: &Tensor) -> Vec<u32> {
-    let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-    v.iter().map(|x| x.to_bits()).collect()
-}
 
 /// The rows of `all` whose index is in `live`, in order.
 fn live_rows<'a>(all: &'a mut [RowKv], live: &[usize]) -> Vec<&'a mut RowKv> {

@@ -264,7 +264,7 @@ impl CustomOp3 for CausalAttentionBwd {
 mod tests {
     use super::*;
     use crate::model::net::{attend, causal_mask, split_heads};
-    use crate::model::ops::tests::max_abs_diff;
+    use crate::model::ops::tests::{bits, max_abs_diff};
     use candle_core::{Device, Var};
 
     /// The op on `qkv [B, T, 3d]` (reshaped to rows and back), as the composed ops take it.
@@ -366,10 +366,6 @@ mod tests {
                 let g = (&y * &w).unwrap().sum_all().unwrap().backward().unwrap();
                 (y, g.get(&qkv).unwrap().clone())
             };
-            let bits = |t: &Tensor| -> Vec<u32> {
-                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-                v.iter().map(|f| f.to_bits()).collect()
-            };
             let ((yb, gb), (y1, g1)) = (run(true), run(false));
             assert_eq!(bits(&yb), bits(&y1), "forward at {:?}", (b, t, d, heads));
             assert_eq!(bits(&gb), bits(&g1), "backward at {:?}", (b, t, d, heads));
@@ -434,12 +430,11 @@ mod golden {
             .collect()
     }
 
-    /// FNV-1a over a tensor's bits.
+    /// The workspace's FNV-1a (`gvla_core::fnv1a64`) of a tensor's bits, little-endian.
     fn bit_hash(t: &Tensor) -> u64 {
-        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-        v.iter().fold(0xcbf2_9ce4_8422_2325, |h, f| {
-            (h ^ u64::from(f.to_bits())).wrapping_mul(0x0100_0000_01b3)
-        })
+        let bits = crate::model::ops::tests::bits(t);
+        let bytes: Vec<u8> = bits.iter().flat_map(|b| b.to_le_bytes()).collect();
+        gvla_core::fnv1a64(&bytes, 0)
     }
 
     /// The output's and the input gradient's hashes at `(B, T, d, heads)`.
@@ -461,8 +456,9 @@ mod golden {
         [(2, 48, 96, 4), (3, 37, 40, 8), (1, 160, 128, 4)];
 
     /// Output and input-gradient bits equal those of the kernels before they were written
-    /// in `ops::lanes` (commit 43d2dc0's arrays left to the compiler; the hashes printed by
-    /// `print_hashes` there): the full preset's width, a ragged sequence with an odd head
+    /// in `ops::lanes` (43d2dc0's arrays left to the compiler; `print_hashes` run on that
+    /// kernel file; rehashed with the workspace's FNV-1a from the same, unchanged outputs
+    /// while the first hashes still held): the full preset's width, a ragged sequence with an odd head
     /// width, and the benchmark's long sequence. Trained weights, so every reported number,
     /// do not move with the rewrite.
     #[test]
@@ -522,8 +518,8 @@ mod golden {
     }
 
     const GOLDEN: [(u64, u64); 3] = [
-        (0x6b0a_08f7_76da_8d93, 0x6b0b_91b6_afc2_e09c),
-        (0xe6a0_5bad_e679_b62b, 0xb4f4_a788_e782_8e8c),
-        (0xe6b1_81c5_bcac_5a13, 0xe314_61fd_ffda_3801),
+        (0xc9b7_7fdd_6f97_8f34, 0x0fe9_544a_53f0_3364),
+        (0xa9b6_db2e_0dcf_a9e3, 0x653f_3b8c_55d1_af87),
+        (0xc90b_1919_b858_ddc4, 0x5ab3_cb86_463e_63ed),
     ];
 }

@@ -111,13 +111,9 @@ impl<F: UnaryFn> CustomOp3 for Mlp<F> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::ops::tests::bits;
     use crate::model::ops::{fast_gelu, gelu, linear};
     use candle_core::Var;
-
-    fn bits(t: &Tensor) -> Vec<u32> {
-        let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-        v.iter().map(|f| f.to_bits()).collect()
-    }
 
     /// Value and the gradients of x, W₁ and W₂ equal the composed ops' in every bit, for
     /// both GELUs (the graph's `0 + g` included), at a width off the vector lanes.
