@@ -11,6 +11,7 @@ use candle_nn::{Embedding, Module};
 use serde::{Deserialize, Serialize};
 
 mod prefill;
+mod row_attention;
 mod row_step;
 mod rows;
 pub use rows::RowKv;

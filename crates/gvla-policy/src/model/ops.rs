@@ -21,7 +21,7 @@ use rayon::prelude::*;
 mod attention;
 mod exp;
 mod fast_gelu;
-mod lanes;
+pub(crate) mod lanes;
 mod matvec;
 mod mlp;
 mod norm;
@@ -31,7 +31,7 @@ use exp::exp_poly;
 pub use fast_gelu::fast_gelu;
 pub(crate) use fast_gelu::fast_gelu_value;
 pub(crate) use matvec::rows_times;
-pub(crate) use norm::layer_norm_row;
+pub(crate) use norm::norm_rows;
 pub use norm::{layer_norm, layer_norm_gain};
 use unary::{unary, UnaryFn};
 

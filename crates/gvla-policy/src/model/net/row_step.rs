@@ -9,8 +9,8 @@
 //! the demo's two longest stages.
 //!
 //! **Same bits as the candle path.** Every step is the same f32 arithmetic in the same
-//! order: the layer norm's row code ([`layer_norm_row`]) then the gain, the configured
-//! GELU's element function, the same per-row attention (`rows::attend`), residual adds
+//! order: the layer norm's rows (`ops::norm_rows`, gain included), the configured
+//! GELU's element function, the same per-row attention (`row_attention::attend_in`), residual adds
 //! element by element, and the products as one FMA chain per output ([`rows_times`]),
 //! the order in which candle's gemm computes them at the padded row count. That last
 //! equality is a property of the gemm kernel on this CPU, not of the code here, so
@@ -18,11 +18,12 @@
 //! before the step is used; a network where any product differs keeps the candle path
 //! (and a test checks both paths give the same states and logits bit for bit).
 
-use super::rows::{agrees_with, attend, attention_scale, RowKv};
+use super::row_attention::attend_in;
+use super::rows::{agrees_with, attention_scale, RowKv};
 use super::MicroVlaNet;
-use crate::model::ops::{fast_gelu_value, gelu_value, layer_norm_row, rows_times, Linear};
+use crate::model::ops::lanes::{self, Lanes, LanesFn};
+use crate::model::ops::{fast_gelu_value, gelu_value, norm_rows, rows_times, Linear};
 use candle_core::{Result, Tensor};
-use pulp::{Simd, WithSimd};
 use rayon::prelude::*;
 
 /// One block's weights, products k-major (`[K, N]`).
@@ -190,14 +191,17 @@ impl RowWeights {
         let per = rows.len().div_ceil(rayon::current_num_threads()).max(4);
         let arch = pulp::Arch::new();
         let run = |out: &mut [f32], rows: &mut [&mut RowKv], x: &[f32], pos: &[u32]| {
-            arch.dispatch(Step {
-                w: self,
-                x,
-                pos,
-                rows,
-                per_row,
-                out,
-            });
+            lanes::dispatch(
+                arch,
+                Step {
+                    w: self,
+                    x,
+                    pos,
+                    rows,
+                    per_row,
+                    out,
+                },
+            );
         };
         if rows.len() <= per {
             // One chunk: no hop to the pool (a single call's step is tens of microseconds).
@@ -219,27 +223,29 @@ impl RowWeights {
         out
     }
 
-    /// `x ← layer_norm(x) · gain`, row by row, into `out`.
+    /// `out = layer_norm(x) · gain`, row by row (`ops::norm_rows`).
     #[inline(always)]
-    fn norm(&self, x: &[f32], gain: &[f32], out: &mut [f32]) {
-        for (xr, o) in x.chunks(self.d).zip(out.chunks_mut(self.d)) {
-            layer_norm_row(xr, self.eps, o);
-            for (v, &g) in o.iter_mut().zip(gain) {
-                *v *= g;
-            }
-        }
+    fn norm<L: Lanes>(&self, l: L, x: &[f32], gain: &[f32], out: &mut [f32]) {
+        norm_rows(l, x, self.d, self.eps, Some(gain), out);
     }
 
     /// One block on the new positions' states `h [B·per_row, d]` (updated in place).
     #[inline(always)]
-    fn block(&self, li: usize, h: &mut [f32], rows: &mut [&mut RowKv], per_row: usize) {
+    fn block<L: Lanes>(
+        &self,
+        l: L,
+        li: usize,
+        h: &mut [f32],
+        rows: &mut [&mut RowKv],
+        per_row: usize,
+    ) {
         let (d, n) = (self.d, h.len() / self.d);
         let blk = &self.blocks[li];
         let scale = attention_scale(d, self.heads);
         let mut a = vec![0f32; n * d];
-        self.norm(h, &blk.ln1, &mut a);
+        self.norm(l, h, &blk.ln1, &mut a);
         let mut qkv = vec![0f32; n * 3 * d];
-        rows_times(&a, d, &blk.qkv, 3 * d, &mut qkv);
+        rows_times(l, &a, d, &blk.qkv, 3 * d, &mut qkv);
         let mut y = vec![0f32; n * d];
         for (i, row) in rows.iter_mut().enumerate() {
             let new = &qkv[i * per_row * 3 * d..(i + 1) * per_row * 3 * d];
@@ -251,7 +257,8 @@ impl RowWeights {
             for (j, r) in new.chunks(3 * d).enumerate() {
                 let seen = (before + j + 1) * d;
                 let o = &mut y[(i * per_row + j) * d..(i * per_row + j + 1) * d];
-                attend(
+                attend_in(
+                    l,
                     &r[..d],
                     &keys[..seen],
                     &values[..seen],
@@ -261,11 +268,11 @@ impl RowWeights {
                 );
             }
         }
-        rows_times(&y, d, &blk.proj, d, &mut a);
+        rows_times(l, &y, d, &blk.proj, d, &mut a);
         add(h, &a);
-        self.norm(h, &blk.ln2, &mut a);
+        self.norm(l, h, &blk.ln2, &mut a);
         let mut f = vec![0f32; n * self.hidden];
-        rows_times(&a, d, &blk.fc, self.hidden, &mut f);
+        rows_times(l, &a, d, &blk.fc, self.hidden, &mut f);
         // One loop per GELU, not a function pointer: the call inlines and the libm-free
         // one vectorises (an indirect call per element was a fifth of a served decision).
         // (`for` loops, not `for_each`: the loop body stays inside the kernel's SIMD
@@ -279,7 +286,7 @@ impl RowWeights {
                 *v = gelu_value(*v);
             }
         }
-        rows_times(&f, self.hidden, &blk.fc_proj, d, &mut a);
+        rows_times(l, &f, self.hidden, &blk.fc_proj, d, &mut a);
         add(h, &a);
     }
 }
@@ -292,10 +299,9 @@ fn add(h: &mut [f32], a: &[f32]) {
     }
 }
 
-/// The product of [`rows_times`] inside a `pulp` kernel (the lane loops at the CPU's
-/// vector width).
+/// The product of [`rows_times`] as a vector kernel (AVX2 registers where the CPU has them).
 fn kernel(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f32]) {
-    pulp::Arch::new().dispatch(Product { x, k, wt, n, out });
+    lanes::dispatch(pulp::Arch::new(), Product { x, k, wt, n, out });
 }
 
 struct Product<'a> {
@@ -306,17 +312,17 @@ struct Product<'a> {
     out: &'a mut [f32],
 }
 
-impl WithSimd for Product<'_> {
+impl LanesFn for Product<'_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _simd: S) {
-        rows_times(self.x, self.k, self.wt, self.n, self.out);
+    fn run<L: Lanes>(self, l: L) {
+        rows_times(l, self.x, self.k, self.wt, self.n, self.out);
     }
 }
 
-/// One [`RowWeights::extend`] of some rows as a `pulp` kernel (see `ops::attention`'s
-/// `Forward` for why a struct and not a closure).
+/// One [`RowWeights::extend`] of some rows as a vector kernel (see `ops::lanes::LanesFn`
+/// for why a struct and not a closure).
 struct Step<'a, 'b> {
     w: &'a RowWeights,
     x: &'a [f32],
@@ -326,11 +332,11 @@ struct Step<'a, 'b> {
     out: &'a mut [f32],
 }
 
-impl WithSimd for Step<'_, '_> {
+impl LanesFn for Step<'_, '_> {
     type Output = ();
 
     #[inline(always)]
-    fn with_simd<S: Simd>(self, _simd: S) {
+    fn run<L: Lanes>(self, l: L) {
         let Step {
             w,
             x,
@@ -348,12 +354,12 @@ impl WithSimd for Step<'_, '_> {
                 .for_each(|(x, &q)| *x += q);
         }
         for li in 0..w.blocks.len() {
-            w.block(li, &mut h, rows, per_row);
+            w.block(l, li, &mut h, rows, per_row);
         }
         for row in rows.iter_mut() {
             row.advance(per_row);
         }
-        w.norm(&h, &w.ln_f, out);
+        w.norm(l, &h, &w.ln_f, out);
     }
 }
 

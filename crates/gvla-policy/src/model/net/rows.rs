@@ -2,7 +2,7 @@
 //! ([`RowKv`], token-major, per layer), so rows of different lengths share one batched
 //! step (continuous batching: rows join and leave between steps) and every row's
 //! arithmetic is the same whatever else is in the batch. The linear layers run batched
-//! (one matmul over the rows); attention runs per row in [`attend`], with one fixed
+//! (one matmul over the rows); attention runs per row in `row_attention::attend`, with one fixed
 //! summation order, so a row decoded alone and the same row decoded among others give
 //! bit-identical states.
 //!
@@ -21,6 +21,7 @@
 //! the candle path here, without its per-op overhead); the candle path below is the
 //! reference the slice step is checked against, and the fallback where it is not exact.
 
+use super::row_attention::attend;
 use super::row_step::RowWeights;
 use super::MicroVlaNet;
 use candle_core::{Device, Result, Tensor};
@@ -175,76 +176,10 @@ fn agreeing_rows(k: usize, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<usiz
     Ok(m)
 }
 
-/// Lanes of the fixed-order dot product (a multiple of every SIMD width in use).
-const LANES: usize = 8;
-
-/// `Σ a_i b_i` in a fixed order: `LANES` interleaved partial sums, then their sum left to
-/// right, then the tail. Depends only on the two slices.
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let mut ca = a.chunks_exact(LANES);
-    let mut cb = b.chunks_exact(LANES);
-    for (x, y) in (&mut ca).zip(&mut cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    let mut s = acc.iter().sum::<f32>();
-    for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
-        s += x * y;
-    }
-    s
-}
-
 /// The scale of a row's attention scores, `1/√(d/heads)` rounded once to f32 (one home:
 /// the candle path and the step on slices must agree in every bit).
 pub(super) fn attention_scale(d: usize, heads: usize) -> f32 {
     (1.0 / ((d / heads) as f64).sqrt()) as f32
-}
-
-/// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
-/// them: the query is the last token), head by head, into `out [d]`. The softmax is the
-/// one of `ops::softmax_last_dim` (max, exp, sequential sum, scale by the inverse).
-/// Inlined so that inside the step's `pulp` kernel its lane loops compile to the CPU's
-/// vector width (no fused multiply-adds: the same bits at every width).
-#[inline(always)]
-pub(super) fn attend(
-    q: &[f32],
-    keys: &[f32],
-    values: &[f32],
-    nh: usize,
-    scale: f32,
-    out: &mut [f32],
-) {
-    let d = q.len();
-    let dh = d / nh;
-    let t = keys.len() / d;
-    let mut p = vec![0f32; t];
-    for h in 0..nh {
-        let qh = &q[h * dh..(h + 1) * dh];
-        for (j, pj) in p.iter_mut().enumerate() {
-            *pj = dot(qh, &keys[j * d + h * dh..j * d + (h + 1) * dh]) * scale;
-        }
-        let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for pj in p.iter_mut() {
-            *pj = (*pj - m).exp();
-            sum += *pj;
-        }
-        let inv = 1.0 / sum;
-        let oh = &mut out[h * dh..(h + 1) * dh];
-        oh.fill(0.0);
-        for (j, pj) in p.iter().enumerate() {
-            let w = pj * inv;
-            for (o, &v) in oh
-                .iter_mut()
-                .zip(&values[j * d + h * dh..j * d + (h + 1) * dh])
-            {
-                *o += w * v;
-            }
-        }
-    }
 }
 
 impl MicroVlaNet {

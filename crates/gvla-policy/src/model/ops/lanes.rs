@@ -1,4 +1,5 @@
-//! The 8-lane vector the fused ops' loops (attention, the libm-free GELU) are written in,
+//! The 8-lane vector the fused ops' loops (attention, the libm-free GELU, the row decoder's
+//! products and attention) are written in,
 //! behind one trait with two implementations: AVX2 registers (`pulp`'s `V3` token, where
 //! the CPU has them) and plain arrays (every other machine).
 //!
@@ -28,6 +29,8 @@ pub(crate) trait Lanes: Copy {
     fn div(self, a: Self::V, b: Self::V) -> Self::V;
     /// [`exp_poly`] of every lane.
     fn exp(self, x: Self::V) -> Self::V;
+    /// `a · b + c` rounded once (a fused multiply-add, the bits of `f32::mul_add`).
+    fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
 
     /// `acc + a · b`, the multiply rounded before the add (no fused multiply-add, so the
     /// bits equal the scalar `acc += a * b`).
@@ -35,6 +38,23 @@ pub(crate) trait Lanes: Copy {
     fn mul_acc(self, acc: Self::V, a: Self::V, b: Self::V) -> Self::V {
         self.add(acc, self.mul(a, b))
     }
+}
+
+/// `a · b` in a fixed order: 8 interleaved partial sums (`acc + a·b`, no fused multiply-add),
+/// those summed in lane order, then the tail one by one. Depends only on the two slices, so
+/// every caller (the fused attention, the row decoder's attention) gets the same bits.
+#[inline(always)]
+pub(crate) fn dot<L: Lanes>(l: L, a: &[f32], b: &[f32]) -> f32 {
+    let ((ca, ra), (cb, rb)) = (a.as_chunks::<8>(), b.as_chunks::<8>());
+    let mut acc = l.splat(0.0);
+    for (x, y) in ca.iter().zip(cb) {
+        acc = l.mul_acc(acc, l.load(x), l.load(y));
+    }
+    let mut r = l.array(acc).into_iter().sum::<f32>();
+    for (&u, &v) in ra.iter().zip(rb) {
+        r += u * v;
+    }
+    r
 }
 
 /// Plain arrays: the loops as scalar code, for machines without AVX2.
@@ -79,6 +99,10 @@ impl Lanes for Portable {
     fn exp(self, x: Lane) -> Lane {
         x.map(exp_poly)
     }
+    #[inline(always)]
+    fn fma(self, a: Lane, b: Lane, c: Lane) -> Lane {
+        std::array::from_fn(|l| a[l].mul_add(b[l], c[l]))
+    }
 }
 
 /// A kernel written once over [`Lanes`]: [`dispatch`] runs it with the implementation the
@@ -109,6 +133,17 @@ impl<K: LanesFn> pulp::WithSimd for Dispatch<K> {
             return self.0.run(Avx2(v3));
         }
         self.0.run(Portable)
+    }
+}
+
+/// Runs a test kernel on plain arrays and, where the CPU has them, on AVX2 registers (the
+/// two implementations every bit test covers).
+#[cfg(test)]
+pub(crate) fn on_every_unit<K: LanesFn<Output = ()> + Clone>(k: K) {
+    k.clone().run(Portable);
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v3) = pulp::x86::V3::try_new() {
+        k.run(Avx2(v3));
     }
 }
 
@@ -159,6 +194,10 @@ mod avx {
         #[inline(always)]
         fn div(self, a: f32x8, b: f32x8) -> f32x8 {
             self.0.div_f32x8(a, b)
+        }
+        #[inline(always)]
+        fn fma(self, a: f32x8, b: f32x8, c: f32x8) -> f32x8 {
+            self.0.mul_add_f32x8(a, b, c)
         }
         /// [`super::exp_poly`]'s operations in its order, on eight lanes.
         #[inline(always)]
@@ -215,6 +254,7 @@ mod tests {
                 bits(a.array(a.mul_acc(ax, ay, ax))),
                 bits(p.mul_acc(px, py, px))
             );
+            assert_eq!(bits(a.array(a.fma(ax, ay, ay))), bits(p.fma(px, py, py)));
             assert_eq!(bits(a.array(a.sub(ax, ay))), bits(p.sub(px, py)));
             assert_eq!(bits(a.array(a.max(ax, ay))), bits(p.max(px, py)));
             assert_eq!(bits(a.array(a.div(ax, ay))), bits(p.div(px, py)));

@@ -10,49 +10,68 @@
 //!
 //! The weight comes k-major (`wt [K, N]`, the transpose of a linear layer's `[N, K]`), so the
 //! vector lanes run along outputs (no horizontal sums) and [`ROWS`] rows share every weight
-//! load. Called inside a `pulp` kernel, so the lane loops compile to the CPU's FMA unit; the
-//! values do not depend on it (a fused multiply-add rounds once, in every unit).
+//! load. Written in the 8-lane vectors of `ops::lanes` (AVX2 registers or plain arrays); the
+//! values do not depend on which (a fused multiply-add rounds once, in every unit).
 
-/// Output columns per block: one AVX-512 or two AVX2 registers per row.
-const COLS: usize = 16;
+use super::lanes::{Lane, Lanes};
+
+/// Floats per vector (`ops::lanes`).
+const W: usize = 8;
 /// Rows per block: each weight vector is loaded once for this many rows.
-const ROWS: usize = 4;
+const ROWS: usize = 6;
 
-/// `out [R, N] = x [R, K] · wt [K, N]`, each output one FMA chain over `k` in order.
+/// `out [R, N] = x [R, K] · wt [K, N]`, each output one FMA chain over `k` in order, in the
+/// vectors of `l` (the caller runs inside a `lanes::dispatch` kernel).
 #[inline(always)]
-pub(crate) fn rows_times(x: &[f32], k: usize, wt: &[f32], n: usize, out: &mut [f32]) {
-    let rows = x.len().checked_div(k).unwrap_or(0);
-    let mut r0 = 0;
-    while r0 < rows {
-        let nr = (rows - r0).min(ROWS);
-        let xb = &x[r0 * k..(r0 + nr) * k];
-        let ob = &mut out[r0 * n..(r0 + nr) * n];
-        // Column blocks in flight per row group: one FMA chain per 16 outputs waits on the
-        // FMA latency every step, so fewer rows take more column blocks at once (the chains
-        // are independent; each output's own chain and so its bits are unchanged). At most
-        // 8 accumulator blocks: 8 AVX-512 registers (AVX2 machines spill some, correctly).
-        match nr {
-            4 => block::<4, 2>(xb, k, wt, n, ob),
-            3 => block::<3, 2>(xb, k, wt, n, ob),
-            2 => block::<2, 4>(xb, k, wt, n, ob),
-            _ => block::<1, 4>(xb, k, wt, n, ob),
-        }
-        r0 += nr;
-    }
-}
-
-/// [`rows_times`] for `R` rows: groups of `C` [`COLS`]-wide column blocks in registers, then
-/// single blocks, then the remaining columns one at a time (the same chain, so the same bits).
-#[inline(always)]
-fn block<const R: usize, const C: usize>(
+pub(crate) fn rows_times<L: Lanes>(
+    l: L,
     x: &[f32],
     k: usize,
     wt: &[f32],
     n: usize,
     out: &mut [f32],
 ) {
-    let j0 = columns::<R, C>(x, k, wt, n, out, 0);
-    let j0 = columns::<R, 1>(x, k, wt, n, out, j0);
+    let rows = x.len().checked_div(k).unwrap_or(0);
+    let mut r0 = 0;
+    while r0 < rows {
+        let nr = (rows - r0).min(ROWS);
+        let xb = &x[r0 * k..(r0 + nr) * k];
+        let ob = &mut out[r0 * n..(r0 + nr) * n];
+        // Twelve accumulator vectors per block, whatever its rows: one FMA chain per vector
+        // waits on the FMA latency at every step, so fewer rows take more columns at once
+        // (each output's own chain, and so its bits, unchanged). Twelve leave AVX2's sixteen
+        // registers room for the broadcast row value and a weight vector; the array form
+        // this replaces held sixteen and spilled them to the stack inside the inner loop
+        // (`perf annotate` of the served decision, BENCHMARKS.md, session 19).
+        match nr {
+            6 => block::<L, 6, 2>(l, xb, k, wt, n, ob),
+            5 => block::<L, 5, 2>(l, xb, k, wt, n, ob),
+            4 => block::<L, 4, 2>(l, xb, k, wt, n, ob),
+            3 => block::<L, 3, 3>(l, xb, k, wt, n, ob),
+            2 => block::<L, 2, 4>(l, xb, k, wt, n, ob),
+            _ => block::<L, 1, 10>(l, xb, k, wt, n, ob),
+        }
+        r0 += nr;
+    }
+}
+
+/// [`rows_times`] for `R` rows: groups of `C` vectors of columns, then groups of 4 (where
+/// `C` is larger), then single vectors, then the remaining columns one at a time (the same
+/// chain, so the same bits).
+#[inline(always)]
+fn block<L: Lanes, const R: usize, const C: usize>(
+    l: L,
+    x: &[f32],
+    k: usize,
+    wt: &[f32],
+    n: usize,
+    out: &mut [f32],
+) {
+    let mut j0 = columns::<L, R, C>(l, x, k, wt, n, out, 0);
+    if C > 4 {
+        j0 = columns::<L, R, 4>(l, x, k, wt, n, out, j0);
+    }
+    let j0 = columns::<L, R, 1>(l, x, k, wt, n, out, j0);
     for j in j0..n {
         for r in 0..R {
             let mut a = 0f32;
@@ -64,10 +83,11 @@ fn block<const R: usize, const C: usize>(
     }
 }
 
-/// The groups of `C` whole column blocks from column `j0` on; returns the first column
-/// left over.
+/// The groups of `C` whole vectors of columns from column `j0` on; returns the first
+/// column left over.
 #[inline(always)]
-fn columns<const R: usize, const C: usize>(
+fn columns<L: Lanes, const R: usize, const C: usize>(
+    l: L,
     x: &[f32],
     k: usize,
     wt: &[f32],
@@ -75,26 +95,33 @@ fn columns<const R: usize, const C: usize>(
     out: &mut [f32],
     mut j0: usize,
 ) -> usize {
-    while j0 + C * COLS <= n {
-        let mut acc = [[[0f32; COLS]; C]; R];
-        for kk in 0..k {
-            let w = &wt[kk * n + j0..kk * n + j0 + C * COLS];
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let xv = x[r * k + kk];
-                for (acc_rc, wc) in acc_r.iter_mut().zip(w.chunks_exact(COLS)) {
-                    for (a, &wv) in acc_rc.iter_mut().zip(wc) {
-                        *a = xv.mul_add(wv, *a);
-                    }
+    if j0 + C * W > n {
+        return j0;
+    }
+    // The block's rows transposed (`[k][R]`): the inner loop walks the weight rows and
+    // these together, with no index to check.
+    let xt: Vec<[f32; R]> = (0..k)
+        .map(|kk| std::array::from_fn(|r| x[r * k + kk]))
+        .collect();
+    while j0 + C * W <= n {
+        let mut acc = [[l.splat(0.0); C]; R];
+        for (wrow, xk) in wt.chunks_exact(n).zip(&xt) {
+            let (w, _) = wrow[j0..j0 + C * W].as_chunks::<W>();
+            for (&xv, acc_r) in xk.iter().zip(acc.iter_mut()) {
+                let xv = l.splat(xv);
+                for (a, wc) in acc_r.iter_mut().zip(w) {
+                    *a = l.fma(xv, l.load(wc), *a);
                 }
             }
         }
         for (r, acc_r) in acc.iter().enumerate() {
-            for (c, acc_rc) in acc_r.iter().enumerate() {
-                let o = r * n + j0 + c * COLS;
-                out[o..o + COLS].copy_from_slice(acc_rc);
+            for (c, a) in acc_r.iter().enumerate() {
+                let o = r * n + j0 + c * W;
+                let v: Lane = l.array(*a);
+                out[o..o + W].copy_from_slice(&v);
             }
         }
-        j0 += C * COLS;
+        j0 += C * W;
     }
     j0
 }
@@ -102,26 +129,48 @@ fn columns<const R: usize, const C: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::ops::lanes::{self, LanesFn};
 
-    /// Every output is the scalar FMA chain, whatever block and remainder it fell in.
-    #[test]
-    fn each_output_is_the_in_order_fma_chain() {
-        let (k, n) = (37, 9 * COLS + 5);
-        for rows in 1..=9 {
-            let x: Vec<f32> = (0..rows * k)
-                .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
-                .collect();
-            let wt: Vec<f32> = (0..k * n)
-                .map(|i| ((i * 5) % 11) as f32 * 0.21 - 1.1)
-                .collect();
-            let mut out = vec![f32::NAN; rows * n];
-            rows_times(&x, k, &wt, n, &mut out);
-            for r in 0..rows {
-                for j in 0..n {
-                    let want = (0..k).fold(0f32, |a, kk| x[r * k + kk].mul_add(wt[kk * n + j], a));
-                    assert_eq!(out[r * n + j].to_bits(), want.to_bits(), "row {r} col {j}");
+    /// `rows_times` of every row count 1–9 and a few widths (every kind of column group and
+    /// remainder), checked against the scalar FMA chain.
+    #[derive(Clone)]
+    struct Check;
+
+    impl LanesFn for Check {
+        type Output = ();
+
+        fn run<L: Lanes>(self, l: L) {
+            let k = 37;
+            for n in [5, 149, 268, 12 * W + 4 * W + W + 3] {
+                for rows in 1..=9 {
+                    let x: Vec<f32> = (0..rows * k)
+                        .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
+                        .collect();
+                    let wt: Vec<f32> = (0..k * n)
+                        .map(|i| ((i * 5) % 11) as f32 * 0.21 - 1.1)
+                        .collect();
+                    let mut out = vec![f32::NAN; rows * n];
+                    rows_times(l, &x, k, &wt, n, &mut out);
+                    for r in 0..rows {
+                        for j in 0..n {
+                            let want =
+                                (0..k).fold(0f32, |a, kk| x[r * k + kk].mul_add(wt[kk * n + j], a));
+                            assert_eq!(
+                                out[r * n + j].to_bits(),
+                                want.to_bits(),
+                                "n {n} row {r} col {j}"
+                            );
+                        }
+                    }
                 }
             }
         }
+    }
+
+    /// Every output is the scalar FMA chain, whatever block and remainder it fell in, on
+    /// plain arrays and (where the CPU has them) AVX2 registers.
+    #[test]
+    fn each_output_is_the_in_order_fma_chain() {
+        lanes::on_every_unit(Check);
     }
 }

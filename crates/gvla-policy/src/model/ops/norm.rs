@@ -10,6 +10,7 @@
 //! input's gradient (the gain times the incoming gradient, then the affine-free backward);
 //! only the gain's gradient sums in another order.
 
+use super::lanes::{self, Lanes, LanesFn};
 use super::{contiguous_f32, last_dim, map_rows};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
@@ -17,20 +18,84 @@ struct LayerNorm {
     eps: f32,
 }
 
-fn row_stats(xr: &[f32], eps: f32) -> (f32, f32) {
-    let n = xr.len() as f32;
-    let mean = xr.iter().sum::<f32>() / n;
-    let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-    (mean, 1.0 / (var + eps).sqrt())
+mod kernel;
+pub(crate) use kernel::norm_rows;
+
+/// Rows per parallel task.
+const TASK_ROWS: usize = 64;
+
+/// [`kernel::norm_rows`] as a [`LanesFn`].
+struct Norm<'a> {
+    x: &'a [f32],
+    d: usize,
+    eps: f32,
+    gain: Option<&'a [f32]>,
+    out: &'a mut [f32],
 }
 
-/// One row of [`layer_norm`]: `out = (x − mean) · rstd` (the row decoder's step runs it too).
-#[inline(always)]
-pub(crate) fn layer_norm_row(xr: &[f32], eps: f32, out: &mut [f32]) {
-    let (mean, rstd) = row_stats(xr, eps);
-    for (o, &v) in out.iter_mut().zip(xr) {
-        *o = (v - mean) * rstd;
+impl LanesFn for Norm<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, l: L) {
+        norm_rows(l, self.x, self.d, self.eps, self.gain, self.out);
     }
+}
+
+/// [`kernel::backward`] as a [`LanesFn`].
+struct Backward<'a> {
+    x: &'a [f32],
+    g: &'a [f32],
+    d: usize,
+    eps: f32,
+    out: &'a mut [f32],
+}
+
+impl LanesFn for Backward<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, l: L) {
+        kernel::backward(l, self.x, self.g, self.d, self.eps, self.out);
+    }
+}
+
+/// [`kernel::gain_grad`] as a [`LanesFn`].
+struct Gain<'a> {
+    x: &'a [f32],
+    g: &'a [f32],
+    d: usize,
+    eps: f32,
+}
+
+impl LanesFn for Gain<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, l: L) -> Vec<f32> {
+        kernel::gain_grad(l, self.x, self.g, self.d, self.eps)
+    }
+}
+
+/// `layer_norm(x)` (times `gain` where given) over rows of `d`, [`TASK_ROWS`] rows per task.
+fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    let arch = pulp::Arch::new();
+    map_rows(&mut out, TASK_ROWS * d, |i, rows| {
+        let x = &x[i * TASK_ROWS * d..][..rows.len()];
+        let (eps, out) = (eps, rows);
+        lanes::dispatch(
+            arch,
+            Norm {
+                x,
+                d,
+                eps,
+                gain,
+                out,
+            },
+        );
+    });
+    out
 }
 
 impl CustomOp1 for LayerNorm {
@@ -41,10 +106,7 @@ impl CustomOp1 for LayerNorm {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, self.name())?;
         let d = last_dim(l)?;
-        let mut out = vec![0f32; x.len()];
-        map_rows(&mut out, d, |i, row| {
-            layer_norm_row(&x[i * d..(i + 1) * d], self.eps, row);
-        });
+        let out = norm_all(x, d, self.eps, None);
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
@@ -77,23 +139,29 @@ impl CustomOp2 for LayerNormBwd {
         let x = contiguous_f32(s1, l1, self.name())?;
         let g = contiguous_f32(s2, l2, self.name())?;
         let d = last_dim(l1)?;
-        let n = d as f32;
+        if g.len() != x.len() {
+            candle_core::bail!(
+                "{}: gradient of {} for {} inputs",
+                self.name(),
+                g.len(),
+                x.len()
+            );
+        }
         let mut out = vec![0f32; x.len()];
-        map_rows(&mut out, d, |i, row| {
-            let (xr, gr) = (&x[i * d..(i + 1) * d], &g[i * d..(i + 1) * d]);
-            let (mean, rstd) = row_stats(xr, self.eps);
-            let mut g_mean = 0f32;
-            let mut gy_mean = 0f32;
-            for (&xv, &gv) in xr.iter().zip(gr) {
-                g_mean += gv;
-                gy_mean += gv * (xv - mean) * rstd;
-            }
-            g_mean /= n;
-            gy_mean /= n;
-            for ((o, &xv), &gv) in row.iter_mut().zip(xr).zip(gr) {
-                let y = (xv - mean) * rstd;
-                *o = rstd * (gv - g_mean - y * gy_mean);
-            }
+        let (arch, eps) = (pulp::Arch::new(), self.eps);
+        map_rows(&mut out, TASK_ROWS * d, |i, rows| {
+            let span = i * TASK_ROWS * d..i * TASK_ROWS * d + rows.len();
+            let (x, g) = (&x[span.clone()], &g[span]);
+            lanes::dispatch(
+                arch,
+                Backward {
+                    x,
+                    g,
+                    d,
+                    eps,
+                    out: rows,
+                },
+            );
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -133,11 +201,7 @@ impl CustomOp2 for LayerNormGain {
         if g.len() != d {
             candle_core::bail!("{}: gain of {} for rows of {d}", self.name(), g.len());
         }
-        let mut out = vec![0f32; x.len()];
-        map_rows(&mut out, d, |i, row| {
-            layer_norm_row(&x[i * d..(i + 1) * d], self.eps, row);
-            row.iter_mut().zip(g).for_each(|(o, &gv)| *o *= gv);
-        });
+        let out = norm_all(x, d, self.eps, Some(g));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -178,14 +242,8 @@ impl CustomOp2 for GainGrad {
         let x = contiguous_f32(s1, l1, self.name())?;
         let g = contiguous_f32(s2, l2, self.name())?;
         let d = last_dim(l1)?;
-        let mut acc = vec![0f32; d];
-        let mut y = vec![0f32; d];
-        for (xr, gr) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
-            layer_norm_row(xr, self.eps, &mut y);
-            for ((a, &yv), &gv) in acc.iter_mut().zip(&y).zip(gr) {
-                *a += gv * yv;
-            }
-        }
+        let eps = self.eps;
+        let acc = lanes::dispatch(pulp::Arch::new(), Gain { x, g, d, eps });
         Ok((CpuStorage::F32(acc), Shape::from(d)))
     }
 }
@@ -230,6 +288,71 @@ mod tests {
             scale > 0.1 && d < 1e-5 * scale,
             "gain gradient off by {d} of {scale}"
         );
+    }
+
+    /// The per-row loops these ops replaced (session 18's), verbatim in their arithmetic:
+    /// forward, input gradient and gain gradient.
+    fn reference(x: &[f32], g: &[f32], gain: &[f32], d: usize, eps: f32) -> [Vec<f32>; 3] {
+        let stats = |xr: &[f32]| {
+            let n = xr.len() as f32;
+            let mean = xr.iter().sum::<f32>() / n;
+            let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+            (mean, 1.0 / (var + eps).sqrt())
+        };
+        let (mut y, mut dx, mut dg) = (Vec::new(), Vec::new(), vec![0f32; d]);
+        for (xr, gr) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
+            let (mean, rstd) = stats(xr);
+            let yr: Vec<f32> = xr.iter().map(|&v| (v - mean) * rstd).collect();
+            y.extend(yr.iter().zip(gain).map(|(v, &k)| v * k));
+            let (mut gm, mut gym) = (0f32, 0f32);
+            for (&xv, &gv) in xr.iter().zip(gr) {
+                gm += gv;
+                gym += gv * (xv - mean) * rstd;
+            }
+            let (gm, gym) = (gm / d as f32, gym / d as f32);
+            for (&xv, &gv) in xr.iter().zip(gr) {
+                let yv = (xv - mean) * rstd;
+                dx.push(rstd * (gv - gm - yv * gym));
+            }
+            for ((a, &yv), &gv) in dg.iter_mut().zip(&yr).zip(gr) {
+                *a += gv * yv;
+            }
+        }
+        [y, dx, dg]
+    }
+
+    /// Forward, input gradient (of the affine-free norm) and gain gradient in every bit of
+    /// the per-row loops, for row counts off the group size, rows of zeros of either sign,
+    /// and enough rows to split over threads.
+    #[test]
+    fn grouped_rows_give_the_bits_of_the_per_row_loops() {
+        let dev = Device::Cpu;
+        for (rows, d) in [(1, 5), (19, 7), (8, 96), (700, 96)] {
+            let val = |i: usize, m: usize| ((i * m) % 29) as f32 * 0.31 - 4.2;
+            let mut x: Vec<f32> = (0..rows * d).map(|i| val(i, 7)).collect();
+            x[..d].fill(-0.0);
+            if rows > 2 {
+                x[d..2 * d].fill(0.0);
+            }
+            let g: Vec<f32> = (0..rows * d).map(|i| val(i, 5)).collect();
+            let gain: Vec<f32> = (0..d).map(|i| val(i, 3)).collect();
+            let [y, dx, dg] = reference(&x, &g, &gain, d, 1e-5);
+            let t = |v: &[f32], shape: &[usize]| Tensor::from_slice(v, shape, &dev).unwrap();
+            let (xt, gt) = (t(&x, &[rows, d]), t(&g, &[rows, d]));
+            let bits = |t: &Tensor| -> Vec<u32> {
+                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+                v.iter().map(|f| f.to_bits()).collect()
+            };
+            let raw = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            let fwd = layer_norm_gain(&xt, &t(&gain, &[d]), 1e-5).unwrap();
+            assert_eq!(bits(&fwd), raw(&y), "forward, {rows} rows of {d}");
+            let bwd = xt
+                .apply_op2_no_bwd(&gt, &LayerNormBwd { eps: 1e-5 })
+                .unwrap();
+            assert_eq!(bits(&bwd), raw(&dx), "input gradient, {rows} rows of {d}");
+            let ggr = xt.apply_op2_no_bwd(&gt, &GainGrad { eps: 1e-5 }).unwrap();
+            assert_eq!(bits(&ggr), raw(&dg), "gain gradient, {rows} rows of {d}");
+        }
     }
 
     #[test]

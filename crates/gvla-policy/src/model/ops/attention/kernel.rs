@@ -24,7 +24,7 @@
 //! of one. A test runs every row as a block of one and compares every bit.
 
 use super::{padded, Dims, Head, LANES};
-use crate::model::ops::lanes::{Lane, Lanes};
+use crate::model::ops::lanes::{self, Lane, Lanes};
 
 /// Query rows per block.
 pub(super) const BLOCK: usize = 4;
@@ -33,24 +33,6 @@ const _: () = assert!(LANES.is_multiple_of(BLOCK));
 /// A block's scores (or probabilities, or their gradients) over its `np` keys,
 /// chunk-major: entry `m·R + r` holds keys `8m..8m + 8` of the block's row `r`.
 type Blk = [Lane];
-
-/// `a · b` over 8 interleaved lanes summed in lane order; `a` and `b` of one length.
-#[inline(always)]
-pub(super) fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0.0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for ((s, &u), &v) in acc.iter_mut().zip(x).zip(y) {
-            *s += u * v;
-        }
-    }
-    let mut r = acc.into_iter().sum::<f32>();
-    for (&u, &v) in ra.iter().zip(rb) {
-        r += u * v;
-    }
-    r
-}
 
 /// Row `c` of a transposed `[dh][tp]` matrix as whole lanes.
 #[inline(always)]
@@ -87,7 +69,7 @@ fn rows_times_t<L: Lanes, const R: usize>(
 }
 
 /// Dot products of the block's rows with key rows `c` and `c + 1` of `k [dh][tp]`
-/// ([`dot`]'s lanes and order for each), over the block's chunks.
+/// (`lanes::dot`'s lanes and order for each), over the block's chunks.
 #[inline(always)]
 fn dots2<L: Lanes, const R: usize>(l: L, p: &Blk, k: &[f32], tp: usize, c: usize) -> [[f32; R]; 2] {
     let (k0, k1) = (key_lanes(k, tp, c), key_lanes(k, tp, c + 1));
@@ -296,7 +278,8 @@ fn backward_rows<L: Lanes, const R: usize>(
     for (r, gy) in gy.iter_mut().enumerate() {
         let row = r * d..r * d + dh;
         // Σ_j p_ij · dp_ij = g_i · y_i (y_i = Σ_j p_ij v_j).
-        *gy = dot(
+        *gy = lanes::dot(
+            l,
             &gb[row.clone()],
             &y[rows.start + row.start..rows.start + row.end],
         );

@@ -1,0 +1,312 @@
+//! One query's causal attention over a row's cached keys and values (the row decoder's
+//! attention, `rows.rs`), in the 8-lane vectors of `ops::lanes`.
+//!
+//! Why vectors: written per head over slices and left to the compiler, the probability-
+//! weighted sum of the values kept its output in memory (a store and a reload per key) and,
+//! at the `full` preset's head width of 24, ran 4 floats wide; with the scores' dot products
+//! it was most of a served slow decision (`perf annotate`, BENCHMARKS.md, session 19). Here
+//! the output stays in registers, up to eight vectors of it (several heads) per pass over
+//! the keys, so each key's values are loaded once per pass.
+//!
+//! **The bits of the scalar code**: every output element is `0 + w₀v₀ + w₁v₁ + …` over the
+//! keys in order (`w` = the probability, rounded once), every score the fixed-order
+//! `lanes::dot` times the scale, and the softmax the one of `ops::softmax_last_dim` (max,
+//! `exp`, a sequential sum, a scale by the inverse) — the order of the per-head loops this
+//! replaced; a test compares every bit with them. Head widths that are not whole vectors
+//! take the scalar loops.
+
+use crate::model::ops::lanes::{self, Lanes, LanesFn};
+
+/// Floats per vector.
+const W: usize = 8;
+/// Output vectors one pass over the keys holds in registers (AVX2 has sixteen: eight
+/// accumulators leave room for the values and the broadcast weights).
+const MAX_VECS: usize = 8;
+
+/// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
+/// them: the query is the last token), head by head, into `out [d]`; from outside a vector
+/// kernel (the candle path of `rows.rs`).
+pub(super) fn attend(
+    q: &[f32],
+    keys: &[f32],
+    values: &[f32],
+    nh: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
+    let arch = pulp::Arch::new();
+    lanes::dispatch(
+        arch,
+        Attend {
+            q,
+            keys,
+            values,
+            nh,
+            scale,
+            out,
+        },
+    );
+}
+
+/// [`attend`] as a [`LanesFn`].
+struct Attend<'a> {
+    q: &'a [f32],
+    keys: &'a [f32],
+    values: &'a [f32],
+    nh: usize,
+    scale: f32,
+    out: &'a mut [f32],
+}
+
+impl LanesFn for Attend<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, l: L) {
+        attend_in(
+            l,
+            self.q,
+            self.keys,
+            self.values,
+            self.nh,
+            self.scale,
+            self.out,
+        );
+    }
+}
+
+/// [`attend`] inside a vector kernel (the slice step's).
+#[inline(always)]
+pub(super) fn attend_in<L: Lanes>(
+    l: L,
+    q: &[f32],
+    keys: &[f32],
+    values: &[f32],
+    nh: usize,
+    scale: f32,
+    out: &mut [f32],
+) {
+    let d = q.len();
+    let dh = d / nh;
+    let t = keys.len() / d;
+    if t == 0 || dh == 0 {
+        return;
+    }
+    let p = probabilities(l, q, keys, nh, scale, t);
+    if !dh.is_multiple_of(W) {
+        weighted_values_scalar(&p, values, d, dh, t, out);
+        return;
+    }
+    let mut c0 = 0;
+    while c0 < d {
+        let nv = ((d - c0) / W).min(MAX_VECS);
+        let pass = Pass {
+            p: &p,
+            values,
+            d,
+            dh,
+            t,
+            c0,
+        };
+        match nv {
+            8 => pass.weighted_values::<L, 8>(l, out),
+            7 => pass.weighted_values::<L, 7>(l, out),
+            6 => pass.weighted_values::<L, 6>(l, out),
+            5 => pass.weighted_values::<L, 5>(l, out),
+            4 => pass.weighted_values::<L, 4>(l, out),
+            3 => pass.weighted_values::<L, 3>(l, out),
+            2 => pass.weighted_values::<L, 2>(l, out),
+            _ => pass.weighted_values::<L, 1>(l, out),
+        }
+        c0 += nv * W;
+    }
+}
+
+/// Each head's softmax probabilities over the keys, `[nh][T]`.
+#[inline(always)]
+fn probabilities<L: Lanes>(
+    l: L,
+    q: &[f32],
+    keys: &[f32],
+    nh: usize,
+    scale: f32,
+    t: usize,
+) -> Vec<f32> {
+    let d = q.len();
+    let dh = d / nh;
+    let mut p = vec![0f32; nh * t];
+    for (j, kr) in keys.chunks_exact(d).enumerate() {
+        for (h, (qh, kh)) in q.chunks_exact(dh).zip(kr.chunks_exact(dh)).enumerate() {
+            p[h * t + j] = lanes::dot(l, qh, kh) * scale;
+        }
+    }
+    for ph in p.chunks_exact_mut(t) {
+        let m = ph.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for pj in ph.iter_mut() {
+            *pj = (*pj - m).exp();
+            sum += *pj;
+        }
+        let inv = 1.0 / sum;
+        for pj in ph.iter_mut() {
+            *pj *= inv;
+        }
+    }
+    p
+}
+
+/// One pass over the keys for the output columns from `c0` on: the probabilities `p`
+/// (`[nh][T]`), the values `[T, d]`, the head width `dh`; `c0` and `dh` whole vectors.
+struct Pass<'a> {
+    p: &'a [f32],
+    values: &'a [f32],
+    d: usize,
+    dh: usize,
+    t: usize,
+    c0: usize,
+}
+
+impl Pass<'_> {
+    /// `out[c0 .. c0 + NV·8] = Σ_j p[head][j] · v_j` over the keys in order, the `NV`
+    /// output vectors in registers.
+    #[inline(always)]
+    fn weighted_values<L: Lanes, const NV: usize>(&self, l: L, out: &mut [f32]) {
+        let Self {
+            p,
+            values,
+            d,
+            dh,
+            t,
+            c0,
+        } = *self;
+        let heads: [&[f32]; NV] = std::array::from_fn(|c| {
+            let h = (c0 + c * W) / dh;
+            &p[h * t..(h + 1) * t]
+        });
+        let mut acc = [l.splat(0.0); NV];
+        for (j, vr) in values.chunks_exact(d).enumerate() {
+            let (vc, _) = vr[c0..c0 + NV * W].as_chunks::<W>();
+            for ((a, v), ph) in acc.iter_mut().zip(vc).zip(&heads) {
+                *a = l.mul_acc(*a, l.splat(ph[j]), l.load(v));
+            }
+        }
+        for (c, a) in acc.iter().enumerate() {
+            let o = c0 + c * W;
+            out[o..o + W].copy_from_slice(&l.array(*a));
+        }
+    }
+}
+
+/// [`Pass::weighted_values`] one head and element at a time, for head widths that are not whole
+/// vectors (the same sums).
+fn weighted_values_scalar(
+    p: &[f32],
+    values: &[f32],
+    d: usize,
+    dh: usize,
+    t: usize,
+    out: &mut [f32],
+) {
+    for (h, oh) in out.chunks_exact_mut(dh).enumerate() {
+        oh.fill(0.0);
+        for (j, &w) in p[h * t..(h + 1) * t].iter().enumerate() {
+            for (o, &v) in oh
+                .iter_mut()
+                .zip(&values[j * d + h * dh..j * d + (h + 1) * dh])
+            {
+                *o += w * v;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::ops::lanes::{self, LanesFn};
+
+    /// The per-head loops this module replaced (session 18's `rows::attend`), verbatim in
+    /// their arithmetic: the reference every bit is compared with.
+    fn reference(q: &[f32], keys: &[f32], values: &[f32], nh: usize, scale: f32, out: &mut [f32]) {
+        let d = q.len();
+        let dh = d / nh;
+        let t = keys.len() / d;
+        let dot = |a: &[f32], b: &[f32]| {
+            let mut acc = [0f32; 8];
+            let (mut ca, mut cb) = (a.chunks_exact(8), b.chunks_exact(8));
+            for (x, y) in (&mut ca).zip(&mut cb) {
+                for l in 0..8 {
+                    acc[l] += x[l] * y[l];
+                }
+            }
+            let mut s = acc.iter().sum::<f32>();
+            for (x, y) in ca.remainder().iter().zip(cb.remainder()) {
+                s += x * y;
+            }
+            s
+        };
+        let mut p = vec![0f32; t];
+        for h in 0..nh {
+            let qh = &q[h * dh..(h + 1) * dh];
+            for (j, pj) in p.iter_mut().enumerate() {
+                *pj = dot(qh, &keys[j * d + h * dh..j * d + (h + 1) * dh]) * scale;
+            }
+            let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for pj in p.iter_mut() {
+                *pj = (*pj - m).exp();
+                sum += *pj;
+            }
+            let inv = 1.0 / sum;
+            let oh = &mut out[h * dh..(h + 1) * dh];
+            oh.fill(0.0);
+            for (j, pj) in p.iter().enumerate() {
+                let w = pj * inv;
+                for (o, &v) in oh
+                    .iter_mut()
+                    .zip(&values[j * d + h * dh..j * d + (h + 1) * dh])
+                {
+                    *o += w * v;
+                }
+            }
+        }
+    }
+
+    #[derive(Clone)]
+    struct Check;
+
+    impl LanesFn for Check {
+        type Output = ();
+
+        fn run<L: Lanes>(self, l: L) {
+            // (d, heads): the full preset (dh 24), width 128 (dh 32), a head wider than eight
+            // vectors (dh 80), one head of 8, and head widths that are not whole vectors.
+            for (d, nh) in [(96, 4), (128, 4), (160, 2), (8, 1), (36, 3), (10, 2)] {
+                for t in [1, 2, 7, 33, 130] {
+                    let val = |i: usize, m: usize| ((i * m) % 23) as f32 * 0.19 - 2.1;
+                    let q: Vec<f32> = (0..d).map(|i| val(i, 7)).collect();
+                    let keys: Vec<f32> = (0..t * d).map(|i| val(i, 5)).collect();
+                    let values: Vec<f32> = (0..t * d).map(|i| val(i, 11)).collect();
+                    let scale = 1.0 / ((d / nh) as f32).sqrt();
+                    let (mut got, mut want) = (vec![f32::NAN; d], vec![f32::NAN; d]);
+                    attend_in(l, &q, &keys, &values, nh, scale, &mut got);
+                    reference(&q, &keys, &values, nh, scale, &mut want);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got), bits(&want), "d {d} heads {nh} T {t}");
+                }
+            }
+        }
+    }
+
+    /// Every output bit equals the per-head scalar loops', on plain arrays and (where the
+    /// CPU has them) AVX2 registers, at head widths of whole vectors and not.
+    #[test]
+    fn vector_attention_gives_the_bits_of_the_per_head_loops() {
+        lanes::on_every_unit(Check);
+        let (q, kv) = (vec![0.5f32; 96], vec![0.25f32; 96 * 3]);
+        let (mut a, mut b) = (vec![0f32; 96], vec![0f32; 96]);
+        attend(&q, &kv, &kv, 4, 0.2, &mut a);
+        reference(&q, &kv, &kv, 4, 0.2, &mut b);
+        assert_eq!(a, b);
+    }
+}
