@@ -9,17 +9,20 @@
 //! the same order as the composed pair (normalise, then multiply by the gain), and so is the
 //! input's gradient (the gain times the incoming gradient, then the affine-free backward);
 //! only the gain's gradient sums in another order.
+//!
+//! The loops run eight rows per vector (`kernel.rs`, which says why), in tasks of
+//! [`TASK_ROWS`] rows.
 
 use super::lanes::{self, Lanes, LanesFn};
 use super::{contiguous_f32, last_dim, map_rows};
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
+mod kernel;
+pub(crate) use kernel::norm_rows;
+
 struct LayerNorm {
     eps: f32,
 }
-
-mod kernel;
-pub(crate) use kernel::norm_rows;
 
 /// Rows per parallel task.
 const TASK_ROWS: usize = 64;
