@@ -90,6 +90,8 @@ pub(super) fn attend_in<L: Lanes>(
     let dh = d / nh;
     let t = keys.len() / d;
     if t == 0 || dh == 0 {
+        // No keys: the per-head loops left each head's output at its zero fill.
+        out.fill(0.0);
         return;
     }
     let p = probabilities(l, q, keys, nh, scale, t);

@@ -37,12 +37,12 @@ pub(crate) fn rows_times<L: Lanes>(
         let nr = (rows - r0).min(ROWS);
         let xb = &x[r0 * k..(r0 + nr) * k];
         let ob = &mut out[r0 * n..(r0 + nr) * n];
-        // Twelve accumulator vectors per block, whatever its rows: one FMA chain per vector
-        // waits on the FMA latency at every step, so fewer rows take more columns at once
-        // (each output's own chain, and so its bits, unchanged). Twelve leave AVX2's sixteen
-        // registers room for the broadcast row value and a weight vector; the array form
-        // this replaces held sixteen and spilled them to the stack inside the inner loop
-        // (`perf annotate` of the served decision, BENCHMARKS.md, session 19).
+        // 8 to 12 accumulator vectors per block (6 × 2 at six rows, 1 × 10 alone): one FMA
+        // chain per vector waits on the FMA latency at every step, so fewer rows take more
+        // columns at once (each output's own chain, and so its bits, unchanged). AVX2 has
+        // sixteen registers: the array form this replaces held sixteen accumulators (4 rows
+        // × 32 columns) and spilled them to the stack inside the inner loop (`perf annotate`
+        // of the served decision, BENCHMARKS.md, session 19), as did a first 4 × 3 here.
         match nr {
             6 => block::<L, 6, 2>(l, xb, k, wt, n, ob),
             5 => block::<L, 5, 2>(l, xb, k, wt, n, ob),
