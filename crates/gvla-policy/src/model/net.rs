@@ -3,7 +3,7 @@
 //! fused layer norm / softmax with backward (see `ops`), tied input/output embeddings.
 
 use crate::model::ops::{
-    causal_attention, fast_gelu, gelu, layer_norm_gain, linear, mlp, softmax_last_dim, Linear,
+    attention_residual, fast_gelu, gelu, layer_norm_gain, linear, mlp, softmax_last_dim, Linear,
 };
 use crate::model::params::Params;
 use candle_core::{DType, Device, Result, Tensor, D};
@@ -45,7 +45,7 @@ pub struct ModelConfig {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub fast_gelu: bool,
     /// Attention without a cache (training, whole-sequence scoring) as one fused op per
-    /// layer (`ops::causal_attention`: no `T × T` tensors, the softmax's `exp` libm-free),
+    /// layer (`ops::attention_residual`: no `T × T` tensors, the softmax's `exp` libm-free),
     /// values equal to the composed ops up to float rounding. On for new models; a
     /// `config.json` without it means the composed ops (as every earlier checkpoint was
     /// trained), and it is left out when off. Decoding with a KV cache always composes.
@@ -289,7 +289,7 @@ impl MicroVlaNet {
         let h = (x + pe)?;
         if cache.is_none() && self.cfg.fused_attention {
             // The training forward: activations as `[B·T, d]` rows from here on, so no
-            // block adds reshape nodes to the graph (`ops::causal_attention`).
+            // block adds reshape nodes to the graph (`ops::attention_residual`).
             let h = self.blocks_on_rows(h.reshape((b * t, d))?, t)?;
             return h.reshape((b, t, d));
         }
@@ -313,9 +313,9 @@ impl MicroVlaNet {
     /// the fused attention and MLP and no cache.
     fn blocks_on_rows(&self, mut h: Tensor, t: usize) -> Result<Tensor> {
         for blk in &self.blocks {
-            let a_in = self.norm(&h, &blk.ln1)?;
-            let y = causal_attention(&blk.qkv.forward(&a_in)?, t, self.cfg.n_heads)?;
-            h = (h + blk.proj.forward(&y)?)?;
+            let (wqkv, wo) = (blk.qkv.weight(), blk.proj.weight());
+            let (heads, eps) = (self.cfg.n_heads, self.cfg.ln_eps);
+            h = attention_residual(&h, &blk.ln1, wqkv, wo, t, heads, eps)?;
             h = self.mlp_residual(&h, blk, true)?;
         }
         self.norm(&h, &self.ln_f)

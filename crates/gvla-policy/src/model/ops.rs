@@ -3,8 +3,10 @@
 //! back `None`), and the versions composed from primitives cost 4–5× the forward in
 //! backward; these compute forward and backward in one pass over each row.
 //!
-//! And causal self-attention on the packed QKV projection ([`causal_attention`], forward
-//! and backward in one op each, no `T × T` tensor; `ModelConfig::fused_attention`).
+//! And the first half of a transformer block as one op ([`attention_residual`]: the norm,
+//! the packed QKV projection, causal self-attention without a `T × T` tensor, the output
+//! projection and the residual, forward and backward; `ModelConfig::fused_attention`),
+//! and the second half's MLP ([`mlp`]).
 //!
 //! And GELU (tanh approximation): candle's own `gelu()` has a backward, but composes it
 //! from 13 tensor passes (`powf`, `tanh`, affine and binary maps), each allocating a
@@ -19,6 +21,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 mod attention;
+mod attention_residual;
 mod exp;
 mod fast_gelu;
 pub(crate) mod lanes;
@@ -26,7 +29,9 @@ mod matvec;
 mod mlp;
 mod norm;
 mod unary;
-pub use attention::causal_attention;
+#[cfg(test)]
+pub(crate) use attention::causal_attention;
+pub use attention_residual::attention_residual;
 use exp::exp_poly;
 pub use fast_gelu::fast_gelu;
 pub(crate) use fast_gelu::fast_gelu_value;
@@ -43,6 +48,41 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &'static str) -> Result
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
         None => candle_core::bail!("{op}: input must be contiguous"),
+    }
+}
+
+/// What a fused op's forward keeps for its backward (candle calls `cpu_fwd` and `bwd` on
+/// the same op value, through `&self`).
+struct ForBackward<T>(std::sync::Mutex<Option<T>>);
+
+impl<T: Clone> ForBackward<T> {
+    fn new() -> Self {
+        Self(std::sync::Mutex::new(None))
+    }
+
+    fn put(&self, v: T) {
+        *self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(v);
+    }
+
+    /// The kept value; an error where the backward runs before any forward.
+    fn get(&self, op: &str) -> Result<T> {
+        let v = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone();
+        v.ok_or_else(|| candle_core::Error::Msg(format!("{op}: backward before forward")))
+    }
+}
+
+/// The `f32` data of a storage an op made (candle's matmul, a kernel's output).
+fn into_f32(s: CpuStorage) -> Result<Vec<f32>> {
+    match s {
+        CpuStorage::F32(v) => Ok(v),
+        _ => candle_core::bail!("fused op: f32 only"),
     }
 }
 
@@ -204,7 +244,7 @@ pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     }
     if lead.len() == 1 {
         // A 2-D input needs no reshape: each reshape is a graph node whose backward costs a
-        // zero-filled buffer and an add (`causal_attention` says why that matters).
+        // zero-filled buffer and an add (`attention_residual` says why that matters).
         return x.matmul(&w.t()?);
     }
     let rows = lead.iter().product::<usize>();

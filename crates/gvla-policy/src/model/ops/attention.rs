@@ -18,35 +18,19 @@
 //! libm-free `exp` of the GELU (≈ 2e-7 relative), so values differ from the composed ops
 //! by float rounding only (tests below: forward, and gradients of q, k and v).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::Result;
 
-use super::{contiguous_f32, map_rows};
+use super::map_rows;
 
 mod kernel;
+#[cfg(test)]
+mod op;
 use super::lanes::{self, Lanes, LanesFn};
 use kernel::{backward_one, forward_one};
-
-/// Causal self-attention over the rows of `qkv [B·T, 3·d]` (sequences of `seq` tokens
-/// one after another) with `heads` heads, giving `y [B·T, d]`, differentiable.
-///
-/// Rows, not `[B, T, 3d]`: the training forward keeps its activations as 2-D rows
-/// (`MicroVlaNet::run`), because every reshape is a node of candle's graph whose backward
-/// allocates a zero-filled gradient and adds into it (BENCHMARKS.md, session 18).
-pub fn causal_attention(qkv: &Tensor, seq: usize, heads: usize) -> Result<Tensor> {
-    qkv.contiguous()?.apply_op1(CausalAttention {
-        heads,
-        seq,
-        blocked: true,
-    })
-}
-
-struct CausalAttention {
-    heads: usize,
-    /// Tokens per sequence of the rows.
-    seq: usize,
-    /// Query rows in blocks (`kernel`); false only in the test of the blocks' bits.
-    blocked: bool,
-}
+#[cfg(test)]
+pub(crate) use op::causal_attention;
+#[cfg(test)]
+use op::{CausalAttention, CausalAttentionBwd};
 
 /// Lanes every key loop runs in: keys are padded to a multiple, so no loop has a remainder.
 const LANES: usize = 8;
@@ -76,9 +60,8 @@ impl Dims {
         (self.t * 3 * self.d, self.t * self.d)
     }
 
-    /// The shape of rows `[B·T, 3d]` of sequences of `t` tokens.
-    fn of(l: &Layout, heads: usize, t: usize, op: &str) -> Result<Self> {
-        let (rows, three_d) = l.shape().dims2()?;
+    /// The shape of `rows` packed rows of width `three_d`, sequences of `t` tokens.
+    fn of_rows(rows: usize, three_d: usize, heads: usize, t: usize, op: &str) -> Result<Self> {
         if t == 0 || !rows.is_multiple_of(t) {
             candle_core::bail!("{op}: {rows} rows are not whole sequences of {t}");
         }
@@ -172,92 +155,86 @@ impl LanesFn for Backward<'_> {
     }
 }
 
-impl CustomOp1 for CausalAttention {
-    fn name(&self) -> &'static str {
-        "gvla-causal-attention"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, self.name())?;
-        let dm = Dims::of(l, self.heads, self.seq, self.name())?;
-        let (tx, ty) = dm.per_batch();
-        let mut y = vec![0f32; dm.b * ty];
-        let arch = pulp::Arch::new();
-        map_rows(&mut y, ty.max(1), |bi, yb| {
-            lanes::dispatch(
-                arch,
-                Forward {
-                    x: &x[bi * tx..(bi + 1) * tx],
-                    y: yb,
-                    dm,
-                    blocked: self.blocked,
-                },
-            );
-        });
-        Ok((CpuStorage::F32(y), Shape::from((dm.b * dm.t, dm.d))))
-    }
-
-    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let g = grad.contiguous()?;
-        Ok(Some(arg.apply_op3_no_bwd(
-            res,
-            &g,
-            &CausalAttentionBwd {
-                heads: self.heads,
-                seq: self.seq,
-                blocked: self.blocked,
+/// The attention's output `y [B·T, d]` of the packed rows `x [B·T, 3d]`, one batch element
+/// per task.
+fn forward_rows(x: &[f32], dm: Dims, blocked: bool) -> Vec<f32> {
+    let (tx, ty) = dm.per_batch();
+    let mut y = vec![0f32; dm.b * ty];
+    let arch = pulp::Arch::new();
+    map_rows(&mut y, ty.max(1), |bi, yb| {
+        lanes::dispatch(
+            arch,
+            Forward {
+                x: &x[bi * tx..(bi + 1) * tx],
+                y: yb,
+                dm,
+                blocked,
             },
-        )?))
-    }
+        );
+    });
+    y
 }
 
-/// The gradient of [`CausalAttention`] with respect to its packed input.
-struct CausalAttentionBwd {
-    heads: usize,
-    seq: usize,
+/// The gradient of the packed rows `x` from the output `y` and its gradient `g`.
+fn backward_rows(
+    x: &[f32],
+    y: &[f32],
+    g: &[f32],
+    dm: Dims,
     blocked: bool,
+    op: &str,
+) -> Result<Vec<f32>> {
+    let (tx, ty) = dm.per_batch();
+    if x.len() != dm.b * tx || y.len() != dm.b * ty || g.len() != dm.b * ty {
+        candle_core::bail!("{op}: input, output or gradient is not [B·T, 3d] / [B·T, d]");
+    }
+    let mut dx = vec![0f32; dm.b * tx];
+    let arch = pulp::Arch::new();
+    map_rows(&mut dx, tx.max(1), |bi, dxb| {
+        let (xs, ys) = (bi * tx..(bi + 1) * tx, bi * ty..(bi + 1) * ty);
+        lanes::dispatch(
+            arch,
+            Backward {
+                x: &x[xs],
+                y: &y[ys.clone()],
+                g: &g[ys],
+                dx: dxb,
+                dm,
+                blocked,
+            },
+        );
+    });
+    Ok(dx)
 }
 
-impl CustomOp3 for CausalAttentionBwd {
-    fn name(&self) -> &'static str {
-        "gvla-causal-attention-bwd"
+/// The shape of packed rows `qkv` of width `3d` as slices.
+fn dims_of_slice(qkv: &[f32], d: usize, heads: usize, seq: usize, op: &str) -> Result<Dims> {
+    if d == 0 || !qkv.len().is_multiple_of(3 * d) {
+        candle_core::bail!("{op}: {} floats are not rows of 3 × {d}", qkv.len());
     }
+    Dims::of_rows(qkv.len() / (3 * d), 3 * d, heads, seq, op)
+}
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, self.name())?;
-        let y = contiguous_f32(s2, l2, self.name())?;
-        let g = contiguous_f32(s3, l3, self.name())?;
-        let dm = Dims::of(l1, self.heads, self.seq, self.name())?;
-        let (tx, ty) = dm.per_batch();
-        if y.len() != dm.b * ty || g.len() != dm.b * ty {
-            candle_core::bail!("{}: output or gradient is not [B·T, d]", self.name());
-        }
-        let mut dx = vec![0f32; dm.b * tx];
-        let arch = pulp::Arch::new();
-        map_rows(&mut dx, tx.max(1), |bi, dxb| {
-            let (xs, ys) = (bi * tx..(bi + 1) * tx, bi * ty..(bi + 1) * ty);
-            lanes::dispatch(
-                arch,
-                Backward {
-                    x: &x[xs],
-                    y: &y[ys.clone()],
-                    g: &g[ys],
-                    dx: dxb,
-                    dm,
-                    blocked: self.blocked,
-                },
-            );
-        });
-        Ok((CpuStorage::F32(dx), l1.shape().clone()))
-    }
+/// Causal attention on packed rows `qkv [rows, 3d]` as slices (`ops::attention_residual`
+/// runs it inside its own op): the output `[rows, d]`.
+pub(super) fn attention_rows(qkv: &[f32], d: usize, seq: usize, heads: usize) -> Result<Vec<f32>> {
+    let dm = dims_of_slice(qkv, d, heads, seq, "gvla-attention-rows")?;
+    Ok(forward_rows(qkv, dm, true))
+}
+
+/// The gradient of [`attention_rows`]' input from its output `y` and the output's
+/// gradient `g`.
+pub(super) fn attention_rows_grad(
+    qkv: &[f32],
+    y: &[f32],
+    g: &[f32],
+    d: usize,
+    seq: usize,
+    heads: usize,
+) -> Result<Vec<f32>> {
+    let op = "gvla-attention-rows-bwd";
+    let dm = dims_of_slice(qkv, d, heads, seq, op)?;
+    backward_rows(qkv, y, g, dm, true, op)
 }
 
 #[cfg(test)]
@@ -265,7 +242,7 @@ mod tests {
     use super::*;
     use crate::model::net::{attend, causal_mask, split_heads};
     use crate::model::ops::tests::{bits, max_abs_diff};
-    use candle_core::{Device, Var};
+    use candle_core::{Device, Tensor, Var};
 
     /// The op on `qkv [B, T, 3d]` (reshaped to rows and back), as the composed ops take it.
     fn causal_attention_3d(qkv: &Tensor, heads: usize) -> Result<Tensor> {
@@ -415,7 +392,7 @@ mod tests {
 #[cfg(test)]
 mod golden {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{Device, Layout, Tensor};
 
     /// A fixed pseudo-random input (an LCG in [−1.5, 1.5)), the same on every machine.
     fn lcg(n: usize, seed: u64) -> Vec<f32> {

@@ -17,12 +17,12 @@
 //! three gradients with the composed ops.
 
 use std::marker::PhantomData;
-use std::sync::{Mutex, PoisonError};
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, Device, Layout, Result, Shape, Tensor};
 
 use super::unary::{grad_accumulated, pass, Pass, UnaryFn};
+use super::{into_f32, ForBackward};
 
 /// `F(x W₁ᵀ) W₂ᵀ` for `x [N, d]`, `w1 [h, d]`, `w2 [d, h]`, differentiable in all three.
 pub(super) fn fused_mlp<F: UnaryFn>(x: &Tensor, w1: &Tensor, w2: &Tensor) -> Result<Tensor> {
@@ -30,7 +30,7 @@ pub(super) fn fused_mlp<F: UnaryFn>(x: &Tensor, w1: &Tensor, w2: &Tensor) -> Res
         w1,
         w2,
         Mlp::<F> {
-            saved: Mutex::new(None),
+            saved: ForBackward::new(),
             f: PhantomData,
         },
     )
@@ -38,16 +38,8 @@ pub(super) fn fused_mlp<F: UnaryFn>(x: &Tensor, w1: &Tensor, w2: &Tensor) -> Res
 
 /// The op, holding the forward's pre-activation and activation for its backward.
 struct Mlp<F> {
-    saved: Mutex<Option<(Tensor, Tensor)>>,
+    saved: ForBackward<(Tensor, Tensor)>,
     f: PhantomData<F>,
-}
-
-/// The `f32` data of a storage candle's matmul made.
-fn into_f32(s: CpuStorage) -> Result<Vec<f32>> {
-    match s {
-        CpuStorage::F32(v) => Ok(v),
-        _ => candle_core::bail!("gvla-mlp: f32 only"),
-    }
 }
 
 impl<F: UnaryFn> CustomOp3 for Mlp<F> {
@@ -78,7 +70,7 @@ impl<F: UnaryFn> CustomOp3 for Mlp<F> {
             Tensor::from_vec(h, (n, hid), &Device::Cpu)?,
             Tensor::from_vec(into_f32(a)?, (n, hid), &Device::Cpu)?,
         );
-        *self.saved.lock().unwrap_or_else(PoisonError::into_inner) = Some((h, a));
+        self.saved.put((h, a));
         Ok((out, Shape::from((n, d))))
     }
 
@@ -90,14 +82,7 @@ impl<F: UnaryFn> CustomOp3 for Mlp<F> {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let saved = self
-            .saved
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .clone();
-        let Some((h, a)) = saved else {
-            candle_core::bail!("gvla-mlp: backward before forward");
-        };
+        let (h, a) = self.saved.get("gvla-mlp")?;
         // candle's matmul backward for `a.matmul(&w2.t())`: grad · (w2ᵀ)ᵀ and aᵀ · grad.
         let d_a = grad.matmul(&w2.t()?.t()?)?;
         let d_w2 = a.t()?.matmul(grad)?.t()?;

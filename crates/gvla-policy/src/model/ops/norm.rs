@@ -81,7 +81,7 @@ impl LanesFn for Gain<'_> {
 }
 
 /// `layer_norm(x)` (times `gain` where given) over rows of `d`, [`TASK_ROWS`] rows per task.
-fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> Vec<f32> {
+pub(super) fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     let arch = pulp::Arch::new();
     map_rows(&mut out, TASK_ROWS * d, |i, rows| {
@@ -99,6 +99,33 @@ fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> Vec<f32> {
         );
     });
     out
+}
+
+/// The affine-free backward over rows of `d`: the gradient of `x` from the gradient `g`
+/// of the normalised rows, [`TASK_ROWS`] rows per task.
+pub(super) fn norm_grad_all(x: &[f32], g: &[f32], d: usize, eps: f32) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    let arch = pulp::Arch::new();
+    map_rows(&mut out, TASK_ROWS * d, |i, rows| {
+        let span = i * TASK_ROWS * d..i * TASK_ROWS * d + rows.len();
+        let (x, g) = (&x[span.clone()], &g[span]);
+        lanes::dispatch(
+            arch,
+            Backward {
+                x,
+                g,
+                d,
+                eps,
+                out: rows,
+            },
+        );
+    });
+    out
+}
+
+/// The gain's gradient `Σ_rows g ⊙ y` over rows of `d`, summed as [`GainGrad`] says.
+pub(super) fn gain_grad_all(x: &[f32], g: &[f32], d: usize, eps: f32) -> Vec<f32> {
+    lanes::dispatch(pulp::Arch::new(), Gain { x, g, d, eps })
 }
 
 impl CustomOp1 for LayerNorm {
@@ -150,22 +177,7 @@ impl CustomOp2 for LayerNormBwd {
                 x.len()
             );
         }
-        let mut out = vec![0f32; x.len()];
-        let (arch, eps) = (pulp::Arch::new(), self.eps);
-        map_rows(&mut out, TASK_ROWS * d, |i, rows| {
-            let span = i * TASK_ROWS * d..i * TASK_ROWS * d + rows.len();
-            let (x, g) = (&x[span.clone()], &g[span]);
-            lanes::dispatch(
-                arch,
-                Backward {
-                    x,
-                    g,
-                    d,
-                    eps,
-                    out: rows,
-                },
-            );
-        });
+        let out = norm_grad_all(x, g, d, self.eps);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
@@ -245,8 +257,7 @@ impl CustomOp2 for GainGrad {
         let x = contiguous_f32(s1, l1, self.name())?;
         let g = contiguous_f32(s2, l2, self.name())?;
         let d = last_dim(l1)?;
-        let eps = self.eps;
-        let acc = lanes::dispatch(pulp::Arch::new(), Gain { x, g, d, eps });
+        let acc = gain_grad_all(x, g, d, self.eps);
         Ok((CpuStorage::F32(acc), Shape::from(d)))
     }
 }
