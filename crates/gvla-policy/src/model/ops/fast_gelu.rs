@@ -208,7 +208,7 @@ mod tests {
         check(crate::model::ops::lanes::Portable, &xs);
         #[cfg(target_arch = "x86_64")]
         if let Some(v3) = pulp::x86::V3::try_new() {
-            check(crate::model::ops::lanes::Avx2(v3), &xs);
+            check(crate::model::ops::lanes::Avx2(v3, None), &xs);
         }
     }
 }

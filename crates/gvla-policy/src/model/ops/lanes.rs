@@ -1,7 +1,8 @@
 //! The 8-lane vector the fused ops' loops (attention, the libm-free GELU, the row decoder's
 //! products and attention) are written in,
 //! behind one trait with two implementations: AVX2 registers (`pulp`'s `V3` token, where
-//! the CPU has them) and plain arrays (every other machine).
+//! the CPU has them) and plain arrays (every other machine). Where the CPU has AVX-512, the
+//! row decoder's products alone take its 16-float vectors (`ops::matvec`, [`Lanes::v4`]).
 //!
 //! Why explicit vectors: written over `[f32; 8]` arrays and left to the compiler, the
 //! attention's loops were vectorised along the wrong axis where a loop over whole lanes
@@ -31,6 +32,15 @@ pub(crate) trait Lanes: Copy {
     fn exp(self, x: Self::V) -> Self::V;
     /// `a · b + c` rounded once (a fused multiply-add, the bits of `f32::mul_add`).
     fn fma(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+
+    /// AVX-512's token where this unit runs inside `pulp`'s AVX-512 dispatch: the row
+    /// products then take 16-float vectors (`ops::matvec`), the same FMA chains. `None`
+    /// elsewhere.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn v4(self) -> Option<pulp::x86::V4> {
+        None
+    }
 
     /// `acc + a · b`, the multiply rounded before the add (no fused multiply-add, so the
     /// bits equal the scalar `acc += a * b`).
@@ -129,21 +139,31 @@ impl<K: LanesFn> pulp::WithSimd for Dispatch<K> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> K::Output {
         #[cfg(target_arch = "x86_64")]
-        if let Some(v3) = pulp::x86::V3::try_new() {
-            return self.0.run(Avx2(v3));
+        {
+            if let Some(v4) = pulp::x86::V4::try_new() {
+                return self.0.run(Avx2(*v4, Some(v4)));
+            }
+            if let Some(v3) = pulp::x86::V3::try_new() {
+                return self.0.run(Avx2(v3, None));
+            }
         }
         self.0.run(Portable)
     }
 }
 
-/// Runs a test kernel on plain arrays and, where the CPU has them, on AVX2 registers (the
-/// two implementations every bit test covers).
+/// Runs a test kernel on plain arrays and, where the CPU has them, on AVX2 registers and
+/// with AVX-512's products (the implementations every bit test covers).
 #[cfg(test)]
 pub(crate) fn on_every_unit<K: LanesFn<Output = ()> + Clone>(k: K) {
     k.clone().run(Portable);
     #[cfg(target_arch = "x86_64")]
-    if let Some(v3) = pulp::x86::V3::try_new() {
-        k.run(Avx2(v3));
+    {
+        if let Some(v3) = pulp::x86::V3::try_new() {
+            k.clone().run(Avx2(v3, None));
+        }
+        if let Some(v4) = pulp::x86::V4::try_new() {
+            k.run(Avx2(*v4, Some(v4)));
+        }
     }
 }
 
@@ -153,16 +173,21 @@ pub(crate) use avx::Avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx {
     use super::{Lane, Lanes};
-    use pulp::x86::V3;
+    use pulp::x86::{V3, V4};
     use pulp::{f32x8, i32x8};
 
     /// AVX2 registers through `pulp`'s safe `V3` wrappers; the caller runs inside a function
-    /// compiled for AVX2 (the kernels' `pulp` dispatch), so every operation inlines.
+    /// compiled for AVX2 (the kernels' `pulp` dispatch), so every operation inlines. With
+    /// AVX-512's token where the CPU has it (the row products' 16-float vectors, [`Lanes::v4`]).
     #[derive(Clone, Copy)]
-    pub(crate) struct Avx2(pub V3);
+    pub(crate) struct Avx2(pub V3, pub Option<V4>);
 
     impl Lanes for Avx2 {
         type V = f32x8;
+        #[inline(always)]
+        fn v4(self) -> Option<V4> {
+            self.1
+        }
         #[inline(always)]
         fn splat(self, x: f32) -> f32x8 {
             self.0.splat_f32x8(x)
@@ -240,7 +265,7 @@ mod tests {
         let Some(v3) = pulp::x86::V3::try_new() else {
             return;
         };
-        let (a, p) = (Avx2(v3), Portable);
+        let (a, p) = (Avx2(v3, None), Portable);
         let xs: Vec<f32> = (-1000..1000).map(|i| i as f32 * 0.11 + 0.003).collect();
         for w in xs.chunks_exact(16) {
             let (x, y): (Lane, Lane) = (

@@ -37,29 +37,31 @@ pub(crate) fn rows_times<L: Lanes>(
         let nr = (rows - r0).min(ROWS);
         let xb = &x[r0 * k..(r0 + nr) * k];
         let ob = &mut out[r0 * n..(r0 + nr) * n];
-        // 8 to 12 accumulator vectors per block (6 × 2 at six rows, 1 × 10 alone): one FMA
+        // 8 to 12 accumulator vectors per block (6 × 2 at six rows, 1 × 10 alone; with
+        // AVX-512's 32 registers of 16 floats, 12 to 24: 6 × 4 to 1 × 12): one FMA
         // chain per vector waits on the FMA latency at every step, so fewer rows take more
         // columns at once (each output's own chain, and so its bits, unchanged). AVX2 has
         // sixteen registers: the array form this replaces held sixteen accumulators (4 rows
         // × 32 columns) and spilled them to the stack inside the inner loop (`perf annotate`
         // of the served decision, BENCHMARKS.md, session 19), as did a first 4 × 3 here.
         match nr {
-            6 => block::<L, 6, 2>(l, xb, k, wt, n, ob),
-            5 => block::<L, 5, 2>(l, xb, k, wt, n, ob),
-            4 => block::<L, 4, 2>(l, xb, k, wt, n, ob),
-            3 => block::<L, 3, 3>(l, xb, k, wt, n, ob),
-            2 => block::<L, 2, 4>(l, xb, k, wt, n, ob),
-            _ => block::<L, 1, 10>(l, xb, k, wt, n, ob),
+            6 => block::<L, 6, 2, 4>(l, xb, k, wt, n, ob),
+            5 => block::<L, 5, 2, 4>(l, xb, k, wt, n, ob),
+            4 => block::<L, 4, 2, 6>(l, xb, k, wt, n, ob),
+            3 => block::<L, 3, 3, 8>(l, xb, k, wt, n, ob),
+            2 => block::<L, 2, 4, 10>(l, xb, k, wt, n, ob),
+            _ => block::<L, 1, 10, 12>(l, xb, k, wt, n, ob),
         }
         r0 += nr;
     }
 }
 
-/// [`rows_times`] for `R` rows: groups of `C` vectors of columns, then groups of 4 (where
-/// `C` is larger), then single vectors, then the remaining columns one at a time (the same
-/// chain, so the same bits).
+/// [`rows_times`] for `R` rows: where the unit has AVX-512, groups of `CW` 16-float vectors
+/// of columns, then single ones; then groups of `C` 8-float vectors, then groups of 4
+/// (where `C` is larger), then single vectors, then the remaining columns one at a time
+/// (the same chain everywhere, so the same bits).
 #[inline(always)]
-fn block<L: Lanes, const R: usize, const C: usize>(
+fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
     l: L,
     x: &[f32],
     k: usize,
@@ -67,45 +69,47 @@ fn block<L: Lanes, const R: usize, const C: usize>(
     n: usize,
     out: &mut [f32],
 ) {
-    let mut j0 = columns::<L, R, C>(l, x, k, wt, n, out, 0);
-    if C > 4 {
-        j0 = columns::<L, R, 4>(l, x, k, wt, n, out, j0);
+    // The block's rows transposed (`[k][R]`): the inner loops walk the weight rows and
+    // these together, with no index to check.
+    let xt: Vec<[f32; R]> = (0..k)
+        .map(|kk| std::array::from_fn(|r| x[r * k + kk]))
+        .collect();
+    let mut j0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v4) = l.v4() {
+        j0 = wide::columns::<R, CW>(v4, &xt, wt, n, out, j0);
+        j0 = wide::columns::<R, 1>(v4, &xt, wt, n, out, j0);
     }
-    let j0 = columns::<L, R, 1>(l, x, k, wt, n, out, j0);
+    j0 = columns::<L, R, C>(l, &xt, wt, n, out, j0);
+    if C > 4 {
+        j0 = columns::<L, R, 4>(l, &xt, wt, n, out, j0);
+    }
+    let j0 = columns::<L, R, 1>(l, &xt, wt, n, out, j0);
     for j in j0..n {
-        for r in 0..R {
+        for (r, o) in out.chunks_mut(n).take(R).enumerate() {
             let mut a = 0f32;
             for kk in 0..k {
                 a = x[r * k + kk].mul_add(wt[kk * n + j], a);
             }
-            out[r * n + j] = a;
+            o[j] = a;
         }
     }
 }
 
-/// The groups of `C` whole vectors of columns from column `j0` on; returns the first
-/// column left over.
+/// The groups of `C` whole vectors of columns from column `j0` on, for the transposed rows
+/// `xt`; returns the first column left over.
 #[inline(always)]
 fn columns<L: Lanes, const R: usize, const C: usize>(
     l: L,
-    x: &[f32],
-    k: usize,
+    xt: &[[f32; R]],
     wt: &[f32],
     n: usize,
     out: &mut [f32],
     mut j0: usize,
 ) -> usize {
-    if j0 + C * W > n {
-        return j0;
-    }
-    // The block's rows transposed (`[k][R]`): the inner loop walks the weight rows and
-    // these together, with no index to check.
-    let xt: Vec<[f32; R]> = (0..k)
-        .map(|kk| std::array::from_fn(|r| x[r * k + kk]))
-        .collect();
     while j0 + C * W <= n {
         let mut acc = [[l.splat(0.0); C]; R];
-        for (wrow, xk) in wt.chunks_exact(n).zip(&xt) {
+        for (wrow, xk) in wt.chunks_exact(n).zip(xt) {
             let (w, _) = wrow[j0..j0 + C * W].as_chunks::<W>();
             for (&xv, acc_r) in xk.iter().zip(acc.iter_mut()) {
                 let xv = l.splat(xv);
@@ -126,6 +130,50 @@ fn columns<L: Lanes, const R: usize, const C: usize>(
     j0
 }
 
+/// [`columns`] in AVX-512's 16-float registers (`pulp`'s safe `V4` wrappers; the caller
+/// runs inside the kernels' `pulp` dispatch, compiled for AVX-512 where the CPU has it, so
+/// every operation inlines). The same FMA chains, twice the columns per instruction.
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    use pulp::{f32x16, x86::V4};
+
+    /// Floats per AVX-512 vector.
+    const W16: usize = 16;
+
+    #[inline(always)]
+    pub(super) fn columns<const R: usize, const C: usize>(
+        v: V4,
+        xt: &[[f32; R]],
+        wt: &[f32],
+        n: usize,
+        out: &mut [f32],
+        mut j0: usize,
+    ) -> usize {
+        while j0 + C * W16 <= n {
+            let mut acc = [[v.splat_f32x16(0.0); C]; R];
+            for (wrow, xk) in wt.chunks_exact(n).zip(xt) {
+                let (w, _) = wrow[j0..j0 + C * W16].as_chunks::<W16>();
+                for (&xv, acc_r) in xk.iter().zip(acc.iter_mut()) {
+                    let xv = v.splat_f32x16(xv);
+                    for (a, wc) in acc_r.iter_mut().zip(w) {
+                        let wv: f32x16 = pulp::cast(*wc);
+                        *a = v.mul_add_f32x16(xv, wv, *a);
+                    }
+                }
+            }
+            for (r, acc_r) in acc.iter().enumerate() {
+                for (c, a) in acc_r.iter().enumerate() {
+                    let o = r * n + j0 + c * W16;
+                    let lanes: [f32; W16] = pulp::cast(*a);
+                    out[o..o + W16].copy_from_slice(&lanes);
+                }
+            }
+            j0 += C * W16;
+        }
+        j0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,7 +189,7 @@ mod tests {
 
         fn run<L: Lanes>(self, l: L) {
             let k = 37;
-            for n in [5, 149, 268, 12 * W + 4 * W + W + 3] {
+            for n in [5, 149, 268, 12 * W + 4 * W + W + 3, 24 * 16 + 16 + 8 + 3] {
                 for rows in 1..=9 {
                     let x: Vec<f32> = (0..rows * k)
                         .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
@@ -168,7 +216,7 @@ mod tests {
     }
 
     /// Every output is the scalar FMA chain, whatever block and remainder it fell in, on
-    /// plain arrays and (where the CPU has them) AVX2 registers.
+    /// plain arrays and (where the CPU has them) AVX2 and AVX-512 registers.
     #[test]
     fn each_output_is_the_in_order_fma_chain() {
         lanes::on_every_unit(Check);
