@@ -4,8 +4,9 @@
 //!
 //! Why: composed, this half is the norm, the attention and two matmul nodes on transposed
 //! weights, and an add, and candle's backward adds each node's gradient into a fresh
-//! zero-filled buffer before using it — per block and step, four `[N, d]` buffers and two
-//! `[N, 3d]` ones zeroed, added into and thrown away (with the MLP half's, the `memset`,
+//! zero-filled buffer before using it — per block and step, three `[N, d]` buffers (the
+//! norm's output, the attention's, the output product's) and one `[N, 3d]` (the packed
+//! product's) zeroed, added into and thrown away (with the MLP half's, the `memset`,
 //! `clear_page` and binary-map frames of a training step's profile, BENCHMARKS.md, session
 //! 19). Here the op keeps the activations the graph kept (the norm's output, the packed
 //! projection, the attention's output) and its backward makes the four gradients directly.
@@ -94,9 +95,9 @@ fn matmul(lhs: &CpuStorage, ll: &Layout, rhs: &CpuStorage, rl: &Layout) -> Resul
 /// The graph's `0 + g` where it added a gradient into a zero-filled buffer.
 fn plus_zero(s: CpuStorage) -> Result<CpuStorage> {
     let mut v = into_f32(s)?;
-    // `0.0 + x`, not `x += 0.0`: the graph adds the gradient into the zeros.
-    #[allow(clippy::assign_op_pattern)]
-    v.iter_mut().for_each(|x| *x = 0.0 + *x);
+    // `x + 0.0` is `0.0 + x` bit for bit (addition commutes, signed zeros too); the
+    // compiler keeps it, since it is no identity at `-0.0`.
+    v.iter_mut().for_each(|x| *x += 0.0);
     Ok(CpuStorage::F32(v))
 }
 
