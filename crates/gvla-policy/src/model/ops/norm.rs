@@ -86,7 +86,6 @@ pub(super) fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> V
     let arch = pulp::Arch::new();
     map_rows(&mut out, TASK_ROWS * d, |i, rows| {
         let x = &x[i * TASK_ROWS * d..][..rows.len()];
-        let (eps, out) = (eps, rows);
         lanes::dispatch(
             arch,
             Norm {
@@ -94,7 +93,7 @@ pub(super) fn norm_all(x: &[f32], d: usize, eps: f32, gain: Option<&[f32]>) -> V
                 d,
                 eps,
                 gain,
-                out,
+                out: rows,
             },
         );
     });
@@ -265,7 +264,7 @@ impl CustomOp2 for GainGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::ops::tests::max_abs_diff;
+    use crate::model::ops::tests::{bits, max_abs_diff};
     use candle_core::{Device, Var};
 
     /// The gain inside the op against `layer_norm(x) · g` from candle ops: the forward in
@@ -353,10 +352,6 @@ mod tests {
             let [y, dx, dg] = reference(&x, &g, &gain, d, 1e-5);
             let t = |v: &[f32], shape: &[usize]| Tensor::from_slice(v, shape, &dev).unwrap();
             let (xt, gt) = (t(&x, &[rows, d]), t(&g, &[rows, d]));
-            let bits = |t: &Tensor| -> Vec<u32> {
-                let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
-                v.iter().map(|f| f.to_bits()).collect()
-            };
             let raw = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             let fwd = layer_norm_gain(&xt, &t(&gain, &[d]), 1e-5).unwrap();
             assert_eq!(bits(&fwd), raw(&y), "forward, {rows} rows of {d}");
