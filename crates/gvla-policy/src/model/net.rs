@@ -12,9 +12,10 @@ use serde::{Deserialize, Serialize};
 
 mod prefill;
 mod row_attention;
+mod row_kv;
 mod row_step;
 mod rows;
-pub use rows::RowKv;
+pub use row_kv::RowKv;
 
 /// Network shape; saved as `config.json` beside the weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -23,6 +23,7 @@ use rayon::prelude::*;
 mod attention;
 mod attention_residual;
 mod exp;
+mod expf;
 mod fast_gelu;
 pub(crate) mod lanes;
 mod matvec;
@@ -33,6 +34,11 @@ mod unary;
 pub(crate) use attention::causal_attention;
 pub use attention_residual::attention_residual;
 use exp::exp_poly;
+pub(crate) use expf::exp_shifted;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use expf::exp_shifted_v4;
+#[cfg(test)]
+pub(crate) use expf::expf;
 pub use fast_gelu::fast_gelu;
 pub(crate) use fast_gelu::fast_gelu_value;
 pub(crate) use matvec::rows_times;
@@ -115,9 +121,10 @@ impl CustomOp1 for Softmax {
         map_rows(&mut out, d, |i, row| {
             let xr = &x[i * d..(i + 1) * d];
             let m = xr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            // glibc's expf, bit for bit (`ops::expf`; the row decoder's attention shares it).
+            exp_shifted(xr, m, row);
             let mut sum = 0f32;
-            for (o, &v) in row.iter_mut().zip(xr) {
-                *o = (v - m).exp();
+            for o in row.iter() {
                 sum += *o;
             }
             let inv = 1.0 / sum;

@@ -114,7 +114,12 @@ mod tests {
                 assert_eq!(bits(&hid), bits(&one(&all)), "row {i}: states");
                 assert_eq!(alone[0].len(), row.len());
                 for li in 0..cfg.n_layers {
-                    assert_eq!(alone[0].layer(li), row.layer(li), "row {i} layer {li}");
+                    let d = cfg.d_model;
+                    assert_eq!(
+                        alone[0].layer(li, d),
+                        row.layer(li, d),
+                        "row {i} layer {li}"
+                    );
                 }
             }
         }
@@ -151,12 +156,13 @@ mod tests {
         for (a, b) in rows.iter().zip(&from_cache) {
             assert_eq!(a.len(), b.len());
             for li in 0..cfg.n_layers {
-                let (ka, va) = a.layer(li);
-                let (kb, vb) = b.layer(li);
-                let worst = ka
+                let (ca, cb) = (a.layer(li, cfg.d_model), b.layer(li, cfg.d_model));
+                assert_eq!((ca.t, ca.keys.len()), (cb.t, cb.keys.len()));
+                let worst = ca
+                    .keys
                     .iter()
-                    .chain(va)
-                    .zip(kb.iter().chain(vb))
+                    .chain(ca.values)
+                    .zip(cb.keys.iter().chain(cb.values))
                     .map(|(x, y)| (x - y).abs())
                     .fold(0f32, f32::max);
                 assert!(worst < 1e-4, "layer {li}: keys/values differ by {worst}");

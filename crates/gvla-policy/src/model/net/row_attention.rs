@@ -6,41 +6,43 @@
 //! at the `full` preset's head width of 24, ran 4 floats wide; with the scores' dot products
 //! it was most of a served slow decision (`perf annotate`, BENCHMARKS.md, session 19). Here
 //! the output stays in registers, up to eight vectors of it (several heads) per pass over
-//! the keys, so each key's values are loaded once per pass.
+//! the keys, so each key's values are loaded once per pass. The scores come eight keys at a
+//! time, one key per lane, from the cache's key blocks (`row_kv`), and the softmax's `exp`
+//! is `ops::expf` over the whole row of scores, vectorised: key by key, the dots' sums across
+//! lanes and one libm call per score were the larger part of a served decision's attention
+//! (`perf`, BENCHMARKS.md, session 21).
 //!
 //! **The bits of the scalar code**: every output element is `0 + w₀v₀ + w₁v₁ + …` over the
 //! keys in order (`w` = the probability, rounded once), every score the fixed-order
 //! `lanes::dot` times the scale, and the softmax the one of `ops::softmax_last_dim` (max,
 //! `exp`, a sequential sum, a scale by the inverse) — the order of the per-head loops this
 //! replaced; a test compares every bit with them. Head widths that are not whole vectors
-//! take the scalar loops.
+//! take scalar loops for the values.
 
-use crate::model::ops::lanes::{self, Lanes, LanesFn};
+use super::row_kv::{Cached, KEY_BLOCK};
+use crate::model::ops::exp_shifted;
+#[cfg(target_arch = "x86_64")]
+use crate::model::ops::exp_shifted_v4;
+use crate::model::ops::lanes::{self, Lane, Lanes, LanesFn};
 
 /// Floats per vector.
 const W: usize = 8;
 /// Output vectors one pass over the keys holds in registers (AVX2 has sixteen: eight
 /// accumulators leave room for the values and the broadcast weights).
 const MAX_VECS: usize = 8;
+// A key block is one vector wide (`row_kv`): a block's scores are one vector.
+const _: () = assert!(KEY_BLOCK == W);
 
-/// Causal attention of one query `q [d]` over a row's keys and values `[T, d]` (all of
-/// them: the query is the last token), head by head, into `out [d]`; from outside a vector
-/// kernel (the candle path of `rows.rs`).
-pub(super) fn attend(
-    q: &[f32],
-    keys: &[f32],
-    values: &[f32],
-    nh: usize,
-    scale: f32,
-    out: &mut [f32],
-) {
+/// Causal attention of one query `q [d]` over a row's cached positions `kv` (all of them:
+/// the query is the last token), head by head, into `out [d]`; from outside a vector kernel
+/// (the candle path of `rows.rs`).
+pub(super) fn attend(q: &[f32], kv: Cached<'_>, nh: usize, scale: f32, out: &mut [f32]) {
     let arch = pulp::Arch::new();
     lanes::dispatch(
         arch,
         Attend {
             q,
-            keys,
-            values,
+            kv,
             nh,
             scale,
             out,
@@ -51,8 +53,7 @@ pub(super) fn attend(
 /// [`attend`] as a [`LanesFn`].
 struct Attend<'a> {
     q: &'a [f32],
-    keys: &'a [f32],
-    values: &'a [f32],
+    kv: Cached<'a>,
     nh: usize,
     scale: f32,
     out: &'a mut [f32],
@@ -63,15 +64,7 @@ impl LanesFn for Attend<'_> {
 
     #[inline(always)]
     fn run<L: Lanes>(self, l: L) {
-        attend_in(
-            l,
-            self.q,
-            self.keys,
-            self.values,
-            self.nh,
-            self.scale,
-            self.out,
-        );
+        attend_in(l, self.q, self.kv, self.nh, self.scale, self.out);
     }
 }
 
@@ -80,23 +73,22 @@ impl LanesFn for Attend<'_> {
 pub(super) fn attend_in<L: Lanes>(
     l: L,
     q: &[f32],
-    keys: &[f32],
-    values: &[f32],
+    kv: Cached<'_>,
     nh: usize,
     scale: f32,
     out: &mut [f32],
 ) {
     let d = q.len();
     let dh = d / nh;
-    let t = keys.len() / d;
+    let t = kv.t;
     if t == 0 || dh == 0 {
         // No keys: the per-head loops left each head's output at its zero fill.
         out.fill(0.0);
         return;
     }
-    let p = probabilities(l, q, keys, nh, scale, t);
+    let (p, tp) = probabilities(l, q, kv, nh, scale);
     if !dh.is_multiple_of(W) {
-        weighted_values_scalar(&p, values, d, dh, t, out);
+        weighted_values_scalar(&p, kv.values, d, dh, (t, tp), out);
         return;
     }
     let mut c0 = 0;
@@ -104,10 +96,11 @@ pub(super) fn attend_in<L: Lanes>(
         let nv = ((d - c0) / W).min(MAX_VECS);
         let pass = Pass {
             p: &p,
-            values,
+            values: kv.values,
             d,
             dh,
             t,
+            tp,
             c0,
         };
         match nv {
@@ -124,47 +117,127 @@ pub(super) fn attend_in<L: Lanes>(
     }
 }
 
-/// Each head's softmax probabilities over the keys, `[nh][T]`.
+/// Each head's softmax probabilities over the `t` cached keys, `[nh][tp]` with `tp` the
+/// keys in whole blocks (entries from `t` on are not probabilities), and `tp`.
 #[inline(always)]
 fn probabilities<L: Lanes>(
     l: L,
     q: &[f32],
-    keys: &[f32],
+    kv: Cached<'_>,
     nh: usize,
     scale: f32,
-    t: usize,
-) -> Vec<f32> {
-    let d = q.len();
+) -> (Vec<f32>, usize) {
+    let (d, t) = (q.len(), kv.t);
     let dh = d / nh;
-    let mut p = vec![0f32; nh * t];
-    for (j, kr) in keys.chunks_exact(d).enumerate() {
-        for (h, (qh, kh)) in q.chunks_exact(dh).zip(kr.chunks_exact(dh)).enumerate() {
-            p[h * t + j] = lanes::dot(l, qh, kh) * scale;
+    let tp = t.div_ceil(KEY_BLOCK) * KEY_BLOCK;
+    let mut s = vec![0f32; nh * tp];
+    for (b, blk) in kv.keys.chunks_exact(d * KEY_BLOCK).enumerate() {
+        let (dims, _) = blk.as_chunks::<KEY_BLOCK>();
+        for (h, (qh, kh)) in q.chunks_exact(dh).zip(dims.chunks_exact(dh)).enumerate() {
+            let v = l.mul(block_scores(l, qh, kh), l.splat(scale));
+            let at = h * tp + b * KEY_BLOCK;
+            s[at..at + KEY_BLOCK].copy_from_slice(&l.array(v));
         }
     }
-    for ph in p.chunks_exact_mut(t) {
-        let m = ph.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for pj in ph.iter_mut() {
-            *pj = (*pj - m).exp();
-            sum += *pj;
+    let mut p = vec![0f32; nh * tp];
+    for (sh, ph) in s.chunks_exact(tp).zip(p.chunks_exact_mut(tp)) {
+        let m = max_of(l, &sh[..t]);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(v4) = l.v4() {
+            exp_shifted_v4(v4, &sh[..t], m, &mut ph[..t]);
+            continue;
         }
+        exp_shifted(&sh[..t], m, &mut ph[..t]);
+    }
+    for (h, sum) in sums_in_key_order(&p, nh, tp, t).into_iter().enumerate() {
         let inv = 1.0 / sum;
-        for pj in ph.iter_mut() {
+        for pj in &mut p[h * tp..h * tp + t] {
             *pj *= inv;
         }
     }
-    p
+    (p, tp)
+}
+
+/// One head's scores of a key block's eight keys, one per lane, unscaled: per key the
+/// arithmetic of `lanes::dot` (lane `ln` of the dot is the chain `0 + q_ln·k_ln + q_{ln+8}·
+/// k_{ln+8} + …` over the whole vectors of the head, the lanes then summed in order, then
+/// the dimensions past the last whole vector one by one), so each lane holds that dot's
+/// bits. `kh` holds the head's dimensions of the block, one vector per dimension.
+#[inline(always)]
+fn block_scores<L: Lanes>(l: L, qh: &[f32], kh: &[Lane]) -> L::V {
+    let whole = qh.len() / W * W;
+    let mut s = l.splat(0.0);
+    for ln in 0..W {
+        let mut a = l.splat(0.0);
+        for i in (ln..whole).step_by(W) {
+            a = l.mul_acc(a, l.splat(qh[i]), l.load(&kh[i]));
+        }
+        // `lanes::dot` sums its lanes from −0.0, and −0.0 + a is a: the first lane starts.
+        s = if ln == 0 { a } else { l.add(s, a) };
+    }
+    for i in whole..qh.len() {
+        s = l.mul_acc(s, l.splat(qh[i]), l.load(&kh[i]));
+    }
+    s
+}
+
+/// The value of `x.iter().fold(−∞, f32::max)` (the max of the scores; exact in any order,
+/// and NaN skipped as `f32::max` skips it: the vector `max` returns its second operand, the
+/// running max, at a NaN).
+#[inline(always)]
+fn max_of<L: Lanes>(l: L, x: &[f32]) -> f32 {
+    let (whole, rest) = x.as_chunks::<W>();
+    let mut m = l.splat(f32::NEG_INFINITY);
+    for c in whole {
+        m = l.max(l.load(c), m);
+    }
+    l.array(m)
+        .into_iter()
+        .chain(rest.iter().copied())
+        .fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// Each head's sum of its `t` probabilities, `0 + p₀ + p₁ + …` in key order (the scalar
+/// loop's), four heads' chains at a time so they overlap.
+#[inline(always)]
+fn sums_in_key_order(p: &[f32], nh: usize, tp: usize, t: usize) -> Vec<f32> {
+    let mut sums = vec![0f32; nh];
+    let mut h0 = 0;
+    while h0 < nh {
+        let n = (nh - h0).min(4);
+        let rows = &p[h0 * tp..];
+        if n == 4 {
+            sums[h0..h0 + 4].copy_from_slice(&head_sums::<4>(rows, tp, t));
+        } else {
+            sums[h0] = head_sums::<1>(rows, tp, t)[0];
+        }
+        h0 += if n == 4 { 4 } else { 1 };
+    }
+    sums
+}
+
+/// The sums of [`sums_in_key_order`] for the `N` heads from the start of `p`.
+#[inline(always)]
+fn head_sums<const N: usize>(p: &[f32], tp: usize, t: usize) -> [f32; N] {
+    let mut s = [0f32; N];
+    for j in 0..t {
+        for (k, sk) in s.iter_mut().enumerate() {
+            *sk += p[k * tp + j];
+        }
+    }
+    s
 }
 
 /// One pass over the keys for the output columns from `c0` on: the probabilities `p`
-/// (`[nh][T]`), the values `[T, d]`, the head width `dh`; `c0` and `dh` whole vectors.
+/// (`[nh][tp]`, the first `t` of each head's), the values `[t, d]`, the head width `dh`;
+/// `c0` and `dh` whole vectors.
 struct Pass<'a> {
     p: &'a [f32],
     values: &'a [f32],
     d: usize,
     dh: usize,
     t: usize,
+    tp: usize,
     c0: usize,
 }
 
@@ -179,11 +252,12 @@ impl Pass<'_> {
             d,
             dh,
             t,
+            tp,
             c0,
         } = *self;
         let heads: [&[f32]; NV] = std::array::from_fn(|c| {
             let h = (c0 + c * W) / dh;
-            &p[h * t..(h + 1) * t]
+            &p[h * tp..h * tp + t]
         });
         let mut acc = [l.splat(0.0); NV];
         for (j, vr) in values.chunks_exact(d).enumerate() {
@@ -206,12 +280,12 @@ fn weighted_values_scalar(
     values: &[f32],
     d: usize,
     dh: usize,
-    t: usize,
+    (t, tp): (usize, usize),
     out: &mut [f32],
 ) {
     for (h, oh) in out.chunks_exact_mut(dh).enumerate() {
         oh.fill(0.0);
-        for (j, &w) in p[h * t..(h + 1) * t].iter().enumerate() {
+        for (j, &w) in p[h * tp..h * tp + t].iter().enumerate() {
             for (o, &v) in oh
                 .iter_mut()
                 .zip(&values[j * d + h * dh..j * d + (h + 1) * dh])
@@ -224,11 +298,23 @@ fn weighted_values_scalar(
 
 #[cfg(test)]
 mod tests {
+    use super::super::row_kv::LayerKv;
     use super::*;
+    use crate::model::ops::expf;
     use crate::model::ops::lanes::{self, LanesFn};
 
+    /// The cache of token-major `keys` and `values` (`[T, d]`).
+    fn cache(keys: &[f32], values: &[f32], d: usize) -> LayerKv {
+        let mut kv = LayerKv::default();
+        for (k, v) in keys.chunks_exact(d).zip(values.chunks_exact(d)) {
+            kv.push(k, v);
+        }
+        kv
+    }
+
     /// The per-head loops this module replaced (session 18's `rows::attend`), verbatim in
-    /// their arithmetic: the reference every bit is compared with.
+    /// their arithmetic (`exp` as `ops::expf`, libm's bits on glibc — its own test): the
+    /// reference every bit is compared with.
     fn reference(q: &[f32], keys: &[f32], values: &[f32], nh: usize, scale: f32, out: &mut [f32]) {
         let d = q.len();
         let dh = d / nh;
@@ -256,7 +342,7 @@ mod tests {
             let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0f32;
             for pj in p.iter_mut() {
-                *pj = (*pj - m).exp();
+                *pj = expf(*pj - m);
                 sum += *pj;
             }
             let inv = 1.0 / sum;
@@ -291,10 +377,24 @@ mod tests {
                     let values: Vec<f32> = (0..t * d).map(|i| val(i, 11)).collect();
                     let scale = 1.0 / ((d / nh) as f32).sqrt();
                     let (mut got, mut want) = (vec![f32::NAN; d], vec![f32::NAN; d]);
-                    attend_in(l, &q, &keys, &values, nh, scale, &mut got);
+                    let kv = cache(&keys, &values, d);
+                    attend_in(l, &q, kv.prefix(d, t), nh, scale, &mut got);
+                    // A prefix of a longer cache reads only its own positions.
+                    let mut longer = keys.clone();
+                    longer.extend((0..3 * d).map(|i| val(i, 3)));
+                    let mut more = values.clone();
+                    more.extend((0..3 * d).map(|i| val(i, 13)));
+                    let mut got_prefix = vec![f32::NAN; d];
+                    let kv2 = cache(&longer, &more, d);
+                    attend_in(l, &q, kv2.prefix(d, t), nh, scale, &mut got_prefix);
                     reference(&q, &keys, &values, nh, scale, &mut want);
                     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&got), bits(&want), "d {d} heads {nh} T {t}");
+                    assert_eq!(
+                        bits(&got_prefix),
+                        bits(&want),
+                        "prefix: d {d} heads {nh} T {t}"
+                    );
                 }
             }
         }
@@ -307,7 +407,7 @@ mod tests {
         lanes::on_every_unit(Check);
         let (q, kv) = (vec![0.5f32; 96], vec![0.25f32; 96 * 3]);
         let (mut a, mut b) = (vec![0f32; 96], vec![0f32; 96]);
-        attend(&q, &kv, &kv, 4, 0.2, &mut a);
+        attend(&q, cache(&kv, &kv, 96).prefix(96, 3), 4, 0.2, &mut a);
         reference(&q, &kv, &kv, 4, 0.2, &mut b);
         assert_eq!(a, b);
     }

@@ -19,7 +19,8 @@
 //! (and a test checks both paths give the same states and logits bit for bit).
 
 use super::row_attention::attend_in;
-use super::rows::{agrees_with, attention_scale, RowKv};
+use super::row_kv::RowKv;
+use super::rows::{agrees_with, attention_scale};
 use super::MicroVlaNet;
 use crate::model::ops::lanes::{self, Lanes, LanesFn};
 use crate::model::ops::{fast_gelu_value, gelu_value, norm_rows, rows_times, Linear};
@@ -40,9 +41,11 @@ struct BlockWeights {
 /// per network, on the first step).
 pub(super) struct RowWeights {
     blocks: Vec<BlockWeights>,
-    /// Token embedding rows `[V, d]` (tied: also the logits' weight, as `tok_t`).
+    /// Token embedding rows `[V, d]` (tied: also the logits' weight, as `tok_t`, k-major
+    /// with zero columns up to `vocab_cols`).
     tok: Vec<f32>,
     tok_t: Vec<f32>,
+    vocab_cols: usize,
     /// The prefix embeddings k-major: patches `[patch_dim, d]`, history `[F, d]`.
     patch_t: Vec<f32>,
     hist_t: Vec<f32>,
@@ -107,19 +110,25 @@ impl RowWeights {
         else {
             return Ok(None);
         };
-        let tok_t = k_major(&net.tok_table)?;
         let vocab = net.tok_table.dim(0)?;
-        if !agrees_with(
-            d,
-            |x| net.logits(x),
-            |x, out| kernel(x, d, &tok_t, vocab, out),
-        )? {
-            return Ok(None);
-        }
-        Ok(Some(Self {
+        // Zero columns up to whole 16-float vectors: a vocabulary like the `full` preset's
+        // 196 otherwise leaves four columns to the scalar FMA chains of `rows_times`' tail,
+        // an eighth of a decode step's products (`perf`, BENCHMARKS.md, session 21). The
+        // real columns' chains, and so their bits, are unchanged; the padding is dropped.
+        let vocab_cols = vocab.next_multiple_of(16);
+        let tok_t: Vec<f32> = k_major(&net.tok_table)?
+            .chunks_exact(vocab)
+            .flat_map(|r| {
+                r.iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(0.0, vocab_cols - vocab))
+            })
+            .collect();
+        let w = Self {
             blocks,
             tok: flat(&net.tok_table)?,
             tok_t,
+            vocab_cols,
             patch_t,
             hist_t,
             pos: flat(&net.pos_embed)?,
@@ -130,7 +139,13 @@ impl RowWeights {
             heads: cfg.n_heads,
             eps: cfg.ln_eps,
             fast_gelu: cfg.fast_gelu,
-        }))
+        };
+        let same = agrees_with(
+            d,
+            |x| net.logits(x),
+            |x, out| out.copy_from_slice(&w.logits(x)),
+        )?;
+        Ok(same.then_some(w))
     }
 
     /// Input embedding rows of `tokens` (`[N, d]`, row-major), as the token embedding.
@@ -218,9 +233,15 @@ impl RowWeights {
 
     /// Logits `[B, V]` of final states `[B, d]` (row-major), as [`MicroVlaNet::logits`].
     pub(super) fn logits(&self, hidden: &[f32]) -> Vec<f32> {
-        let mut out = vec![0f32; hidden.len() / self.d * self.vocab];
-        kernel(hidden, self.d, &self.tok_t, self.vocab, &mut out);
-        out
+        let rows = hidden.len() / self.d;
+        let mut wide = vec![0f32; rows * self.vocab_cols];
+        kernel(hidden, self.d, &self.tok_t, self.vocab_cols, &mut wide);
+        if self.vocab_cols == self.vocab {
+            return wide;
+        }
+        wide.chunks_exact(self.vocab_cols)
+            .flat_map(|r| r[..self.vocab].iter().copied())
+            .collect()
     }
 
     /// `out = layer_norm(x) · gain`, row by row (`ops::norm_rows`).
@@ -252,20 +273,12 @@ impl RowWeights {
             for r in new.chunks(3 * d) {
                 row.append(li, &r[d..2 * d], &r[2 * d..]);
             }
-            let (keys, values) = row.layer(li);
-            let before = keys.len() / d - per_row;
+            let before = row.layer(li, d).t - per_row;
             for (j, r) in new.chunks(3 * d).enumerate() {
-                let seen = (before + j + 1) * d;
+                // Position `before + j` attends to itself and every earlier one.
+                let seen = row.prefix(li, d, before + j + 1);
                 let o = &mut y[(i * per_row + j) * d..(i * per_row + j + 1) * d];
-                attend_in(
-                    l,
-                    &r[..d],
-                    &keys[..seen],
-                    &values[..seen],
-                    self.heads,
-                    scale,
-                    o,
-                );
+                attend_in(l, &r[..d], seen, self.heads, scale, o);
             }
         }
         rows_times(l, &y, d, &blk.proj, d, &mut a);

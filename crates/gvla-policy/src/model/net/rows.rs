@@ -1,5 +1,5 @@
 //! Inference steps over independent rows: each row keeps its own keys and values
-//! ([`RowKv`], token-major, per layer), so rows of different lengths share one batched
+//! ([`RowKv`], per layer: `row_kv.rs`), so rows of different lengths share one batched
 //! step (continuous batching: rows join and leave between steps) and every row's
 //! arithmetic is the same whatever else is in the batch. The linear layers run batched
 //! (one matmul over the rows); attention runs per row in `row_attention::attend`, with one fixed
@@ -22,94 +22,11 @@
 //! reference the slice step is checked against, and the fallback where it is not exact.
 
 use super::row_attention::attend;
+use super::row_kv::RowKv;
 use super::row_step::RowWeights;
 use super::MicroVlaNet;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
-
-/// One row's keys and values per layer, `[T, d]` token-major (heads side by side, as
-/// the qkv projection writes them).
-#[derive(Debug, Clone, Default)]
-pub struct RowKv {
-    layers: Vec<(Vec<f32>, Vec<f32>)>,
-    len: usize,
-}
-
-impl RowKv {
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    /// Appends one position's key and value to layer `li` (the layers fill in order).
-    pub(super) fn append(&mut self, li: usize, k: &[f32], v: &[f32]) {
-        if self.layers.len() <= li {
-            self.layers.push((Vec::new(), Vec::new()));
-        }
-        let (keys, values) = &mut self.layers[li];
-        keys.extend_from_slice(k);
-        values.extend_from_slice(v);
-    }
-
-    /// Layer `li`'s keys and values so far (empty before its first [`RowKv::append`]).
-    pub(super) fn layer(&self, li: usize) -> (&[f32], &[f32]) {
-        self.layers
-            .get(li)
-            .map_or((&[], &[]), |(k, v)| (k.as_slice(), v.as_slice()))
-    }
-
-    /// Counts the `n` positions every layer has just appended.
-    pub(super) fn advance(&mut self, n: usize) {
-        self.len += n;
-    }
-
-    /// Drops every position from `len` on (e.g. the fast instruction before l_s).
-    pub fn truncate(&mut self, len: usize) {
-        if len >= self.len {
-            return;
-        }
-        let d = self.layers.first().map_or(0, |(k, _)| k.len() / self.len);
-        for (k, v) in &mut self.layers {
-            k.truncate(len * d);
-            v.truncate(len * d);
-        }
-        self.len = len;
-    }
-}
-
-#[cfg(test)]
-impl super::KvCache {
-    /// The cache of a batch `[B, heads, T, d_head]` as one [`RowKv`] per row (inference
-    /// prefills on rows directly; the tests compare that prefill with candle's through it).
-    pub(crate) fn rows(&self) -> Result<Vec<RowKv>> {
-        let Some((k0, _)) = self.layers.first() else {
-            return Ok(Vec::new());
-        };
-        let (b, nh, t, dh) = k0.dims4()?;
-        let mut rows: Vec<RowKv> = (0..b)
-            .map(|_| RowKv {
-                layers: Vec::with_capacity(self.layers.len()),
-                len: t,
-            })
-            .collect();
-        for (k, v) in &self.layers {
-            // [B, h, T, dh] -> [B, T, h, dh]: token-major rows.
-            let k: Vec<f32> = k.transpose(1, 2)?.flatten_all()?.to_vec1()?;
-            let v: Vec<f32> = v.transpose(1, 2)?.flatten_all()?.to_vec1()?;
-            let n = t * nh * dh;
-            for (i, row) in rows.iter_mut().enumerate() {
-                row.layers.push((
-                    k[i * n..(i + 1) * n].to_vec(),
-                    v[i * n..(i + 1) * n].to_vec(),
-                ));
-            }
-        }
-        Ok(rows)
-    }
-}
 
 /// Rows of the reference product of [`MicroVlaNet::min_rows`]: every count from the
 /// measured minimum up to this one is checked against it.
@@ -304,8 +221,13 @@ impl MicroVlaNet {
             for (i, row) in rows.iter_mut().enumerate() {
                 let r = &qkv[i * 3 * d..(i + 1) * 3 * d];
                 row.append(li, &r[d..2 * d], &r[2 * d..]);
-                let (k, v) = row.layer(li);
-                attend(&r[..d], k, v, nh, scale, &mut y[i * d..(i + 1) * d]);
+                attend(
+                    &r[..d],
+                    row.layer(li, d),
+                    nh,
+                    scale,
+                    &mut y[i * d..(i + 1) * d],
+                );
             }
             let y = Tensor::from_vec(y, (padded, d), dev)?;
             h = (h + blk.proj.forward(&y)?)?;

@@ -70,10 +70,15 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
     out: &mut [f32],
 ) {
     // The block's rows transposed (`[k][R]`): the inner loops walk the weight rows and
-    // these together, with no index to check.
-    let xt: Vec<[f32; R]> = (0..k)
-        .map(|kk| std::array::from_fn(|r| x[r * k + kk]))
-        .collect();
+    // these together, with no index to check. Filled row by row (contiguous reads, no index
+    // checks in the inner loop): gathered column by column, each element's index was
+    // checked, and the transposition cost a third of the FMAs of a `[384 → 96]` product.
+    let mut xt = vec![[0f32; R]; k];
+    for (r, row) in x.chunks_exact(k).take(R).enumerate() {
+        for (t, &v) in xt.iter_mut().zip(row) {
+            t[r] = v;
+        }
+    }
     let mut j0 = 0;
     #[cfg(target_arch = "x86_64")]
     if let Some(v4) = l.v4() {

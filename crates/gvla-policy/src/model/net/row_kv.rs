@@ -1,0 +1,192 @@
+//! One row's cached keys and values (the row decoder's, `rows.rs`), per layer: values
+//! token-major `[T, d]`, keys in blocks of [`KEY_BLOCK`] positions, each block
+//! dimension-major `[d][KEY_BLOCK]`.
+//!
+//! Why keys in blocks: the attention's scores (`row_attention`) are one dot product per key
+//! and head, each ending in a sum across its eight lanes; taken key by key, those sums and
+//! the scalar stores were most of a served decision's attention (`perf`, BENCHMARKS.md,
+//! session 21). With a block's keys side by side per dimension, eight keys' scores are eight
+//! vectors' worth of the same lane-by-lane products and the same lane-order sums, one key
+//! per vector lane: the same arithmetic per key, so the same bits, with no sum across lanes.
+
+/// Positions per key block: one 8-lane vector holds one dimension of a block's keys.
+pub(super) const KEY_BLOCK: usize = 8;
+
+/// One layer's keys (blocked, module doc) and values of one row.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(super) struct LayerKv {
+    keys: Vec<f32>,
+    values: Vec<f32>,
+}
+
+impl LayerKv {
+    /// Appends one position's key and value (`[d]` each).
+    pub(super) fn push(&mut self, k: &[f32], v: &[f32]) {
+        let d = k.len();
+        let p = self.values.len().checked_div(d).unwrap_or(0);
+        let slot = p % KEY_BLOCK;
+        if slot == 0 {
+            self.keys.resize(self.keys.len() + d * KEY_BLOCK, 0.0);
+        }
+        let base = (p / KEY_BLOCK) * d * KEY_BLOCK + slot;
+        for (i, &x) in k.iter().enumerate() {
+            self.keys[base + i * KEY_BLOCK] = x;
+        }
+        self.values.extend_from_slice(v);
+    }
+
+    /// The first `t` positions (all of them at most).
+    pub(super) fn prefix(&self, d: usize, t: usize) -> Cached<'_> {
+        let t = t.min(self.values.len().checked_div(d).unwrap_or(0));
+        Cached {
+            keys: &self.keys[..t.div_ceil(KEY_BLOCK) * d * KEY_BLOCK],
+            values: &self.values[..t * d],
+            t,
+        }
+    }
+
+    /// Drops every position from `len` on; the freed slots of the last block are zeroed, so
+    /// two caches of the same positions are equal.
+    fn truncate(&mut self, d: usize, len: usize) {
+        self.values.truncate(len * d);
+        self.keys.truncate(len.div_ceil(KEY_BLOCK) * d * KEY_BLOCK);
+        let used = len % KEY_BLOCK;
+        if used > 0 {
+            let last = self.keys.len() - d * KEY_BLOCK;
+            for dim in self.keys[last..].chunks_exact_mut(KEY_BLOCK) {
+                dim[used..].fill(0.0);
+            }
+        }
+    }
+}
+
+/// A row's first `t` cached positions of one layer, as the attention reads them: `keys`
+/// whole blocks (the last one's slots from `t` on are not positions), `values [t, d]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Cached<'a> {
+    pub(super) keys: &'a [f32],
+    pub(super) values: &'a [f32],
+    pub(super) t: usize,
+}
+
+/// One row's keys and values per layer ([`LayerKv`]).
+#[derive(Debug, Clone, Default)]
+pub struct RowKv {
+    layers: Vec<LayerKv>,
+    len: usize,
+}
+
+impl RowKv {
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Appends one position's key and value to layer `li` (the layers fill in order).
+    pub(super) fn append(&mut self, li: usize, k: &[f32], v: &[f32]) {
+        if self.layers.len() <= li {
+            self.layers.push(LayerKv::default());
+        }
+        self.layers[li].push(k, v);
+    }
+
+    /// Layer `li`'s positions so far (empty before its first [`RowKv::append`]); `d` is the
+    /// model width.
+    pub(super) fn layer(&self, li: usize, d: usize) -> Cached<'_> {
+        self.prefix(li, d, usize::MAX)
+    }
+
+    /// Layer `li`'s first `t` positions (all of them at most).
+    pub(super) fn prefix(&self, li: usize, d: usize, t: usize) -> Cached<'_> {
+        self.layers.get(li).map_or(
+            Cached {
+                keys: &[],
+                values: &[],
+                t: 0,
+            },
+            |l| l.prefix(d, t),
+        )
+    }
+
+    /// Counts the `n` positions every layer has just appended.
+    pub(super) fn advance(&mut self, n: usize) {
+        self.len += n;
+    }
+
+    /// Drops every position from `len` on (e.g. the fast instruction before l_s).
+    pub fn truncate(&mut self, len: usize) {
+        if len >= self.len {
+            return;
+        }
+        let d = self.layers.first().map_or(0, |l| l.values.len() / self.len);
+        for l in &mut self.layers {
+            l.truncate(d, len);
+        }
+        self.len = len;
+    }
+}
+
+#[cfg(test)]
+impl super::KvCache {
+    /// The cache of a batch `[B, heads, T, d_head]` as one [`RowKv`] per row (inference
+    /// prefills on rows directly; the tests compare that prefill with candle's through it).
+    pub(crate) fn rows(&self) -> candle_core::Result<Vec<RowKv>> {
+        let Some((k0, _)) = self.layers.first() else {
+            return Ok(Vec::new());
+        };
+        let (b, nh, t, dh) = k0.dims4()?;
+        let d = nh * dh;
+        let mut rows: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
+        for (li, (k, v)) in self.layers.iter().enumerate() {
+            // [B, h, T, dh] -> [B, T, h, dh]: token-major rows.
+            let k: Vec<f32> = k.transpose(1, 2)?.flatten_all()?.to_vec1()?;
+            let v: Vec<f32> = v.transpose(1, 2)?.flatten_all()?.to_vec1()?;
+            for (i, row) in rows.iter_mut().enumerate() {
+                for p in 0..t {
+                    let at = (i * t + p) * d;
+                    row.append(li, &k[at..at + d], &v[at..at + d]);
+                }
+            }
+        }
+        for row in &mut rows {
+            row.advance(t);
+        }
+        Ok(rows)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each key lands in its block, dimension-major; a truncated cache equals one that
+    /// never held the dropped positions.
+    #[test]
+    fn keys_sit_in_dimension_major_blocks_and_truncate_cleanly() {
+        let d = 3;
+        let key = |p: usize| [p as f32, 10.0 + p as f32, 20.0 + p as f32];
+        let mut full = RowKv::default();
+        let mut short = RowKv::default();
+        for p in 0..11 {
+            full.append(0, &key(p), &key(p));
+            if p < 5 {
+                short.append(0, &key(p), &key(p));
+            }
+        }
+        full.advance(11);
+        short.advance(5);
+        let c = full.layer(0, d);
+        assert_eq!(c.t, 11);
+        assert_eq!(c.keys.len(), 2 * d * KEY_BLOCK);
+        // Position 9: block 1, slot 1; dimension 2.
+        assert_eq!(c.keys[d * KEY_BLOCK + 2 * KEY_BLOCK + 1], 29.0);
+        assert_eq!(c.values[9 * d..10 * d], key(9));
+        assert_eq!(full.layers[0].prefix(d, 5).t, 5);
+        full.truncate(5);
+        assert_eq!(full.len(), 5);
+        assert_eq!(full.layer(0, d), short.layer(0, d));
+    }
+}
