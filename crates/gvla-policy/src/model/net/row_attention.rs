@@ -131,12 +131,16 @@ fn probabilities<L: Lanes>(
     let dh = d / nh;
     let tp = t.div_ceil(KEY_BLOCK) * KEY_BLOCK;
     let mut s = vec![0f32; nh * tp];
-    for (b, blk) in kv.keys.chunks_exact(d * KEY_BLOCK).enumerate() {
-        let (dims, _) = blk.as_chunks::<KEY_BLOCK>();
-        for (h, (qh, kh)) in q.chunks_exact(dh).zip(dims.chunks_exact(dh)).enumerate() {
-            let v = l.mul(block_scores(l, qh, kh), l.splat(scale));
-            let at = h * tp + b * KEY_BLOCK;
-            s[at..at + KEY_BLOCK].copy_from_slice(&l.array(v));
+    // Heads outside, blocks inside: a head's broadcast query stays in registers.
+    for (h, (qh, sh)) in q.chunks_exact(dh).zip(s.chunks_exact_mut(tp)).enumerate() {
+        for (blk, out) in kv
+            .keys
+            .chunks_exact(d * KEY_BLOCK)
+            .zip(sh.chunks_exact_mut(KEY_BLOCK))
+        {
+            let (dims, _) = blk.as_chunks::<KEY_BLOCK>();
+            let v = block_scores(l, qh, &dims[h * dh..(h + 1) * dh]);
+            out.copy_from_slice(&l.array(l.mul(v, l.splat(scale))));
         }
     }
     let mut p = vec![0f32; nh * tp];
