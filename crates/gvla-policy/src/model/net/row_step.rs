@@ -111,10 +111,11 @@ impl RowWeights {
             return Ok(None);
         };
         let vocab = net.tok_table.dim(0)?;
-        // Zero columns up to whole 16-float vectors: a vocabulary like the `full` preset's
-        // 196 otherwise leaves four columns to the scalar FMA chains of `rows_times`' tail,
-        // an eighth of a decode step's products (`perf`, BENCHMARKS.md, session 21). The
-        // real columns' chains, and so their bits, are unchanged; the padding is dropped.
+        // Zero columns up to whole 16-float vectors: a vocabulary like the serving recipe's
+        // 202 (the full demo's 268) otherwise leaves 10 (12) columns of every decode step's
+        // logits to the scalar FMA chains of `rows_times`' tail, one dependent chain per
+        // output. The real columns' chains, and so their bits, are unchanged; the padding
+        // is dropped.
         let vocab_cols = vocab.next_multiple_of(16);
         let tok_t: Vec<f32> = k_major(&net.tok_table)?
             .chunks_exact(vocab)

@@ -71,8 +71,9 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
 ) {
     // The block's rows transposed (`[k][R]`): the inner loops walk the weight rows and
     // these together, with no index to check. Filled row by row (contiguous reads, no index
-    // checks in the inner loop): gathered column by column, each element's index was
-    // checked, and the transposition cost a third of the FMAs of a `[384 → 96]` product.
+    // checks in the inner loop): gathered column by column, with an index check per
+    // element, the transposition was 3.7 % of a served decision (`perf`, BENCHMARKS.md,
+    // session 21).
     let mut xt = vec![[0f32; R]; k];
     for (r, row) in x.chunks_exact(k).take(R).enumerate() {
         for (t, &v) in xt.iter_mut().zip(row) {
