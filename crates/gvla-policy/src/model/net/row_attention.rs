@@ -185,9 +185,9 @@ fn block_scores<L: Lanes>(l: L, qh: &[f32], kh: &[Lane]) -> L::V {
     s
 }
 
-/// The value of `x.iter().fold(−∞, f32::max)` (the max of the scores; exact in any order,
-/// and NaN skipped as `f32::max` skips it: the vector `max` returns its second operand, the
-/// running max, at a NaN).
+/// The value of `x.iter().fold(−∞, f32::max)` (the max of the scores; exact in any order
+/// but for the sign of a zero max, which no `e^(s − m)` sees; NaN skipped as `f32::max`
+/// skips it: the vector `max` returns its second operand, the running max, at a NaN).
 #[inline(always)]
 fn max_of<L: Lanes>(l: L, x: &[f32]) -> f32 {
     let (whole, rest) = x.as_chunks::<W>();
