@@ -111,6 +111,10 @@ impl RowWeights {
             return Ok(None);
         };
         let vocab = net.tok_table.dim(0)?;
+        if vocab == 0 {
+            // No logits to compute (and no rows to pad): the candle path says what is wrong.
+            return Ok(None);
+        }
         // Zero columns up to whole 16-float vectors: a vocabulary like the serving recipe's
         // 202 (the full demo's 268) otherwise leaves 10 (12) columns of every decode step's
         // logits to the scalar FMA chains of `rows_times`' tail, one dependent chain per
