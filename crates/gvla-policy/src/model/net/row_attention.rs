@@ -205,17 +205,14 @@ fn max_of<L: Lanes>(l: L, x: &[f32]) -> f32 {
 /// loop's), four heads' chains at a time so they overlap.
 #[inline(always)]
 fn sums_in_key_order(p: &[f32], nh: usize, tp: usize, t: usize) -> Vec<f32> {
-    let mut sums = vec![0f32; nh];
-    let mut h0 = 0;
-    while h0 < nh {
-        let n = (nh - h0).min(4);
-        let rows = &p[h0 * tp..];
-        if n == 4 {
-            sums[h0..h0 + 4].copy_from_slice(&head_sums::<4>(rows, tp, t));
-        } else {
-            sums[h0] = head_sums::<1>(rows, tp, t)[0];
-        }
-        h0 += if n == 4 { 4 } else { 1 };
+    let mut sums = Vec::with_capacity(nh);
+    let mut h = 0;
+    while h + 4 <= nh {
+        sums.extend(head_sums::<4>(&p[h * tp..], tp, t));
+        h += 4;
+    }
+    for h in h..nh {
+        sums.extend(head_sums::<1>(&p[h * tp..], tp, t));
     }
     sums
 }

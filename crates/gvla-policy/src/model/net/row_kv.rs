@@ -62,7 +62,7 @@ impl LayerKv {
 
 /// A row's first `t` cached positions of one layer, as the attention reads them: `keys`
 /// whole blocks (the last one's slots from `t` on are not positions), `values [t, d]`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub(super) struct Cached<'a> {
     pub(super) keys: &'a [f32],
     pub(super) values: &'a [f32],
@@ -101,14 +101,9 @@ impl RowKv {
 
     /// Layer `li`'s first `t` positions (all of them at most).
     pub(super) fn prefix(&self, li: usize, d: usize, t: usize) -> Cached<'_> {
-        self.layers.get(li).map_or(
-            Cached {
-                keys: &[],
-                values: &[],
-                t: 0,
-            },
-            |l| l.prefix(d, t),
-        )
+        self.layers
+            .get(li)
+            .map_or(Cached::default(), |l| l.prefix(d, t))
     }
 
     /// Counts the `n` positions every layer has just appended.

@@ -238,15 +238,15 @@ impl RowWeights {
 
     /// Logits `[B, V]` of final states `[B, d]` (row-major), as [`MicroVlaNet::logits`].
     pub(super) fn logits(&self, hidden: &[f32]) -> Vec<f32> {
-        let rows = hidden.len() / self.d;
-        let mut wide = vec![0f32; rows * self.vocab_cols];
-        kernel(hidden, self.d, &self.tok_t, self.vocab_cols, &mut wide);
-        if self.vocab_cols == self.vocab {
-            return wide;
+        let (rows, v, vc) = (hidden.len() / self.d, self.vocab, self.vocab_cols);
+        let mut out = vec![0f32; rows * vc];
+        kernel(hidden, self.d, &self.tok_t, vc, &mut out);
+        // Drop the padding in place: row r moves down to r·V, never over a row not yet moved.
+        for r in 1..rows {
+            out.copy_within(r * vc..r * vc + v, r * v);
         }
-        wide.chunks_exact(self.vocab_cols)
-            .flat_map(|r| r[..self.vocab].iter().copied())
-            .collect()
+        out.truncate(rows * v);
+        out
     }
 
     /// `out = layer_norm(x) · gain`, row by row (`ops::norm_rows`).

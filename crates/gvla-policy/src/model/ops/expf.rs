@@ -102,15 +102,19 @@ pub(crate) fn expf(x: f32) -> f32 {
 /// (it vectorises), then, only if some argument left the main range, the pass of [`expf`].
 #[inline(always)]
 pub(crate) fn exp_shifted(x: &[f32], m: f32, out: &mut [f32]) {
-    let mut outside = false;
     for (o, &v) in out.iter_mut().zip(x) {
-        let a = v - m;
-        *o = exp_main(a);
-        outside |= !in_main_range(a);
+        *o = exp_main(v - m);
     }
-    if outside {
-        for (o, &v) in out.iter_mut().zip(x) {
-            *o = expf(v - m);
+    special_cases(x, m, out);
+}
+
+/// The pass after [`exp_main`]'s: only if some `x[j] − m` left the main range, [`expf`] of
+/// every element (one home for both slice passes).
+#[inline(always)]
+fn special_cases(x: &[f32], m: f32, out: &mut [f32]) {
+    if x.iter().any(|&a| !in_main_range(a - m)) {
+        for (o, &a) in out.iter_mut().zip(x) {
+            *o = expf(a - m);
         }
     }
 }
@@ -130,11 +134,7 @@ pub(crate) fn exp_shifted_v4(v: pulp::x86::V4, x: &[f32], m: f32, out: &mut [f32
     for (o, &a) in o_rest.iter_mut().zip(x_rest) {
         *o = exp_main(a - m);
     }
-    if x.iter().any(|&a| !in_main_range(a - m)) {
-        for (o, &a) in out.iter_mut().zip(x) {
-            *o = expf(a - m);
-        }
-    }
+    special_cases(x, m, out);
 }
 
 #[cfg(target_arch = "x86_64")]
