@@ -34,11 +34,16 @@ def gvla(*args):
 
 
 def governor_scores(gdir, x):
+    """The governor's probabilities (an ensemble's: its members' mean)."""
     w = load_file(f"{gdir}/governor.safetensors")
+    members = json.load(open(f"{gdir}/governor.json")).get("members", 1)
     z = (x - w["norm.mean"]) / w["norm.std"]
-    h = np.maximum(z @ w["fc1.weight"].T + w["fc1.bias"], 0)
-    h = np.maximum(h @ w["fc2.weight"].T + w["fc2.bias"], 0)
-    return (h @ w["fc3.weight"].T + w["fc3.bias"])[:, 0]
+    p = []
+    for m in [""] if members == 1 else [f"member{k}." for k in range(members)]:
+        h = np.maximum(z @ w[m + "fc1.weight"].T + w[m + "fc1.bias"], 0)
+        h = np.maximum(h @ w[m + "fc2.weight"].T + w[m + "fc2.bias"], 0)
+        p.append(1 / (1 + np.exp(-(h @ w[m + "fc3.weight"].T + w[m + "fc3.bias"])[:, 0])))
+    return np.mean(p, axis=0)
 
 
 def auroc(gdir, table, eps):
@@ -46,6 +51,16 @@ def auroc(gdir, table, eps):
     x = np.asarray(t["embedding"].to_pylist(), dtype=np.float32)
     y = np.asarray(t["base_ade"].to_pylist()) >= eps
     return roc_auc_score(y, governor_scores(gdir, x))
+
+
+def aurocs(gdir, run, eps, also_test):
+    """AUROC on `us` validation (the selection set), on `de` test and on each other run's
+    `de` test (reported, never used to choose), rounded for printing."""
+    out = {"us_val_auroc": auroc(gdir, f"{run}/scored/us_val.parquet", eps),
+           "de_test_auroc": auroc(gdir, f"{run}/scored/de_test.parquet", eps)}
+    for other in also_test:
+        out[f"de_test_auroc {other}"] = auroc(gdir, f"{other}/scored/de_test.parquet", eps)
+    return {k: round(v, 4) for k, v in out.items()}
 
 
 def training_rows(run):
@@ -100,14 +115,8 @@ def main():
         pq.write_table(rows, table)
         gvla("governor", "train", "--scored", table, "--out", gdir,
              "--config", f"{a.work}/governor_config.json", "--quiet")
-        val = auroc(gdir, f"{a.run}/scored/us_val.parquet", eps)
-        test = auroc(gdir, f"{a.run}/scored/de_test.parquet", eps)
-        out = {"run": a.run, "governor_scenes": n, "rows": rows.num_rows,
-               "us_val_auroc": round(val, 4), "de_test_auroc": round(test, 4)}
-        for other in a.also_test:
-            out[f"de_test_auroc {other}"] = round(
-                auroc(gdir, f"{other}/scored/de_test.parquet", eps), 4)
-        print(json.dumps(out), flush=True)
+        out = {"run": a.run, "governor_scenes": n, "rows": rows.num_rows}
+        print(json.dumps(dict(out, **aurocs(gdir, a.run, eps, a.also_test))), flush=True)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@
 
 GOV_DIR holds `governor.safetensors` (PyTorch nn.Linear layout: fc1.weight h x d, fc1.bias,
 fc2.*, fc3.weight 1 x h, fc3.bias, and the input standardisation norm.mean, norm.std) and
-`governor.json` (calibration.threshold alpha). r(h) = sigmoid(fc3(relu(fc2(relu(fc1((h - mean) / std))))));
-a decision goes to the slow policy where r(h) > alpha. With EXPECTED_JSON ({"embeddings",
+`governor.json` (calibration.threshold alpha, members). r(h) = sigmoid(fc3(relu(fc2(relu(fc1((h - mean) / std))))));
+an ensemble (`members` > 1 in governor.json) holds one such network per member under
+`member{k}.fc1.weight` ... with one shared norm.*, and r(h) is the members' mean probability.
+A decision goes to the slow policy where r(h) > alpha. With EXPECTED_JSON ({"embeddings",
 "scores"}, written by crates/gvla-governor/tests/python_governor.rs), the scores are checked
 against Rust's to 1e-5 (default: GOV_DIR/expected.json when it exists).
 """
@@ -40,14 +42,20 @@ def load_safetensors(path):
 def governor(gov_dir):
     gov_dir = Path(gov_dir)
     t = load_safetensors(gov_dir / "governor.safetensors")
-    alpha = json.loads((gov_dir / "governor.json").read_text())["calibration"]["threshold"]
+    meta = json.loads((gov_dir / "governor.json").read_text())
+    alpha = meta["calibration"]["threshold"]
+    members = meta.get("members", 1)
+    prefixes = [""] if members == 1 else [f"member{k}." for k in range(members)]
 
     def score(h):
-        x = (np.asarray(h, np.float32) - t["norm.mean"]) / t["norm.std"]
-        x = np.maximum(x @ t["fc1.weight"].T + t["fc1.bias"], 0)
-        x = np.maximum(x @ t["fc2.weight"].T + t["fc2.bias"], 0)
-        z = (x @ t["fc3.weight"].T + t["fc3.bias"])[..., 0]
-        return 1.0 / (1.0 + np.exp(-z))
+        z0 = (np.asarray(h, np.float32) - t["norm.mean"]) / t["norm.std"]
+        p = []
+        for m in prefixes:
+            x = np.maximum(z0 @ t[m + "fc1.weight"].T + t[m + "fc1.bias"], 0)
+            x = np.maximum(x @ t[m + "fc2.weight"].T + t[m + "fc2.bias"], 0)
+            z = (x @ t[m + "fc3.weight"].T + t[m + "fc3.bias"])[..., 0]
+            p.append(1.0 / (1.0 + np.exp(-z)))
+        return np.mean(p, axis=0)
 
     return score, alpha
 

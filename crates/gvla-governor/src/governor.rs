@@ -1,5 +1,9 @@
 //! The trained governor r_φ(x) = σ(f_φ(x)) (eq. 7), its configuration and its artifact
 //! (`governor.safetensors` + `governor.json` in one directory).
+//!
+//! r_φ may be a deep ensemble: `members` networks of the paper's shape trained on the same
+//! rows and split from different initialisations and minibatch orders, r_φ(x) their mean
+//! probability (Lakshminarayanan et al., 2017). One network is the paper's governor exactly.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -11,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use crate::artifact::{bad, read_json, write_json, write_tensors, Tensors};
 use crate::calibrate::{calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration};
 use crate::labels::labels;
-use crate::mlp::{sigmoid, FlatMlp, MlpTensors};
+use crate::mlp::{mean_probability, sigmoid, FlatMlp, MlpTensors};
+use crate::report::TrainReport;
 use crate::router::{Router, RouterInput, RouterKind, GOVERNOR_META};
 use crate::GovernorError;
 
@@ -21,6 +26,8 @@ use crate::GovernorError;
 pub const MAX_HIDDEN: usize = 8192;
 /// Largest embedding dimension d a governor accepts (the paper's d is 2560).
 pub const MAX_EMBEDDING_DIM: usize = 16384;
+/// Most networks in one governor: each costs a network's scoring time per decision.
+pub const MAX_MEMBERS: usize = 64;
 
 /// Training settings; saved inside `governor.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -48,6 +55,19 @@ pub struct GovernorConfig {
     /// cross-fitted out-of-fold errors; `None`: the 90th percentile of the rows' `base_ade`.
     #[serde(default)]
     pub epsilon_90: Option<f64>,
+    /// Networks in the ensemble (module docs): the same rows and split (from `seed`), member
+    /// k's initialisation and minibatch order from [`member_seed`]`(seed, k)`, so member 0
+    /// is the one network that `members = 1` trains. 3: the smallest count within 0.005 of
+    /// the best mean `us` validation AUROC over the full demo's three seeds (docs/governor.md
+    /// "Ensemble"); 3 × ~90 k multiply-adds per decision at d = 96.
+    pub members: usize,
+}
+
+/// The seed of ensemble member `k` (its initialisation; its minibatch order draws from the
+/// seed + 1, as a single network's does): member 0 keeps `seed`, the others step by the
+/// 64-bit golden ratio so that no two members share a stream.
+pub fn member_seed(seed: u64, k: usize) -> u64 {
+    seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
 }
 
 impl Default for GovernorConfig {
@@ -64,34 +84,9 @@ impl Default for GovernorConfig {
             pos_weight: None,
             target_fpr: 0.05,
             epsilon_90: None,
+            members: 3,
         }
     }
-}
-
-/// One epoch of training.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EpochLog {
-    pub epoch: usize,
-    pub train_loss: f64,
-    pub val_auroc: f64,
-}
-
-/// What training did (provenance, saved inside `governor.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainReport {
-    pub n_train: usize,
-    pub n_val: usize,
-    pub train_scenes: usize,
-    pub val_scenes: usize,
-    pub train_positives: usize,
-    pub val_positives: usize,
-    pub pos_weight: f64,
-    pub epsilon_90: f64,
-    pub best_epoch: usize,
-    pub best_val_auroc: f64,
-    pub epochs_run: usize,
-    pub seconds: f64,
-    pub history: Vec<EpochLog>,
 }
 
 /// Everything in `governor.json`.
@@ -100,6 +95,9 @@ pub struct GovernorMeta {
     pub format: String,
     pub d: usize,
     pub hidden: usize,
+    /// Networks in `governor.safetensors` (1 in files from before ensembles).
+    #[serde(default = "one")]
+    pub members: usize,
     /// ε_90 of the training region (eq. 10), metres.
     pub epsilon_90: f64,
     /// The threshold α in use and how it was obtained.
@@ -114,37 +112,69 @@ pub struct GovernorMeta {
     pub version: String,
 }
 
+fn one() -> usize {
+    1
+}
+
 const WEIGHTS: &str = "governor.safetensors";
 const FORMAT: &str = "gvla-governor/1";
+
+/// The name of member `k`'s tensor `name` in a file of `members` networks: a single
+/// network keeps the PyTorch `nn.Linear` names (`fc1.weight` …), an ensemble prefixes
+/// them (`member0.fc1.weight` …) so that a one-network reader fails on it loudly.
+fn tensor_name(members: usize, k: usize, name: &str) -> String {
+    if members == 1 {
+        name.to_string()
+    } else {
+        format!("member{k}.{name}")
+    }
+}
+
+/// One network: its weights as saved, and folded with the standardisation for scoring.
+#[derive(Debug, Clone)]
+struct Net {
+    raw: MlpTensors,
+    flat: FlatMlp,
+    folded: MlpTensors,
+}
 
 /// A trained, calibrated governor.
 #[derive(Debug, Clone)]
 pub struct Governor {
     meta: GovernorMeta,
-    /// Unfolded weights and normalisation, as saved.
-    raw: MlpTensors,
+    /// The networks in member order (at least one).
+    nets: Vec<Net>,
+    /// The input standardisation the networks share.
     mean: Vec<f32>,
     std: Vec<f32>,
-    flat: FlatMlp,
-    folded: MlpTensors,
 }
 
 impl Governor {
     pub(crate) fn from_parts(
         meta: GovernorMeta,
-        raw: MlpTensors,
+        raws: Vec<MlpTensors>,
         mean: Vec<f32>,
         std: Vec<f32>,
     ) -> Result<Self, GovernorError> {
-        let flat = FlatMlp::fold(&raw, &mean, &std)?;
-        let folded = flat.tensors()?;
+        if raws.is_empty() || raws.len() != meta.members {
+            return Err(GovernorError::Config {
+                field: "members",
+                problem: format!("{} networks for a governor of {}", raws.len(), meta.members),
+            });
+        }
+        let nets = raws
+            .into_iter()
+            .map(|raw| {
+                let flat = FlatMlp::fold(&raw, &mean, &std)?;
+                let folded = flat.tensors()?;
+                Ok(Net { raw, flat, folded })
+            })
+            .collect::<Result<_, GovernorError>>()?;
         Ok(Self {
             meta,
-            raw,
+            nets,
             mean,
             std,
-            flat,
-            folded,
         })
     }
 
@@ -158,6 +188,10 @@ impl Governor {
     /// Embedding length d the governor expects.
     pub fn dim(&self) -> usize {
         self.meta.d
+    }
+    /// Networks whose mean probability is r_φ.
+    pub fn members(&self) -> usize {
+        self.nets.len()
     }
     /// α: route to the slow policy where r_φ > α (eq. 8).
     pub fn threshold(&self) -> f32 {
@@ -180,7 +214,11 @@ impl Governor {
 
     /// r_φ of one decision: plain f32 on cached folded weights (the online hot path).
     pub fn score(&self, embedding: &[f32]) -> Result<f32, GovernorError> {
-        Ok(sigmoid(self.flat.logit(embedding)?))
+        let mut p = [0.0f32; MAX_MEMBERS];
+        for (slot, net) in p.iter_mut().zip(&self.nets) {
+            *slot = sigmoid(net.flat.logit(embedding)?);
+        }
+        Ok(mean_probability(&p[..self.nets.len()]))
     }
 
     /// Whether a decision goes to the slow policy: r_φ > α.
@@ -204,8 +242,18 @@ impl Governor {
                 x.extend_from_slice(e);
             }
             let t = Tensor::from_slice(&x, (chunk.len(), d), &Device::Cpu)?;
-            let z = self.folded.logits(&t)?.to_vec1::<f32>()?;
-            out.extend(z.into_iter().map(sigmoid));
+            let per_net = self
+                .nets
+                .iter()
+                .map(|n| Ok(n.folded.logits(&t)?.to_vec1::<f32>()?))
+                .collect::<Result<Vec<_>, GovernorError>>()?;
+            let mut p = vec![0.0f32; self.nets.len()];
+            for i in 0..chunk.len() {
+                for (slot, z) in p.iter_mut().zip(&per_net) {
+                    *slot = sigmoid(z[i]);
+                }
+                out.push(mean_probability(&p));
+            }
         }
         Ok(out)
     }
@@ -237,18 +285,21 @@ impl Governor {
 
     /// Writes `governor.safetensors` and `governor.json` into `dir`, each atomically.
     pub fn save(&self, dir: &Path) -> Result<(), GovernorError> {
-        let t = &self.raw;
         let dev = Device::Cpu;
         let mut map: HashMap<String, Tensor> = HashMap::new();
-        for (name, x) in [
-            ("fc1.weight", &t.w1),
-            ("fc1.bias", &t.b1),
-            ("fc2.weight", &t.w2),
-            ("fc2.bias", &t.b2),
-            ("fc3.weight", &t.w3),
-            ("fc3.bias", &t.b3),
-        ] {
-            map.insert(name.into(), x.clone());
+        let members = self.nets.len();
+        for (k, net) in self.nets.iter().enumerate() {
+            let t = &net.raw;
+            for (name, x) in [
+                ("fc1.weight", &t.w1),
+                ("fc1.bias", &t.b1),
+                ("fc2.weight", &t.w2),
+                ("fc2.bias", &t.b2),
+                ("fc3.weight", &t.w3),
+                ("fc3.bias", &t.b3),
+            ] {
+                map.insert(tensor_name(members, k, name), x.clone());
+            }
         }
         map.insert(
             "norm.mean".into(),
@@ -274,23 +325,35 @@ impl Governor {
                 format!("format `{}`, expected `{FORMAT}`", meta.format),
             ));
         }
+        if meta.members == 0 || meta.members > MAX_MEMBERS {
+            return Err(bad(
+                &mpath,
+                format!("members {} is not in 1..={MAX_MEMBERS}", meta.members),
+            ));
+        }
         let w = Tensors::read(&dir.join(WEIGHTS))?;
-        let (d, h) = (meta.d, meta.hidden);
-        let get = |name: &str, shape: &[usize]| w.get(name, shape, DType::F32);
-        let raw = MlpTensors {
-            w1: get("fc1.weight", &[h, d])?,
-            b1: get("fc1.bias", &[h])?,
-            w2: get("fc2.weight", &[h, h])?,
-            b2: get("fc2.bias", &[h])?,
-            w3: get("fc3.weight", &[1, h])?,
-            b3: get("fc3.bias", &[1])?,
-        };
+        let (d, h, m) = (meta.d, meta.hidden, meta.members);
+        let raws = (0..m)
+            .map(|k| {
+                let get = |name: &str, shape: &[usize]| {
+                    w.get(&tensor_name(m, k, name), shape, DType::F32)
+                };
+                Ok(MlpTensors {
+                    w1: get("fc1.weight", &[h, d])?,
+                    b1: get("fc1.bias", &[h])?,
+                    w2: get("fc2.weight", &[h, h])?,
+                    b2: get("fc2.bias", &[h])?,
+                    w3: get("fc3.weight", &[1, h])?,
+                    b3: get("fc3.bias", &[1])?,
+                })
+            })
+            .collect::<Result<Vec<_>, GovernorError>>()?;
         let mean = w.f32s("norm.mean", &[d])?;
         let std = w.f32s("norm.std", &[d])?;
         if std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
             return Err(bad(w.path(), "norm.std has a non-positive entry"));
         }
-        Self::from_parts(meta, raw, mean, std)
+        Self::from_parts(meta, raws, mean, std)
     }
 }
 
@@ -364,5 +427,87 @@ mod tests {
         assert_eq!((old.hidden, old.epsilon_90), (8, None));
         let e = serde_json::from_str::<GovernorConfig>(r#"{"hiden": 8}"#).unwrap_err();
         assert!(e.to_string().contains("unknown field"), "{e}");
+    }
+
+    fn small(members: usize) -> (Governor, Vec<ScoredDecision>) {
+        let (train, test) = crate::synthetic_scored(&crate::SyntheticConfig {
+            d: 6,
+            n_train: 600,
+            n_test: 20,
+            ..Default::default()
+        });
+        let cfg = GovernorConfig {
+            hidden: 8,
+            epochs: 3,
+            members,
+            ..Default::default()
+        };
+        let (g, rep) = crate::train_governor(&train, &cfg, &gvla_core::NoProgress).unwrap();
+        assert_eq!((g.members(), rep.members.len()), (members, members));
+        (g, test)
+    }
+
+    #[test]
+    fn an_ensemble_is_its_networks_mean_and_its_first_network_is_the_single_one() {
+        let (one, test) = small(1);
+        let (three, _) = small(3);
+        let x: Vec<&[f32]> = test.iter().map(|r| r.embedding.as_slice()).collect();
+        for e in &x {
+            let p: Vec<f32> = three
+                .nets
+                .iter()
+                .map(|n| sigmoid(n.flat.logit(e).unwrap()))
+                .collect();
+            assert_eq!(three.score(e).unwrap(), (p[0] + p[1] + p[2]) / 3.0);
+            assert_eq!(one.score(e).unwrap(), p[0], "member 0 = the one network");
+        }
+        assert_ne!(three.score(x[0]).unwrap(), one.score(x[0]).unwrap());
+        // The batch path (candle gemm) scores as the hot path does, to float rounding.
+        for (b, e) in three.score_batch(&x).unwrap().iter().zip(&x) {
+            assert!((b - three.score(e).unwrap()).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn an_ensemble_saves_and_loads_and_a_file_missing_a_network_is_refused() {
+        let (g, test) = small(3);
+        let dir = tempfile::tempdir().unwrap();
+        g.save(dir.path()).unwrap();
+        let back = Governor::load(dir.path()).unwrap();
+        assert_eq!(back.members(), 3);
+        for r in &test {
+            assert_eq!(
+                back.score(&r.embedding).unwrap(),
+                g.score(&r.embedding).unwrap()
+            );
+        }
+        // The same weights under one member fewer: member 2's tensors are missing.
+        let mut meta = g.meta.clone();
+        meta.members = 4;
+        write_json(&dir.path().join(GOVERNOR_META), &meta).unwrap();
+        let e = Governor::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("member3.fc1.weight"), "{e}");
+        meta.members = 0;
+        write_json(&dir.path().join(GOVERNOR_META), &meta).unwrap();
+        let e = Governor::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("members 0"), "{e}");
+    }
+
+    #[test]
+    fn a_member_count_outside_its_range_is_refused() {
+        let (train, _) = crate::synthetic_scored(&crate::SyntheticConfig {
+            d: 4,
+            n_train: 200,
+            n_test: 0,
+            ..Default::default()
+        });
+        for members in [0, MAX_MEMBERS + 1] {
+            let cfg = GovernorConfig {
+                members,
+                ..Default::default()
+            };
+            let e = crate::train_governor(&train, &cfg, &gvla_core::NoProgress).unwrap_err();
+            assert!(e.to_string().contains("members"), "{e}");
+        }
     }
 }

@@ -9,6 +9,7 @@ mod labels;
 mod linalg;
 mod mahalanobis;
 mod mlp;
+mod report;
 mod roc;
 mod router;
 mod synthetic;
@@ -25,13 +26,14 @@ pub use calibrate::{
 };
 pub use error::GovernorError;
 pub use governor::{
-    CalibrationTarget, EpochLog, Governor, GovernorConfig, GovernorMeta, TrainReport,
-    MAX_EMBEDDING_DIM, MAX_HIDDEN,
+    member_seed, CalibrationTarget, Governor, GovernorConfig, GovernorMeta, MAX_EMBEDDING_DIM,
+    MAX_HIDDEN, MAX_MEMBERS,
 };
 pub use labels::{epsilon_90, labels};
 pub use mahalanobis::{
     EmbeddingPasses, Mahalanobis, MahalanobisConfig, MahalanobisStats, GRAM_CHUNK,
 };
+pub use report::{EpochLog, MemberReport, TrainReport};
 pub use roc::{auroc, average_precision, rates_at, roc_curve, RankedScores, Rates, Roc};
 pub use router::{
     load_router, FitRouter, Router, RouterInput, RouterKind, GOVERNOR_META, ROUTER_META,

@@ -38,6 +38,13 @@ pub(crate) fn sigmoid(z: f32) -> f32 {
     }
 }
 
+/// An ensemble's probability: its members' probabilities added in member order from 0 and
+/// divided by their count — one rule for scoring and for the training's validation scores
+/// (one network: its own probability, bit for bit).
+pub(crate) fn mean_probability(p: &[f32]) -> f32 {
+    p.iter().fold(0.0f32, |s, &x| s + x) / p.len().max(1) as f32
+}
+
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight independent lanes so the loop vectorises (AVX/AVX-512).
     let mut s = [0.0f32; 8];

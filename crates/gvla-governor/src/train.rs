@@ -1,7 +1,8 @@
 //! Training of the governor (§IV-C/D): eq.-10 labels, scene-level validation split,
 //! input standardisation fitted on the training split, positive-weighted binary
 //! cross-entropy composed from differentiable candle primitives, AdamW, early stopping on
-//! validation AUROC, then α calibrated on the validation split.
+//! validation AUROC, then α calibrated on the validation split. An ensemble's networks train
+//! one after another on the same prepared rows (`run_members`).
 
 use std::time::Instant;
 
@@ -13,14 +14,17 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::governor::{meta_format, EpochLog, Governor, GovernorConfig, GovernorMeta, TrainReport};
+use crate::governor::{member_seed, meta_format, Governor, GovernorConfig, GovernorMeta};
 use crate::labels::{epsilon_90, labels};
-use crate::mlp::MlpTensors;
+use crate::mlp::{mean_probability, MlpTensors};
+use crate::report::{EpochLog, MemberReport, TrainReport};
 use crate::roc::auroc;
 use crate::router::{check_labels, FitRouter};
 use crate::train_data::{Split, TrainData};
 use crate::vars::{probabilities, Vars};
-use crate::{calibrate_fpr, Calibration, GovernorError, MAX_EMBEDDING_DIM, MAX_HIDDEN};
+use crate::{
+    calibrate_fpr, Calibration, GovernorError, MAX_EMBEDDING_DIM, MAX_HIDDEN, MAX_MEMBERS,
+};
 
 pub(crate) fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
     let bad = |field, problem: &str| {
@@ -40,6 +44,9 @@ pub(crate) fn check_config(cfg: &GovernorConfig) -> Result<(), GovernorError> {
     }
     if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
         return bad("lr", "must be > 0");
+    }
+    if cfg.members == 0 || cfg.members > MAX_MEMBERS {
+        return bad("members", &format!("must be in 1..={MAX_MEMBERS}"));
     }
     Ok(())
 }
@@ -119,9 +126,10 @@ fn resolve_epsilon_90(
     }
 }
 
-/// The best weights by validation AUROC, their validation scores, and the epochs that
-/// led there.
+/// One network's best weights by validation AUROC, their validation scores, and the
+/// epochs that led there.
 pub(crate) struct Fit {
+    seed: u64,
     best: MlpTensors,
     best_auc: f64,
     best_epoch: usize,
@@ -146,6 +154,8 @@ pub(crate) trait EpochData {
     fn val_scores(&mut self, snap: &MlpTensors) -> Result<Vec<f64>, GovernorError>;
     /// The validation rows' labels, in table order.
     fn y_val(&self) -> &[bool];
+    /// Forgets the minibatch order, so that the next network starts as the first did.
+    fn reset_order(&mut self);
 }
 
 /// Loss sum and number of AdamW minibatches over `order` (row indices into `x`, `y`, `w`).
@@ -199,25 +209,52 @@ impl EpochData for InMemory<'_> {
     fn y_val(&self) -> &[bool] {
         &self.data.y_va
     }
+
+    fn reset_order(&mut self) {
+        self.order = (0..self.data.n_tr as u32).collect();
+    }
 }
 
-/// Epochs until `cfg.epochs` or `cfg.patience` epochs without a better validation AUROC.
-pub(crate) fn run_epochs(
+/// Every network of the ensemble, one after another from the same data.
+pub(crate) fn run_members(
     data: &mut dyn EpochData,
     cfg: &GovernorConfig,
     d: usize,
     progress: &dyn Progress,
+) -> Result<Vec<Fit>, GovernorError> {
+    (0..cfg.members)
+        .map(|k| {
+            data.reset_order();
+            let label = if cfg.members == 1 {
+                "governor epochs".to_string()
+            } else {
+                format!("governor epochs (network {}/{})", k + 1, cfg.members)
+            };
+            run_epochs(data, cfg, d, member_seed(cfg.seed, k), (progress, &label))
+        })
+        .collect()
+}
+
+/// One network's epochs until `cfg.epochs` or `cfg.patience` epochs without a better
+/// validation AUROC, from the initialisation `seed` (its minibatch order from seed + 1).
+fn run_epochs(
+    data: &mut dyn EpochData,
+    cfg: &GovernorConfig,
+    d: usize,
+    seed: u64,
+    (progress, label): (&dyn Progress, &str),
 ) -> Result<Fit, GovernorError> {
-    let vars = Vars::init(d, cfg.hidden, cfg.seed)?;
+    let vars = Vars::init(d, cfg.hidden, seed)?;
     let params = ParamsAdamW {
         lr: cfg.lr,
         weight_decay: cfg.weight_decay,
         ..Default::default()
     };
     let mut opt = AdamW::new(vars.vars.clone(), params)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed.wrapping_add(1));
-    let task = progress.task("governor epochs", cfg.epochs as u64);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_add(1));
+    let task = progress.task(label, cfg.epochs as u64);
     let mut fit = Fit {
+        seed,
         best: vars.snapshot()?,
         best_auc: f64::NEG_INFINITY,
         best_epoch: 0,
@@ -276,24 +313,57 @@ impl Prepared {
     }
 }
 
-/// The trained governor and its report, from the best epoch, with α calibrated on the
-/// best weights' validation scores; `norm` is (pos_weight, mean, std).
+/// The ensemble's validation scores: per row, the networks' mean probability.
+fn ensemble_scores(fits: &[Fit]) -> Vec<f64> {
+    let n = fits.first().map_or(0, |f| f.best_scores.len());
+    let mut p = vec![0.0f32; fits.len()];
+    (0..n)
+        .map(|i| {
+            for (slot, f) in p.iter_mut().zip(fits) {
+                // Exact: the scores are f32 probabilities widened.
+                *slot = f.best_scores[i] as f32;
+            }
+            f64::from(mean_probability(&p))
+        })
+        .collect()
+}
+
+/// The trained governor and its report, each network from its best epoch, with α
+/// calibrated on the ensemble's validation scores; `norm` is (pos_weight, mean, std).
 pub(crate) fn finish(
     rows: &[ScoredDecision],
     prep: &Prepared,
-    fit: Fit,
+    fits: Vec<Fit>,
     norm: (f64, Vec<f32>, Vec<f32>),
     cfg: &GovernorConfig,
     t0: Instant,
 ) -> Result<(Governor, TrainReport), GovernorError> {
     let (split, y_va) = (&prep.split, &prep.split.va);
     let y_va: Vec<bool> = y_va.iter().map(|&i| prep.y[i]).collect();
+    let scores = ensemble_scores(&fits);
     let calibration = calibrate_fpr(
-        &fit.best_scores,
+        &scores,
         &y_va,
         cfg.target_fpr,
         "validation split of the training table",
     )?;
+    let best_val_auroc = match fits.as_slice() {
+        [one] => one.best_auc,
+        _ => auroc(&scores, &y_va)?,
+    };
+    let (raws, members): (Vec<MlpTensors>, Vec<MemberReport>) = fits
+        .into_iter()
+        .map(|f| {
+            let report = MemberReport {
+                seed: f.seed,
+                best_epoch: f.best_epoch,
+                best_val_auroc: f.best_auc,
+                epochs_run: f.history.len(),
+                history: f.history,
+            };
+            (f.best, report)
+        })
+        .unzip();
     let report = TrainReport {
         n_train: split.tr.len(),
         n_val: split.va.len(),
@@ -303,16 +373,15 @@ pub(crate) fn finish(
         val_positives: split.p_va,
         pos_weight: norm.0,
         epsilon_90: prep.eps,
-        best_epoch: fit.best_epoch,
-        best_val_auroc: fit.best_auc,
-        epochs_run: fit.history.len(),
+        best_val_auroc,
         seconds: t0.elapsed().as_secs_f64(),
-        history: fit.history,
+        members,
     };
     let meta = GovernorMeta {
         format: meta_format(),
         d: prep.d,
         hidden: cfg.hidden,
+        members: raws.len(),
         epsilon_90: prep.eps,
         calibration,
         config: cfg.clone(),
@@ -320,7 +389,7 @@ pub(crate) fn finish(
         provenance: None,
         version: env!("CARGO_PKG_VERSION").to_string(),
     };
-    let governor = Governor::from_parts(meta, fit.best, norm.1, norm.2)?;
+    let governor = Governor::from_parts(meta, raws, norm.1, norm.2)?;
     Ok((governor, report))
 }
 
@@ -339,9 +408,9 @@ fn train_inner(
         data: &data,
         order: (0..data.n_tr as u32).collect(),
     };
-    let fit = run_epochs(&mut epochs, cfg, d, progress)?;
+    let fits = run_members(&mut epochs, cfg, d, progress)?;
     let norm = (data.pos_weight, data.mean.clone(), data.std.clone());
-    finish(train, &prep, fit, norm, cfg, t0)
+    finish(train, &prep, fits, norm, cfg, t0)
 }
 
 /// A randomly initialised, untrained governor of the given shape (threshold 0.5): for
@@ -367,21 +436,21 @@ pub fn untrained_governor(d: usize, hidden: usize, seed: u64) -> Result<Governor
         val_positives: 0,
         pos_weight: nan,
         epsilon_90: nan,
-        best_epoch: 0,
         best_val_auroc: nan,
-        epochs_run: 0,
         seconds: 0.0,
-        history: vec![],
+        members: vec![],
     };
     let cfg = GovernorConfig {
         hidden,
         seed,
+        members: 1,
         ..Default::default()
     };
     let meta = GovernorMeta {
         format: meta_format(),
         d,
         hidden,
+        members: 1,
         epsilon_90: nan,
         calibration,
         config: cfg,
@@ -390,5 +459,5 @@ pub fn untrained_governor(d: usize, hidden: usize, seed: u64) -> Result<Governor
         version: env!("CARGO_PKG_VERSION").to_string(),
     };
     let raw = Vars::init(d, hidden, seed)?.snapshot()?;
-    Governor::from_parts(meta, raw, vec![0.0; d], vec![1.0; d])
+    Governor::from_parts(meta, vec![raw], vec![0.0; d], vec![1.0; d])
 }

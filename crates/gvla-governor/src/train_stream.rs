@@ -30,9 +30,10 @@ use gvla_data::{for_each_scored_batch, read_scored_columns, ScoredColumns, Score
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
-use crate::governor::{Governor, GovernorConfig, TrainReport};
+use crate::governor::{Governor, GovernorConfig};
 use crate::mlp::MlpTensors;
-use crate::train::{finish, on_one_thread, run_epochs, run_minibatches, EpochData, Prepared};
+use crate::report::TrainReport;
+use crate::train::{finish, on_one_thread, run_members, run_minibatches, EpochData, Prepared};
 use crate::train_data::{loss_weight, pos_weight, standardise_into, Moments};
 use crate::vars::{probabilities, Vars};
 use crate::GovernorError;
@@ -132,9 +133,9 @@ fn train_streamed_inner(
         buffer_rows: stream.buffer_rows,
         orders: Vec::new(),
     };
-    let fit = run_epochs(&mut data, cfg, d, progress)?;
+    let fits = run_members(&mut data, cfg, d, progress)?;
     let norm = (pw, data.mean, data.std);
-    finish(&rows, &prep, fit, norm, cfg, t0)
+    finish(&rows, &prep, fits, norm, cfg, t0)
 }
 
 /// The standardisation of the training rows in two passes (mean, then std), and d.
@@ -309,6 +310,10 @@ impl EpochData for Streamed<'_> {
     fn y_val(&self) -> &[bool] {
         &self.y_va
     }
+
+    fn reset_order(&mut self) {
+        self.orders.clear();
+    }
 }
 
 #[cfg(test)]
@@ -351,15 +356,17 @@ mod tests {
             a > 0.7 && (a - b).abs() < 0.03,
             "streamed {a} vs in memory {b}"
         );
-        let loss = |r: &TrainReport| r.history.last().unwrap().train_loss;
+        let loss = |r: &TrainReport| r.members[0].history.last().unwrap().train_loss;
         let (la, lb) = (loss(&r_str), loss(&r_mem));
         assert!(
             (la - lb).abs() < 0.1 * lb,
             "loss streamed {la} vs in memory {lb}"
         );
-        // One buffer holding the whole split: no difference in order left, the same bits.
+        // One buffer holding the whole split: no difference in order left, the same bits
+        // for every network of the ensemble (each starts from the identity order).
         let whole = StreamConfig { buffer_rows: 9000 };
         let (_, r_one) = train_governor_streamed(src, &cfg, &whole, &NoProgress).unwrap();
-        assert_eq!(r_one.history, r_mem.history);
+        assert_eq!(r_mem.members.len(), cfg.members);
+        assert_eq!(r_one.members, r_mem.members);
     }
 }

@@ -20,6 +20,11 @@ pub fn hidden() -> RangedU64ValueParser<usize> {
     size(1, gvla_governor::MAX_HIDDEN)
 }
 
+/// Networks in a governor's ensemble: `1..=gvla_governor::MAX_MEMBERS`.
+pub fn members() -> RangedU64ValueParser<usize> {
+    size(1, gvla_governor::MAX_MEMBERS)
+}
+
 /// Embedding dimension of a synthetic or untrained governor: `1..=MAX_EMBEDDING_DIM`.
 pub fn dim() -> RangedU64ValueParser<usize> {
     size(1, gvla_governor::MAX_EMBEDDING_DIM)

@@ -218,10 +218,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let dir = a.out.join("governor");
         governor.save(&dir)?;
         eprintln!(
-            "trained a governor (val AUROC {:.4}, epoch {}/{}); saved to {}",
-            rep.best_val_auroc,
-            rep.best_epoch,
-            rep.epochs_run,
+            "trained a governor ({}); saved to {}",
+            rep.summary(),
             dir.display()
         );
     }

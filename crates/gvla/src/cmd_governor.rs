@@ -51,6 +51,10 @@ pub struct TrainArgs {
     /// Seed of initialisation, batch order and the scene split.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Networks in the ensemble whose mean probability is r_φ (default 3; 1 = the paper's
+    /// single network; 1..=64).
+    #[arg(long, value_parser = crate::bounds::members())]
+    pub members: Option<usize>,
     /// AdamW learning rate.
     #[arg(long)]
     pub lr: Option<f64>,
@@ -197,6 +201,7 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     cfg.hidden = a.hidden.unwrap_or(cfg.hidden);
     cfg.epochs = a.epochs.unwrap_or(cfg.epochs);
     cfg.seed = a.seed.unwrap_or(cfg.seed);
+    cfg.members = a.members.unwrap_or(cfg.members);
     cfg.lr = a.lr.unwrap_or(cfg.lr);
     cfg.target_fpr = a.target_fpr.unwrap_or(cfg.target_fpr);
     let (mut g, rep) = if a.stream {
@@ -222,8 +227,8 @@ fn train(a: TrainArgs) -> anyhow::Result<()> {
     g.save(&a.out)?;
     let c = g.calibration();
     println!(
-        "trained on {} decisions ({} scenes), validated on {} ({} scenes); ε_90 = {:.4} m; best val AUROC {:.4} at epoch {}/{} ({:.1} s)",
-        rep.n_train, rep.train_scenes, rep.n_val, rep.val_scenes, rep.epsilon_90, rep.best_val_auroc, rep.best_epoch, rep.epochs_run, rep.seconds
+        "trained on {} decisions ({} scenes), validated on {} ({} scenes); ε_90 = {:.4} m; {} ({:.1} s)",
+        rep.n_train, rep.train_scenes, rep.n_val, rep.val_scenes, rep.epsilon_90, rep.summary(), rep.seconds
     );
     println!(
         "α = {:.6} ({:?} on the {}): FPR {:.2}%, TPR {:.2}%; saved to {}",
@@ -370,7 +375,8 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
     )?;
     let share = plain / (a.decision_ms * 1e3) * 100.0;
     println!(
-        "governor d = {d}, h = {h}, {} iterations (checksum {sink:.3})",
+        "governor d = {d}, h = {h}, {} network(s), {} iterations (checksum {sink:.3})",
+        g.members(),
         a.iters
     );
     println!(

@@ -142,7 +142,7 @@ impl Report<'_> {
         let _ = writeln!(s, "\nSlow outputs that parsed: {}.", parsed.join(", "));
         let _ = writeln!(
             s,
-            "\n## Training\n\n- π_b: {} parameters, {} training decisions, {:.0} s, final `us` validation ADE {:.3} m (constant velocity {:.3} m; codebook alone {:.3} m).\n- π_s: post-trained from π_b, {:.0} s; data mix: {}.\n- Curation: {} of {} `us` training decisions at or above ε_90 labelled with a chain of thought (`curated/long_tail.jsonl`).\n- Governor: {} rows of {} scenes (the training scenes with their {} errors, then {} fresh `us` scenes), {} epochs (best validation AUROC {:.3} at epoch {}), {:.1} s.\n",
+            "\n## Training\n\n- π_b: {} parameters, {} training decisions, {:.0} s, final `us` validation ADE {:.3} m (constant velocity {:.3} m; codebook alone {:.3} m).\n- π_s: post-trained from π_b, {:.0} s; data mix: {}.\n- Curation: {} of {} `us` training decisions at or above ε_90 labelled with a chain of thought (`curated/long_tail.jsonl`).\n- Governor: {} rows of {} scenes (the training scenes with their {} errors, then {} fresh `us` scenes), {}, {:.1} s.\n",
             self.base.params, self.base.train_decisions, self.base.total_s, self.base.final_val_ade,
             self.base.val_cv_ade, self.base.codebook_ade, self.reasoner.0.total_s,
             self.reasoner.0.mix.as_deref().unwrap_or("see demo_config.json"),
@@ -151,7 +151,7 @@ impl Report<'_> {
             self.governor.train_scenes + self.governor.val_scenes,
             if self.config.cross_fits() { "out-of-fold" } else { "in-sample" },
             self.config.governor_scenes,
-            self.governor.epochs_run, self.governor.best_val_auroc, self.governor.best_epoch, self.governor.seconds,
+            self.governor.summary(), self.governor.seconds,
         );
         let _ = writeln!(
             s,
