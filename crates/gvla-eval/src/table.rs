@@ -83,7 +83,7 @@ fn markdown_row(m: &StrategyMetrics, b: Option<&StrategyMetrics>) -> String {
         )
     });
     format!(
-        "| {} | {:.3}{rel} | {:.3}{} | {:.3}{} | {:.3}{rel90} | {:.3}{} | {:.1} ± {:.1}{} | {:.2}{tiers} | {} | {auc} | {ap} | {op} |",
+        "| {} | {:.3}{rel} | {:.3}{} | {:.3}{} | {:.3}{rel90} | {:.3}{} | {}{} | {:.2}{tiers} | {} | {auc} | {ap} | {op} |",
         m.name,
         m.ade_mean,
         m.ade_median,
@@ -93,12 +93,23 @@ fn markdown_row(m: &StrategyMetrics, b: Option<&StrategyMetrics>) -> String {
         opt(m.ade90_mean),
         opt(m.ade90_median),
         plain(opt(m.ade90_median), |b| opt(b.ade90_median)),
-        m.latency_mean_ms,
-        m.latency_std_ms,
+        latency_cell(m.latency_mean_ms, m.latency_std_ms),
         plain(m.latency_mean_ms, |b| b.latency_mean_ms),
         m.activation * 100.0,
         gap_cell(m),
     )
+}
+
+/// Mean ± std of a latency with as many decimals as the std needs to show its first
+/// significant digit (at least one, at most six): a sub-millisecond spread on a fast
+/// model reads "0.31 ± 0.02", not "0.3 ± 0.0".
+fn latency_cell(mean: f64, std: f64) -> String {
+    let d = if std.is_finite() && std > 0.0 {
+        (-std.log10()).ceil().clamp(1.0, 6.0) as usize
+    } else {
+        1
+    };
+    format!("{mean:.d$} ± {std:.d$}")
 }
 
 impl EvalReport {
@@ -165,5 +176,21 @@ impl EvalReport {
             );
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::latency_cell;
+
+    #[test]
+    fn a_latency_shows_its_spread() {
+        assert_eq!(latency_cell(2.04, 0.31), "2.0 ± 0.3");
+        assert_eq!(latency_cell(19.83, 4.8), "19.8 ± 4.8");
+        assert_eq!(latency_cell(0.312, 0.021), "0.31 ± 0.02");
+        assert_eq!(latency_cell(0.3121, 0.0049), "0.312 ± 0.005");
+        assert_eq!(latency_cell(0.05, 0.099), "0.05 ± 0.10");
+        // No spread at all (one decision) stays visible as such.
+        assert_eq!(latency_cell(1.0, 0.0), "1.0 ± 0.0");
     }
 }
