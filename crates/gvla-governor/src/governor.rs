@@ -363,8 +363,9 @@ impl Router for Governor {
     }
     fn name(&self) -> String {
         format!(
-            "governor(d={}, alpha={:.4})",
+            "governor(d={}, networks={}, alpha={:.4})",
             self.dim(),
+            self.members(),
             Governor::threshold(self)
         )
     }

@@ -47,6 +47,8 @@ impl TrainReport {
     /// Epochs and validation AUROC in one phrase, the same in every report.
     pub fn summary(&self) -> String {
         match self.members.as_slice() {
+            // A file from before ensembles: its one network's epochs were not kept.
+            [] => format!("best validation AUROC {:.4}", self.best_val_auroc),
             [m] => format!(
                 "best validation AUROC {:.4} at epoch {}/{}",
                 m.best_val_auroc, m.best_epoch, m.epochs_run
@@ -69,5 +71,44 @@ impl TrainReport {
                 )
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn member(best_epoch: usize, best_val_auroc: f64) -> MemberReport {
+        MemberReport {
+            seed: 0,
+            best_epoch,
+            best_val_auroc,
+            epochs_run: best_epoch + 6,
+            history: vec![],
+        }
+    }
+
+    #[test]
+    fn the_summary_names_every_network_or_the_one() {
+        let mut r: TrainReport = serde_json::from_str(
+            r#"{"n_train": 8, "n_val": 2, "train_scenes": 4, "val_scenes": 1,
+                "train_positives": 1, "val_positives": 1, "pos_weight": 7.0,
+                "epsilon_90": 5.1, "best_epoch": 3, "best_val_auroc": 0.81,
+                "epochs_run": 9, "seconds": 1.0, "history": []}"#,
+        )
+        .unwrap();
+        assert_eq!(
+            r.summary(),
+            "best validation AUROC 0.8100",
+            "a file of before ensembles"
+        );
+        r.members = vec![member(3, 0.81)];
+        assert_eq!(r.summary(), "best validation AUROC 0.8100 at epoch 3/9");
+        r.members = vec![member(3, 0.81), member(5, 0.83)];
+        r.best_val_auroc = 0.84;
+        assert_eq!(
+            r.summary(),
+            "2 networks, validation AUROC 0.8400 (networks 0.8100–0.8300; best epochs 3/9, 5/11)"
+        );
     }
 }
