@@ -156,7 +156,8 @@ impl Governor {
         mean: Vec<f32>,
         std: Vec<f32>,
     ) -> Result<Self, GovernorError> {
-        if raws.is_empty() || raws.len() != meta.members {
+        // `score` keeps the members' probabilities in a MAX_MEMBERS array.
+        if raws.is_empty() || raws.len() != meta.members || raws.len() > MAX_MEMBERS {
             return Err(GovernorError::Config {
                 field: "members",
                 problem: format!("{} networks for a governor of {}", raws.len(), meta.members),
@@ -482,7 +483,7 @@ mod tests {
                 g.score(&r.embedding).unwrap()
             );
         }
-        // The same weights under one member fewer: member 2's tensors are missing.
+        // A governor.json that claims a fourth network the weights file does not hold.
         let mut meta = g.meta.clone();
         meta.members = 4;
         write_json(&dir.path().join(GOVERNOR_META), &meta).unwrap();
