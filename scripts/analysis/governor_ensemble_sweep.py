@@ -9,7 +9,8 @@ on `us` validation (the selection set) and on `de` test (reported, never used to
 the governor read with numpy from its safetensors (an independent scorer of the ensemble).
 
 Usage: python3 scripts/analysis/governor_ensemble_sweep.py RUN/seed-1 WORK [--members 1,3,5,8]
-       [--also-test OTHER_RUN/seed-1]
+       [--also-test OTHER_RUN/seed-1] [--override '{"weight_decay": 1e-3}']
+(--override: GovernorConfig fields set on top of the run's, for every count.)
 Needs: numpy, pyarrow, safetensors, scikit-learn; GVLA_BIN or `gvla` on PATH.
 """
 import argparse
@@ -30,6 +31,7 @@ def main():
     ap.add_argument("work")
     ap.add_argument("--members", default="1,3,5,8")
     ap.add_argument("--also-test", action="append", default=[])
+    ap.add_argument("--override", default="{}")
     a = ap.parse_args()
     os.makedirs(a.work, exist_ok=True)
     gov = json.load(open(f"{a.run}/governor/governor.json"))
@@ -42,11 +44,11 @@ def main():
     for k in [int(m) for m in a.members.split(",")]:
         gdir, cfg_path = f"{a.work}/governor_{k}", f"{a.work}/governor_config_{k}.json"
         with open(cfg_path, "w") as f:
-            json.dump(dict(gov["config"], epsilon_90=eps, members=k), f)
+            json.dump(dict(gov["config"], **json.loads(a.override), epsilon_90=eps, members=k), f)
         gvla("governor", "train", "--scored", table, "--out", gdir, "--config", cfg_path,
              "--quiet")
         seconds = json.load(open(f"{gdir}/governor.json"))["training"]["seconds"]
-        out = {"run": a.run, "members": k, "seconds": round(seconds, 1)}
+        out = {"run": a.run, "members": k, "override": a.override, "seconds": round(seconds, 1)}
         print(json.dumps(dict(out, **aurocs(gdir, a.run, eps, a.also_test))), flush=True)
 
 
