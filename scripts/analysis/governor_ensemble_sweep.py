@@ -18,11 +18,9 @@ import json
 import os
 import sys
 
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from governor_rows_sweep import aurocs, gvla, training_rows  # noqa: E402
+from governor_rows_sweep import aurocs, demo_governor_rows, gvla  # noqa: E402
 
 
 def main():
@@ -33,14 +31,7 @@ def main():
     ap.add_argument("--also-test", action="append", default=[])
     ap.add_argument("--override", default="{}")
     a = ap.parse_args()
-    os.makedirs(a.work, exist_ok=True)
-    gov = json.load(open(f"{a.run}/governor/governor.json"))
-    eps = gov["epsilon_90"]
-    table = f"{a.work}/rows.parquet"
-    if not os.path.exists(table):
-        base = training_rows(a.run)
-        extra = pq.read_table(f"{a.run}/scored/us_governor.parquet").cast(base.schema)
-        pq.write_table(pa.concat_tables([base, extra]), table)
+    gov, eps, table = demo_governor_rows(a.run, a.work)
     for k in [int(m) for m in a.members.split(",")]:
         gdir, cfg_path = f"{a.work}/governor_{k}", f"{a.work}/governor_config_{k}.json"
         with open(cfg_path, "w") as f:

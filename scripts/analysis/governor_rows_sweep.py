@@ -74,6 +74,20 @@ def training_rows(run):
     return t.set_column(t.schema.get_field_index("base_ade"), "base_ade", ade)
 
 
+def demo_governor_rows(run, work):
+    """The rows of a finished demo's `train-governor` stage (training scenes with their
+    out-of-fold errors, then the governor's fresh scenes) written once to WORK/rows.parquet;
+    returns (the run's governor.json, its ε_90, that table's path)."""
+    os.makedirs(work, exist_ok=True)
+    gov = json.load(open(f"{run}/governor/governor.json"))
+    table = f"{work}/rows.parquet"
+    if not os.path.exists(table):
+        base = training_rows(run)
+        extra = pq.read_table(f"{run}/scored/us_governor.parquet").cast(base.schema)
+        pq.write_table(pa.concat_tables([base, extra]), table)
+    return gov, gov["epsilon_90"], table
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("run")
