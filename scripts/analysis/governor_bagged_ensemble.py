@@ -12,7 +12,7 @@ probability (computed here in numpy).
 
 Usage: python3 scripts/analysis/governor_bagged_ensemble.py RUN/seed-1 WORK [--networks 5]
        [--also-test OTHER_RUN/seed-1]
-Needs: numpy, pyarrow, safetensors, scikit-learn; GVLA_BIN or `gvla` on PATH.
+Needs: numpy, pyarrow, scikit-learn; GVLA_BIN or `gvla` on PATH.
 """
 import argparse
 import json

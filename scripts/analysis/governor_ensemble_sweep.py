@@ -11,7 +11,7 @@ the governor read with numpy from its safetensors (an independent scorer of the 
 Usage: python3 scripts/analysis/governor_ensemble_sweep.py RUN/seed-1 WORK [--members 1,3,5,8]
        [--also-test OTHER_RUN/seed-1] [--override '{"weight_decay": 1e-3}']
 (--override: GovernorConfig fields set on top of the run's, for every count.)
-Needs: numpy, pyarrow, safetensors, scikit-learn; GVLA_BIN or `gvla` on PATH.
+Needs: numpy, pyarrow, scikit-learn; GVLA_BIN or `gvla` on PATH.
 """
 import argparse
 import json

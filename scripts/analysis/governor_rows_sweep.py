@@ -12,19 +12,22 @@ choose), the governor read with numpy from its safetensors.
 
 Usage: python3 scripts/analysis/governor_rows_sweep.py RUN/seed-1 WORK [--counts 0,800,...]
        [--also-test OTHER_RUN/seed-1]
-Needs: numpy, pyarrow, safetensors, scikit-learn (for roc_auc_score); GVLA_BIN or `gvla` on PATH.
+Needs: numpy, pyarrow, scikit-learn (for roc_auc_score); GVLA_BIN or `gvla` on PATH.
 """
 import argparse
 import json
 import os
 import subprocess
+import sys
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
-from safetensors.numpy import load_file
 from sklearn.metrics import roc_auc_score
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "governor"))
+import load_governor  # noqa: E402
 
 GVLA = os.environ.get("GVLA_BIN", "gvla")
 
@@ -34,16 +37,9 @@ def gvla(*args):
 
 
 def governor_scores(gdir, x):
-    """The governor's probabilities (an ensemble's: its members' mean)."""
-    w = load_file(f"{gdir}/governor.safetensors")
-    members = json.load(open(f"{gdir}/governor.json")).get("members", 1)
-    z = (x - w["norm.mean"]) / w["norm.std"]
-    p = []
-    for m in [""] if members == 1 else [f"member{k}." for k in range(members)]:
-        h = np.maximum(z @ w[m + "fc1.weight"].T + w[m + "fc1.bias"], 0)
-        h = np.maximum(h @ w[m + "fc2.weight"].T + w[m + "fc2.bias"], 0)
-        p.append(1 / (1 + np.exp(-(h @ w[m + "fc3.weight"].T + w[m + "fc3.bias"])[:, 0])))
-    return np.mean(p, axis=0)
+    """The governor's probabilities (an ensemble's: its members' mean), by the numpy reader
+    that is checked against Rust (scripts/governor/load_governor.py)."""
+    return load_governor.governor(gdir)[0](x)
 
 
 def auroc(gdir, table, eps):
@@ -82,10 +78,16 @@ def demo_governor_rows(run, work):
     gov = json.load(open(f"{run}/governor/governor.json"))
     table = f"{work}/rows.parquet"
     if not os.path.exists(table):
-        base = training_rows(run)
-        extra = pq.read_table(f"{run}/scored/us_governor.parquet").cast(base.schema)
-        pq.write_table(pa.concat_tables([base, extra]), table)
+        pq.write_table(governor_rows(run), table)
     return gov, gov["epsilon_90"], table
+
+
+def governor_rows(run):
+    """The rows of a finished demo's `train-governor` stage: the training scenes with their
+    out-of-fold errors, then the governor's fresh `us` scenes."""
+    base = training_rows(run)
+    extra = pq.read_table(f"{run}/scored/us_governor.parquet").cast(base.schema)
+    return pa.concat_tables([base, extra])
 
 
 def main():

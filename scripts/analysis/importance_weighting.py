@@ -18,7 +18,6 @@ import os
 import sys
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 from sklearn.ensemble import HistGradientBoostingClassifier
 from sklearn.linear_model import LogisticRegression
@@ -26,7 +25,7 @@ from sklearn.metrics import roc_auc_score
 from sklearn.preprocessing import StandardScaler
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from governor_rows_sweep import training_rows  # noqa: E402
+from governor_rows_sweep import governor_rows  # noqa: E402
 
 
 def embeddings(table):
@@ -35,9 +34,7 @@ def embeddings(table):
 
 def one_run(run):
     eps = json.load(open(f"{run}/governor/governor.json"))["epsilon_90"]
-    base = training_rows(run)
-    extra = pq.read_table(f"{run}/scored/us_governor.parquet").cast(base.schema)
-    rows = pa.concat_tables([base, extra])
+    rows = governor_rows(run)
     x, y = embeddings(rows), np.asarray(rows["base_ade"].to_pylist()) >= eps
     xc = embeddings(pq.read_table(f"{run}/scored/de_cal.parquet", columns=["embedding"]))
     test = pq.read_table(f"{run}/scored/de_test.parquet", columns=["embedding", "base_ade"])

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::artifact::{bad, read_json, write_json, write_tensors, Tensors};
 use crate::calibrate::{calibrate_conformal, calibrate_fpr, calibrate_rate, Calibration};
 use crate::labels::labels;
-use crate::mlp::{mean_probability, sigmoid, FlatMlp, MlpTensors};
+use crate::mlp::{mean_probabilities, mean_probability, sigmoid, FlatMlp, MlpTensors};
 use crate::report::TrainReport;
 use crate::router::{Router, RouterInput, RouterKind, GOVERNOR_META};
 use crate::GovernorError;
@@ -34,7 +34,8 @@ pub const MAX_MEMBERS: usize = 64;
 #[serde(default, deny_unknown_fields)]
 pub struct GovernorConfig {
     /// Width h of both hidden layers (d → h → h → 1). 256: at d = 2560 that is 0.72 M
-    /// parameters, ~0.7 M multiply-adds per decision (tens of µs on one core), wide enough
+    /// parameters per network, ~0.7 M multiply-adds per network and decision (tens of µs
+    /// on one core; `members` networks cost `members` times that), wide enough
     /// to fit a non-linear failure surface and small enough not to memorise ~10 k positives.
     pub hidden: usize,
     pub epochs: usize,
@@ -246,15 +247,12 @@ impl Governor {
             let per_net = self
                 .nets
                 .iter()
-                .map(|n| Ok(n.folded.logits(&t)?.to_vec1::<f32>()?))
+                .map(|n| {
+                    let z = n.folded.logits(&t)?.to_vec1::<f32>()?;
+                    Ok(z.into_iter().map(sigmoid).collect())
+                })
                 .collect::<Result<Vec<_>, GovernorError>>()?;
-            let mut p = vec![0.0f32; self.nets.len()];
-            for i in 0..chunk.len() {
-                for (slot, z) in p.iter_mut().zip(&per_net) {
-                    *slot = sigmoid(z[i]);
-                }
-                out.push(mean_probability(&p));
-            }
+            out.extend(mean_probabilities(&per_net));
         }
         Ok(out)
     }

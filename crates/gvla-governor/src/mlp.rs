@@ -45,6 +45,21 @@ pub(crate) fn mean_probability(p: &[f32]) -> f32 {
     p.iter().fold(0.0f32, |s, &x| s + x) / p.len().max(1) as f32
 }
 
+/// Row by row, [`mean_probability`] of the members' probabilities `per_member[k][i]` (every
+/// member the same row count).
+pub(crate) fn mean_probabilities(per_member: &[Vec<f32>]) -> Vec<f32> {
+    let n = per_member.first().map_or(0, Vec::len);
+    let mut p = vec![0.0f32; per_member.len()];
+    (0..n)
+        .map(|i| {
+            for (slot, m) in p.iter_mut().zip(per_member) {
+                *slot = m[i];
+            }
+            mean_probability(&p)
+        })
+        .collect()
+}
+
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     // Eight independent lanes so the loop vectorises (AVX/AVX-512).
     let mut s = [0.0f32; 8];

@@ -16,7 +16,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::governor::{member_seed, meta_format, Governor, GovernorConfig, GovernorMeta};
 use crate::labels::{epsilon_90, labels};
-use crate::mlp::{mean_probability, MlpTensors};
+use crate::mlp::{mean_probabilities, MlpTensors};
 use crate::report::{EpochLog, MemberReport, TrainReport};
 use crate::roc::auroc;
 use crate::router::{check_labels, FitRouter};
@@ -315,16 +315,14 @@ impl Prepared {
 
 /// The ensemble's validation scores: per row, the networks' mean probability.
 fn ensemble_scores(fits: &[Fit]) -> Vec<f64> {
-    let n = fits.first().map_or(0, |f| f.best_scores.len());
-    let mut p = vec![0.0f32; fits.len()];
-    (0..n)
-        .map(|i| {
-            for (slot, f) in p.iter_mut().zip(fits) {
-                // Exact: the scores are f32 probabilities widened.
-                *slot = f.best_scores[i] as f32;
-            }
-            f64::from(mean_probability(&p))
-        })
+    // Exact narrowing: the scores are f32 probabilities widened.
+    let per_net: Vec<Vec<f32>> = fits
+        .iter()
+        .map(|f| f.best_scores.iter().map(|&s| s as f32).collect())
+        .collect();
+    mean_probabilities(&per_net)
+        .into_iter()
+        .map(f64::from)
         .collect()
 }
 
