@@ -64,11 +64,22 @@ impl LanesFn for Attend<'_> {
 
     #[inline(always)]
     fn run<L: Lanes>(self, l: L) {
-        attend_in(l, self.q, self.kv, self.nh, self.scale, self.out);
+        attend_in(
+            l,
+            self.q,
+            self.kv,
+            self.nh,
+            self.scale,
+            self.out,
+            &mut Vec::new(),
+        );
     }
 }
 
-/// [`attend`] inside a vector kernel (the slice step's).
+/// [`attend`] inside a vector kernel (the slice step's). `scratch` holds the scores and
+/// probabilities; the caller keeps it across calls (one per step, not two allocations per
+/// row, position and layer: with their zero fills they were some 3 % of a batched
+/// server's time, `perf`, BENCHMARKS.md, session 23). Its contents are not read.
 #[inline(always)]
 pub(super) fn attend_in<L: Lanes>(
     l: L,
@@ -77,6 +88,7 @@ pub(super) fn attend_in<L: Lanes>(
     nh: usize,
     scale: f32,
     out: &mut [f32],
+    scratch: &mut Vec<f32>,
 ) {
     let d = q.len();
     let dh = d / nh;
@@ -86,16 +98,16 @@ pub(super) fn attend_in<L: Lanes>(
         out.fill(0.0);
         return;
     }
-    let (p, tp) = probabilities(l, q, kv, nh, scale);
+    let (p, tp) = probabilities(l, q, kv, nh, scale, scratch);
     if !dh.is_multiple_of(W) {
-        weighted_values_scalar(&p, kv.values, d, dh, (t, tp), out);
+        weighted_values_scalar(p, kv.values, d, dh, (t, tp), out);
         return;
     }
     let mut c0 = 0;
     while c0 < d {
         let nv = ((d - c0) / W).min(MAX_VECS);
         let pass = Pass {
-            p: &p,
+            p,
             values: kv.values,
             d,
             dh,
@@ -118,19 +130,26 @@ pub(super) fn attend_in<L: Lanes>(
 }
 
 /// Each head's softmax probabilities over the `t` cached keys, `[nh][tp]` with `tp` the
-/// keys in whole blocks (entries from `t` on are not probabilities), and `tp`.
+/// keys in whole blocks (entries from `t` on are not probabilities), and `tp`; in
+/// `scratch`, which grows to `2·nh·tp` (the scores, then the probabilities) and is
+/// otherwise reused as it is: every score is written before it is read, and nothing reads
+/// the probabilities' entries from `t` on.
 #[inline(always)]
-fn probabilities<L: Lanes>(
+fn probabilities<'s, L: Lanes>(
     l: L,
     q: &[f32],
     kv: Cached<'_>,
     nh: usize,
     scale: f32,
-) -> (Vec<f32>, usize) {
+    scratch: &'s mut Vec<f32>,
+) -> (&'s [f32], usize) {
     let (d, t) = (q.len(), kv.t);
     let dh = d / nh;
     let tp = t.div_ceil(KEY_BLOCK) * KEY_BLOCK;
-    let mut s = vec![0f32; nh * tp];
+    if scratch.len() < 2 * nh * tp {
+        scratch.resize(2 * nh * tp, 0.0);
+    }
+    let (s, p) = scratch[..2 * nh * tp].split_at_mut(nh * tp);
     // Heads outside, blocks inside: a head's broadcast query stays in registers.
     for (h, (qh, sh)) in q.chunks_exact(dh).zip(s.chunks_exact_mut(tp)).enumerate() {
         for (blk, out) in kv
@@ -143,7 +162,6 @@ fn probabilities<L: Lanes>(
             out.copy_from_slice(&l.array(l.mul(v, l.splat(scale))));
         }
     }
-    let mut p = vec![0f32; nh * tp];
     for (sh, ph) in s.chunks_exact(tp).zip(p.chunks_exact_mut(tp)) {
         let m = max_of(l, &sh[..t]);
         #[cfg(target_arch = "x86_64")]
@@ -153,13 +171,13 @@ fn probabilities<L: Lanes>(
         }
         exp_shifted(&sh[..t], m, &mut ph[..t]);
     }
-    for (h, sum) in sums_in_key_order(&p, nh, tp, t).into_iter().enumerate() {
+    for (h, sum) in sums_in_key_order(p, nh, tp, t).into_iter().enumerate() {
         let inv = 1.0 / sum;
         for pj in &mut p[h * tp..h * tp + t] {
             *pj *= inv;
         }
     }
-    (p, tp)
+    (&*p, tp)
 }
 
 /// One head's scores of a key block's eight keys, one per lane, unscaled: per key the
@@ -217,16 +235,27 @@ fn sums_in_key_order(p: &[f32], nh: usize, tp: usize, t: usize) -> Vec<f32> {
     sums
 }
 
-/// The sums of [`sums_in_key_order`] for the `N` heads from the start of `p`.
+/// The sums of [`sums_in_key_order`] for the `N` heads from the start of `p`. Each head's
+/// running sum is a local of the loop, not an array element: kept in an array indexed in
+/// the loop, each add went through a stack store and reload (`perf annotate`, BENCHMARKS.md,
+/// session 23), lengthening the chain the sum's key order makes sequential.
 #[inline(always)]
 fn head_sums<const N: usize>(p: &[f32], tp: usize, t: usize) -> [f32; N] {
-    let mut s = [0f32; N];
-    for j in 0..t {
-        for (k, sk) in s.iter_mut().enumerate() {
-            *sk += p[k * tp + j];
+    let heads: [&[f32]; N] = std::array::from_fn(|k| &p[k * tp..k * tp + t]);
+    match N {
+        4 => {
+            let (mut s0, mut s1, mut s2, mut s3) = (0f32, 0f32, 0f32, 0f32);
+            let keys = heads[0].iter().zip(heads[1]).zip(heads[2]).zip(heads[3]);
+            for (((&p0, &p1), &p2), &p3) in keys {
+                s0 += p0;
+                s1 += p1;
+                s2 += p2;
+                s3 += p3;
+            }
+            std::array::from_fn(|k| [s0, s1, s2, s3][k])
         }
+        _ => heads.map(|h| h.iter().fold(0f32, |s, &x| s + x)),
     }
-    s
 }
 
 /// One pass over the keys for the output columns from `c0` on: the probabilities `p`
@@ -370,6 +399,9 @@ mod tests {
         fn run<L: Lanes>(self, l: L) {
             // (d, heads): the full preset (dh 24), width 128 (dh 32), a head wider than eight
             // vectors (dh 80), one head of 8, and head widths that are not whole vectors.
+            // One scratch for every call, starting as NaN: what earlier calls left in it
+            // (other widths, longer rows) must not reach an output.
+            let scratch = &mut vec![f32::NAN; 4096];
             for (d, nh) in [(96, 4), (128, 4), (160, 2), (8, 1), (36, 3), (10, 2)] {
                 for t in [1, 2, 7, 33, 130] {
                     let val = |i: usize, m: usize| ((i * m) % 23) as f32 * 0.19 - 2.1;
@@ -379,7 +411,7 @@ mod tests {
                     let scale = 1.0 / ((d / nh) as f32).sqrt();
                     let (mut got, mut want) = (vec![f32::NAN; d], vec![f32::NAN; d]);
                     let kv = cache(&keys, &values, d);
-                    attend_in(l, &q, kv.prefix(d, t), nh, scale, &mut got);
+                    attend_in(l, &q, kv.prefix(d, t), nh, scale, &mut got, scratch);
                     // A prefix of a longer cache reads only its own positions.
                     let mut longer = keys.clone();
                     longer.extend((0..3 * d).map(|i| val(i, 3)));
@@ -387,7 +419,7 @@ mod tests {
                     more.extend((0..3 * d).map(|i| val(i, 13)));
                     let mut got_prefix = vec![f32::NAN; d];
                     let kv2 = cache(&longer, &more, d);
-                    attend_in(l, &q, kv2.prefix(d, t), nh, scale, &mut got_prefix);
+                    attend_in(l, &q, kv2.prefix(d, t), nh, scale, &mut got_prefix, scratch);
                     reference(&q, &keys, &values, nh, scale, &mut want);
                     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&got), bits(&want), "d {d} heads {nh} T {t}");

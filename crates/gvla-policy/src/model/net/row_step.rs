@@ -255,7 +255,8 @@ impl RowWeights {
         norm_rows(l, x, self.d, self.eps, Some(gain), out);
     }
 
-    /// One block on the new positions' states `h [B·per_row, d]` (updated in place).
+    /// One block on the new positions' states `h [B·per_row, d]` (updated in place), its
+    /// intermediates in `sc` (every element written before it is read).
     #[inline(always)]
     fn block<L: Lanes>(
         &self,
@@ -264,15 +265,24 @@ impl RowWeights {
         h: &mut [f32],
         rows: &mut [&mut RowKv],
         per_row: usize,
+        sc: &mut Scratch,
     ) {
         let (d, n) = (self.d, h.len() / self.d);
         let blk = &self.blocks[li];
         let scale = attention_scale(d, self.heads);
-        let mut a = vec![0f32; n * d];
-        self.norm(l, h, &blk.ln1, &mut a);
-        let mut qkv = vec![0f32; n * 3 * d];
-        rows_times(l, &a, d, &blk.qkv, 3 * d, &mut qkv);
-        let mut y = vec![0f32; n * d];
+        let Scratch {
+            a,
+            qkv,
+            y,
+            f,
+            attention,
+        } = sc;
+        for (buf, len) in [(&mut *a, n * d), (&mut *qkv, n * 3 * d), (&mut *y, n * d)] {
+            buf.resize(len, 0.0);
+        }
+        f.resize(n * self.hidden, 0.0);
+        self.norm(l, h, &blk.ln1, a);
+        rows_times(l, a, d, &blk.qkv, 3 * d, qkv);
         for (i, row) in rows.iter_mut().enumerate() {
             let new = &qkv[i * per_row * 3 * d..(i + 1) * per_row * 3 * d];
             for r in new.chunks(3 * d) {
@@ -283,30 +293,41 @@ impl RowWeights {
                 // Position `before + j` attends to itself and every earlier one.
                 let seen = row.prefix(li, d, before + j + 1);
                 let o = &mut y[(i * per_row + j) * d..(i * per_row + j + 1) * d];
-                attend_in(l, &r[..d], seen, self.heads, scale, o);
+                attend_in(l, &r[..d], seen, self.heads, scale, o, attention);
             }
         }
-        rows_times(l, &y, d, &blk.proj, d, &mut a);
-        add(h, &a);
-        self.norm(l, h, &blk.ln2, &mut a);
-        let mut f = vec![0f32; n * self.hidden];
-        rows_times(l, &a, d, &blk.fc, self.hidden, &mut f);
+        rows_times(l, y, d, &blk.proj, d, a);
+        add(h, a);
+        self.norm(l, h, &blk.ln2, a);
+        rows_times(l, a, d, &blk.fc, self.hidden, f);
         // One loop per GELU, not a function pointer: the call inlines and the libm-free
         // one vectorises (an indirect call per element was a fifth of a served decision).
         // (`for` loops, not `for_each`: the loop body stays inside the kernel's SIMD
         // context instead of a generic function compiled without it.)
         if self.fast_gelu {
-            for v in &mut f {
+            for v in f.iter_mut() {
                 *v = fast_gelu_value(*v);
             }
         } else {
-            for v in &mut f {
+            for v in f.iter_mut() {
                 *v = gelu_value(*v);
             }
         }
-        rows_times(l, &f, self.hidden, &blk.fc_proj, d, &mut a);
-        add(h, &a);
+        rows_times(l, f, self.hidden, &blk.fc_proj, d, a);
+        add(h, a);
     }
+}
+
+/// The intermediates of a step's blocks, kept across its layers (and the attention's
+/// scores across its rows and positions): allocated and zero-filled once per step, not
+/// once per layer (`perf`, BENCHMARKS.md, session 23).
+#[derive(Default)]
+struct Scratch {
+    a: Vec<f32>,
+    qkv: Vec<f32>,
+    y: Vec<f32>,
+    f: Vec<f32>,
+    attention: Vec<f32>,
 }
 
 /// `h += a`, element by element (inlined into the kernel).
@@ -371,8 +392,9 @@ impl LanesFn for Step<'_, '_> {
                 .zip(&w.pos[p..p + d])
                 .for_each(|(x, &q)| *x += q);
         }
+        let mut scratch = Scratch::default();
         for li in 0..w.blocks.len() {
-            w.block(l, li, &mut h, rows, per_row);
+            w.block(l, li, &mut h, rows, per_row, &mut scratch);
         }
         for row in rows.iter_mut() {
             row.advance(per_row);

@@ -17,13 +17,50 @@ pub(crate) fn exp_poly(x: f32) -> f32 {
         * r
         + 0.5;
     let e = p * r * r + r + 1.0;
-    // 2^n through the exponent bits; n ∈ [−126, 127] after the clamp.
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n through the exponent bits; n ∈ [−126, 127] after the clamp, so n + 127 + 2^23 is
+    // an exact integer below 2^24 whose low bits are n + 127: the float's own bits give the
+    // biased exponent. (`n as i32` is a saturating cast, which the vectoriser scalarised into
+    // a conversion, two compares and an insert per lane: a sixth of the row step's GELU,
+    // `perf annotate`, BENCHMARKS.md, session 23.)
+    e * f32::from_bits((n + BIASED).to_bits() << 23)
 }
+
+/// 127 + 2^23: added to an integer n ∈ [−126, 127], the sum's low 9 bits are n + 127.
+const BIASED: f32 = 8_388_735.0;
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The exponent through the float's bits equals the integer cast's for every n the
+    /// clamp allows, and for every f32 input in the clamp's range a stride covers.
+    #[test]
+    fn the_bits_exponent_equals_the_cast() {
+        for n in -126..=127i32 {
+            let f = n as f32;
+            assert_eq!(
+                (f + BIASED).to_bits() << 23,
+                ((n + 127) as u32) << 23,
+                "n {n}"
+            );
+        }
+        let cast = |x: f32| {
+            let x = x.clamp(-87.0, 88.0);
+            let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+            ((n as i32 + 127) as u32) << 23
+        };
+        let bits = |x: f32| {
+            let x = x.clamp(-87.0, 88.0);
+            let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
+            (n + BIASED).to_bits() << 23
+        };
+        // Every 997th f32 in [0, 100], both signs (past the clamp on either side).
+        for u in (0..=100f32.to_bits()).step_by(997) {
+            let x = f32::from_bits(u);
+            assert_eq!(bits(x), cast(x), "x {x}");
+            assert_eq!(bits(-x), cast(-x), "x -{x}");
+        }
+    }
 
     #[test]
     fn exp_poly_matches_libm_over_the_range() {

@@ -4,7 +4,9 @@
 use crate::model::ModelConfig;
 use candle_core::{Device, Result, Tensor};
 use gvla_core::Waypoint;
-use image::{imageops::FilterType, RgbImage};
+use image::RgbImage;
+
+mod resize;
 
 /// Fixed scales that bring the history features to O(1) (dx up to ~75 m over 2 s).
 const SCALE_POS_X: f64 = 0.05;
@@ -30,7 +32,7 @@ pub fn patchify(img: &RgbImage, cfg: &ModelConfig) -> Vec<u8> {
     let img = if img.width() == s && img.height() == s {
         img
     } else {
-        resized = image::imageops::resize(img, s, s, FilterType::Triangle);
+        resized = resize::resize_triangle(img, s, s);
         &resized
     };
     let p = cfg.patch;
