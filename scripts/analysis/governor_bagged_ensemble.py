@@ -20,17 +20,10 @@ import os
 import sys
 
 import numpy as np
-import pyarrow.parquet as pq
 from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from governor_rows_sweep import demo_governor_rows, governor_scores, gvla  # noqa: E402
-
-
-def labelled(table, eps):
-    t = pq.read_table(table, columns=["embedding", "base_ade"])
-    return (np.asarray(t["embedding"].to_pylist(), dtype=np.float32),
-            np.asarray(t["base_ade"].to_pylist()) >= eps)
+from governor_rows_sweep import demo_governor_rows, governor_scores, gvla, labelled  # noqa: E402
 
 
 def main():

@@ -42,10 +42,20 @@ def governor_scores(gdir, x):
     return load_governor.governor(gdir)[0](x)
 
 
+def embeddings(table):
+    """A table's `embedding` column as a float32 matrix."""
+    return np.asarray(table["embedding"].to_pylist(), dtype=np.float32)
+
+
+def labelled(source, eps):
+    """Embeddings and eq.-10 labels (base ADE ≥ ε_90) of a scored table or its path."""
+    t = pq.read_table(source, columns=["embedding", "base_ade"]) if isinstance(source, str) \
+        else source
+    return embeddings(t), np.asarray(t["base_ade"].to_pylist()) >= eps
+
+
 def auroc(gdir, table, eps):
-    t = pq.read_table(table, columns=["embedding", "base_ade"])
-    x = np.asarray(t["embedding"].to_pylist(), dtype=np.float32)
-    y = np.asarray(t["base_ade"].to_pylist()) >= eps
+    x, y = labelled(table, eps)
     return roc_auc_score(y, governor_scores(gdir, x))
 
 

@@ -25,20 +25,14 @@ from sklearn.metrics import roc_auc_score
 from sklearn.preprocessing import StandardScaler
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from governor_rows_sweep import governor_rows  # noqa: E402
-
-
-def embeddings(table):
-    return np.asarray(table["embedding"].to_pylist(), np.float32)
+from governor_rows_sweep import embeddings, governor_rows, labelled  # noqa: E402
 
 
 def one_run(run):
     eps = json.load(open(f"{run}/governor/governor.json"))["epsilon_90"]
-    rows = governor_rows(run)
-    x, y = embeddings(rows), np.asarray(rows["base_ade"].to_pylist()) >= eps
+    x, y = labelled(governor_rows(run), eps)
     xc = embeddings(pq.read_table(f"{run}/scored/de_cal.parquet", columns=["embedding"]))
-    test = pq.read_table(f"{run}/scored/de_test.parquet", columns=["embedding", "base_ade"])
-    xt, yt = embeddings(test), np.asarray(test["base_ade"].to_pylist()) >= eps
+    xt, yt = labelled(f"{run}/scored/de_test.parquet", eps)
     sc = StandardScaler().fit(np.vstack([x, xc]))
     z, zc, zt = sc.transform(x), sc.transform(xc), sc.transform(xt)
     dom = LogisticRegression(C=0.1, max_iter=2000).fit(

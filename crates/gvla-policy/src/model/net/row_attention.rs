@@ -226,36 +226,30 @@ fn sums_in_key_order(p: &[f32], nh: usize, tp: usize, t: usize) -> Vec<f32> {
     let mut sums = Vec::with_capacity(nh);
     let mut h = 0;
     while h + 4 <= nh {
-        sums.extend(head_sums::<4>(&p[h * tp..], tp, t));
+        sums.extend(four_head_sums(&p[h * tp..], tp, t));
         h += 4;
     }
     for h in h..nh {
-        sums.extend(head_sums::<1>(&p[h * tp..], tp, t));
+        sums.push(p[h * tp..h * tp + t].iter().fold(0f32, |s, &x| s + x));
     }
     sums
 }
 
-/// The sums of [`sums_in_key_order`] for the `N` heads from the start of `p`. Each head's
+/// The sums of [`sums_in_key_order`] for the four heads from the start of `p`. Each head's
 /// running sum is a local of the loop, not an array element: kept in an array indexed in
 /// the loop, each add went through a stack store and reload (`perf annotate`, BENCHMARKS.md,
 /// session 23), lengthening the chain the sum's key order makes sequential.
 #[inline(always)]
-fn head_sums<const N: usize>(p: &[f32], tp: usize, t: usize) -> [f32; N] {
-    let heads: [&[f32]; N] = std::array::from_fn(|k| &p[k * tp..k * tp + t]);
-    match N {
-        4 => {
-            let (mut s0, mut s1, mut s2, mut s3) = (0f32, 0f32, 0f32, 0f32);
-            let keys = heads[0].iter().zip(heads[1]).zip(heads[2]).zip(heads[3]);
-            for (((&p0, &p1), &p2), &p3) in keys {
-                s0 += p0;
-                s1 += p1;
-                s2 += p2;
-                s3 += p3;
-            }
-            std::array::from_fn(|k| [s0, s1, s2, s3][k])
-        }
-        _ => heads.map(|h| h.iter().fold(0f32, |s, &x| s + x)),
+fn four_head_sums(p: &[f32], tp: usize, t: usize) -> [f32; 4] {
+    let head = |k: usize| &p[k * tp..k * tp + t];
+    let (mut s0, mut s1, mut s2, mut s3) = (0f32, 0f32, 0f32, 0f32);
+    for (((&p0, &p1), &p2), &p3) in head(0).iter().zip(head(1)).zip(head(2)).zip(head(3)) {
+        s0 += p0;
+        s1 += p1;
+        s2 += p2;
+        s3 += p3;
     }
+    [s0, s1, s2, s3]
 }
 
 /// One pass over the keys for the output columns from `c0` on: the probabilities `p`

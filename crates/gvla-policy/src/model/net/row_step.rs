@@ -277,10 +277,14 @@ impl RowWeights {
             f,
             attention,
         } = sc;
-        for (buf, len) in [(&mut *a, n * d), (&mut *qkv, n * 3 * d), (&mut *y, n * d)] {
+        for (buf, len) in [
+            (&mut *a, n * d),
+            (&mut *qkv, n * 3 * d),
+            (&mut *y, n * d),
+            (&mut *f, n * self.hidden),
+        ] {
             buf.resize(len, 0.0);
         }
-        f.resize(n * self.hidden, 0.0);
         self.norm(l, h, &blk.ln1, a);
         rows_times(l, a, d, &blk.qkv, 3 * d, qkv);
         for (i, row) in rows.iter_mut().enumerate() {

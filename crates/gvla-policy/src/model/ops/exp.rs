@@ -7,9 +7,7 @@
 #[inline(always)]
 pub(crate) fn exp_poly(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    // Round to nearest by the 1.5·2^23 shift (exact for |n| < 2^22; no libm `roundf`).
-    const SHIFT: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    let n = nearest_power(x);
     // r = x − n·ln 2 in two parts, |r| ≤ ln 2 / 2.
     let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
@@ -23,6 +21,14 @@ pub(crate) fn exp_poly(x: f32) -> f32 {
     // a conversion, two compares and an insert per lane: a sixth of the row step's GELU,
     // `perf annotate`, BENCHMARKS.md, session 23.)
     e * f32::from_bits((n + BIASED).to_bits() << 23)
+}
+
+/// n = round(x · log₂ e), to nearest by the 1.5·2^23 shift (exact for |n| < 2^22; no libm
+/// `roundf`).
+#[inline(always)]
+fn nearest_power(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0;
+    (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT
 }
 
 /// 127 + 2^23: added to an integer n ∈ [−126, 127], the sum's low 9 bits are n + 127.
@@ -44,16 +50,9 @@ mod tests {
                 "n {n}"
             );
         }
-        let cast = |x: f32| {
-            let x = x.clamp(-87.0, 88.0);
-            let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
-            ((n as i32 + 127) as u32) << 23
-        };
-        let bits = |x: f32| {
-            let x = x.clamp(-87.0, 88.0);
-            let n = (x * std::f32::consts::LOG2_E + 12_582_912.0) - 12_582_912.0;
-            (n + BIASED).to_bits() << 23
-        };
+        let n = |x: f32| nearest_power(x.clamp(-87.0, 88.0));
+        let cast = |x: f32| ((n(x) as i32 + 127) as u32) << 23;
+        let bits = |x: f32| (n(x) + BIASED).to_bits() << 23;
         // Every 997th f32 in [0, 100], both signs (past the clamp on either side).
         for u in (0..=100f32.to_bits()).step_by(997) {
             let x = f32::from_bits(u);
