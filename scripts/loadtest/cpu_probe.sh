@@ -6,7 +6,8 @@
 #
 #   scripts/loadtest/cpu_probe.sh WORKDIR batched|unbatched CLIENTS [SERVE FLAGS...]
 #
-# GVLA_BIN picks the binary (default target/release/gvla).
+# GVLA_BIN picks the binary (default target/release/gvla); REQ the bodies' file in WORKDIR
+# (default req.jsonl; e.g. a copy with "mode":"fast" for fast decisions only).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 W=${1:?WORKDIR} mode=${2:?MODE} clients=${3:?CLIENTS}
@@ -27,7 +28,7 @@ c0=$(cpu "$pid")
 probe=$(mktemp)
 times=$(mktemp)
 /usr/bin/time -f "%U %S" -o "$times" python3 scripts/loadtest/loadtest.py \
-    --url "http://127.0.0.1:$PORT" --requests "$W/req.jsonl" --workers "$clients" \
+    --url "http://127.0.0.1:$PORT" --requests "$W/${REQ:-req.jsonl}" --workers "$clients" \
     --probe-s 8 --rate 1 --duration-s 1 >"$probe"
 c1=$(cpu "$pid")
 kill "$pid"

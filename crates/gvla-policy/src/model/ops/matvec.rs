@@ -32,9 +32,15 @@ pub(crate) fn rows_times<L: Lanes>(
     out: &mut [f32],
 ) {
     let rows = x.len().checked_div(k).unwrap_or(0);
+    // As few blocks as `ROWS` allows, their sizes within one of each other (7 rows as 4 + 3,
+    // not 6 + 1): a block streams the whole weight once whatever its rows, and a block of
+    // one to three rows has too few independent FMA chains to keep the units busy, so a
+    // short last block cost nearly what a full one does (a step's products at 7 rows took
+    // 1.6× those at 6, BENCHMARKS.md, session 24).
+    let blocks = rows.div_ceil(ROWS);
     let mut r0 = 0;
-    while r0 < rows {
-        let nr = (rows - r0).min(ROWS);
+    for b in 0..blocks {
+        let nr = rows / blocks + usize::from(b < rows % blocks);
         let xb = &x[r0 * k..(r0 + nr) * k];
         let ob = &mut out[r0 * n..(r0 + nr) * n];
         // 8 to 12 accumulator vectors per block (6 × 2 at six rows, 1 × 10 alone; with
@@ -57,9 +63,10 @@ pub(crate) fn rows_times<L: Lanes>(
 }
 
 /// [`rows_times`] for `R` rows: where the unit has AVX-512, groups of `CW` 16-float vectors
-/// of columns, then single ones; then groups of `C` 8-float vectors, then groups of 4
-/// (where `C` is larger), then single vectors, then the remaining columns one at a time
-/// (the same chain everywhere, so the same bits).
+/// of columns, then groups of 8, 6, 4 and 2 (those narrower than `CW`), then single ones;
+/// then groups of `C` 8-float vectors, then of 4 and 2 (where `C` is larger), then single
+/// vectors, then the remaining columns one at a time (the same chain everywhere, so the
+/// same bits).
 #[inline(always)]
 fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
     l: L,
@@ -81,14 +88,33 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
         }
     }
     let mut j0 = 0;
+    // The columns left after the widest groups go in narrower groups, halving down to one
+    // vector: straight to single vectors, a row alone ran one dependent FMA chain per
+    // vector over the whole inner index (96 of the 288 columns of `qkv`, all 96 of the
+    // output products), waiting on the FMA's latency at every step.
     #[cfg(target_arch = "x86_64")]
     if let Some(v4) = l.v4() {
         j0 = wide::columns::<R, CW>(v4, &xt, wt, n, out, j0);
+        if CW > 8 {
+            j0 = wide::columns::<R, 8>(v4, &xt, wt, n, out, j0);
+        }
+        if CW > 6 {
+            j0 = wide::columns::<R, 6>(v4, &xt, wt, n, out, j0);
+        }
+        if CW > 4 {
+            j0 = wide::columns::<R, 4>(v4, &xt, wt, n, out, j0);
+        }
+        if CW > 2 {
+            j0 = wide::columns::<R, 2>(v4, &xt, wt, n, out, j0);
+        }
         j0 = wide::columns::<R, 1>(v4, &xt, wt, n, out, j0);
     }
     j0 = columns::<L, R, C>(l, &xt, wt, n, out, j0);
     if C > 4 {
         j0 = columns::<L, R, 4>(l, &xt, wt, n, out, j0);
+    }
+    if C > 2 {
+        j0 = columns::<L, R, 2>(l, &xt, wt, n, out, j0);
     }
     let j0 = columns::<L, R, 1>(l, &xt, wt, n, out, j0);
     for j in j0..n {
@@ -185,8 +211,9 @@ mod tests {
     use super::*;
     use crate::model::ops::lanes::{self, LanesFn};
 
-    /// `rows_times` of every row count 1–9 and a few widths (every kind of column group and
-    /// remainder), checked against the scalar FMA chain.
+    /// `rows_times` of every row count 1–14 (one to three blocks) and a few widths (the
+    /// network's 96 and 288, every kind of column group and remainder), checked against the
+    /// scalar FMA chain.
     #[derive(Clone)]
     struct Check;
 
@@ -195,8 +222,16 @@ mod tests {
 
         fn run<L: Lanes>(self, l: L) {
             let k = 37;
-            for n in [5, 149, 268, 12 * W + 4 * W + W + 3, 24 * 16 + 16 + 8 + 3] {
-                for rows in 1..=9 {
+            for n in [
+                5,
+                96,
+                149,
+                268,
+                288,
+                12 * W + 4 * W + W + 3,
+                24 * 16 + 16 + 8 + 3,
+            ] {
+                for rows in 1..=14 {
                     let x: Vec<f32> = (0..rows * k)
                         .map(|i| ((i * 7) % 13) as f32 * 0.37 - 2.0)
                         .collect();
