@@ -136,7 +136,8 @@ impl FlatMlp {
         }
         // Compiled for the CPU's vector units (`pulp` runtime dispatch): in the baseline
         // x86-64 build the dot products ran in SSE2, ~3.5 % of a batched server's CPU on
-        // fast decisions (`perf`, BENCHMARKS.md, session 24).
+        // fast decisions (`perf`, BENCHMARKS.md, session 24; the single-call governor time
+        // did not move beyond that host's noise).
         Ok(pulp::Arch::new().dispatch(|| self.logit_of(x)))
     }
 

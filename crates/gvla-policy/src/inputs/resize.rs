@@ -101,8 +101,9 @@ pub(crate) fn resize_triangle(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     }
     // Compiled for the CPU's vector units (`pulp` runtime dispatch, AVX-512 where it has
     // them): in the baseline x86-64 build the passes ran four floats wide, still 6 % of a
-    // batched server's CPU on fast decisions (`perf`, BENCHMARKS.md, session 24). Separate
-    // products and adds (Rust never fuses them), so the width does not change a bit.
+    // batched server's CPU on fast decisions (`perf`, BENCHMARKS.md, session 24; the gain
+    // is within that host's noise). Separate products and adds (Rust never fuses them), so
+    // the width does not change a bit (the byte-for-byte test below).
     let out = pulp::Arch::new().dispatch(|| passes(img.as_raw(), (sw, sh), (w, h)));
     RgbImage::from_raw(w, h, out).unwrap_or_else(|| {
         image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle)

@@ -88,10 +88,10 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
         }
     }
     let mut j0 = 0;
-    // The columns left after the widest groups go in narrower groups, halving down to one
-    // vector: straight to single vectors, a row alone ran one dependent FMA chain per
-    // vector over the whole inner index (96 of the 288 columns of `qkv`, all 96 of the
-    // output products), waiting on the FMA's latency at every step.
+    // The columns left after the widest groups go in narrower groups (8, 6, 4, then 2
+    // vectors) before single ones: sent straight to single vectors, a row alone ran one
+    // dependent FMA chain per vector over the whole inner index (96 of the 288 columns of
+    // `qkv`, all 96 of the output products), waiting on the FMA's latency at every step.
     #[cfg(target_arch = "x86_64")]
     if let Some(v4) = l.v4() {
         j0 = wide::columns::<R, CW>(v4, &xt, wt, n, out, j0);
