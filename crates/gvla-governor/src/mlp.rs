@@ -60,11 +60,8 @@ pub(crate) fn mean_probabilities(per_member: &[Vec<f32>]) -> Vec<f32> {
         .collect()
 }
 
-#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    // Eight independent lanes so the loop vectorises (one AVX register inside `logit`'s
-    // dispatch; two SSE2 registers in a baseline x86-64 build). Lane-wise adds and products
-    // (Rust never fuses them), so the bits do not depend on the register width.
+    // Eight independent lanes so the loop vectorises (AVX/AVX-512).
     let mut s = [0.0f32; 8];
     let (ac, bc) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ac
@@ -134,23 +131,13 @@ impl FlatMlp {
                 expected: self.d,
             });
         }
-        // Compiled for the CPU's vector units (`pulp` runtime dispatch): in the baseline
-        // x86-64 build the dot products ran in SSE2, ~3.5 % of a batched server's CPU on
-        // fast decisions (`perf`, BENCHMARKS.md, session 24; the single-call governor time
-        // did not move beyond that host's noise).
-        Ok(pulp::Arch::new().dispatch(|| self.logit_of(x)))
-    }
-
-    /// [`FlatMlp::logit`] of an input of the right width.
-    #[inline(always)]
-    fn logit_of(&self, x: &[f32]) -> f32 {
         let h1: Vec<f32> = (0..self.h)
             .map(|i| (dot(&self.w1[i * self.d..(i + 1) * self.d], x) + self.b1[i]).max(0.0))
             .collect();
         let h2: Vec<f32> = (0..self.h)
             .map(|i| (dot(&self.w2[i * self.h..(i + 1) * self.h], &h1) + self.b2[i]).max(0.0))
             .collect();
-        dot(&self.w3, &h2) + self.b3
+        Ok(dot(&self.w3, &h2) + self.b3)
     }
 
     /// Folded weights as candle tensors, for batch scoring of raw embeddings.

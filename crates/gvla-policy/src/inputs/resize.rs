@@ -99,22 +99,8 @@ pub(crate) fn resize_triangle(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     if (sw, sh) == (w, h) || sw == 0 || sh == 0 || w == 0 || h == 0 {
         return image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
     }
-    // Compiled for the CPU's vector units (`pulp` runtime dispatch, AVX-512 where it has
-    // them): in the baseline x86-64 build the passes ran four floats wide, still 6 % of a
-    // batched server's CPU on fast decisions (`perf`, BENCHMARKS.md, session 24; the gain
-    // is within that host's noise). Separate products and adds (Rust never fuses them), so
-    // the width does not change a bit (the byte-for-byte test below).
-    let out = pulp::Arch::new().dispatch(|| passes(img.as_raw(), (sw, sh), (w, h)));
-    RgbImage::from_raw(w, h, out).unwrap_or_else(|| {
-        image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle)
-    })
-}
-
-/// The two passes of [`resize_triangle`] on the RGB bytes `src` of a `sw × sh` image, into
-/// the bytes of the `w × h` one.
-#[inline(always)]
-fn passes(src: &[u8], (sw, sh): (u32, u32), (w, h): (u32, u32)) -> Vec<u8> {
     let row = 3 * sw as usize;
+    let src = img.as_raw();
     // Vertical pass: `h` rows of `sw` pixels, f32, transposed to column-major as it is
     // written (`cols[x][y][c]`), so the horizontal pass also runs over contiguous runs.
     let v = Taps::new(sh, h);
@@ -141,7 +127,9 @@ fn passes(src: &[u8], (sw, sh): (u32, u32), (w, h): (u32, u32)) -> Vec<u8> {
             }
         }
     }
-    out
+    RgbImage::from_raw(w, h, out).unwrap_or_else(|| {
+        image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle)
+    })
 }
 
 #[cfg(test)]
