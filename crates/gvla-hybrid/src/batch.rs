@@ -85,6 +85,24 @@ impl<'a> HybridBatch<'a> {
         self.dec.running()
     }
 
+    /// How many more decisions to admit now: the batch holds at most `max_batch`
+    /// decisions, and new ones only as far as their decode rows, counted at the most a
+    /// decision can take (its slow decode's rows and its fast plan's), stay within
+    /// `max_rows` — though an empty batch always takes one. Rows, not only decisions,
+    /// because a slow decision of a consensus checkpoint decodes several rows, every step
+    /// reads every row's whole cache, and past a few dozen long rows those caches no
+    /// longer fit the CPU's: a step then costs more per row than a smaller batch's
+    /// (BENCHMARKS.md, "The batching benchmark").
+    pub fn room(&self, max_batch: usize, max_rows: usize) -> usize {
+        let decisions = max_batch.saturating_sub(self.pending());
+        let opts = &self.hybrid.config().decode;
+        let widest =
+            self.dec.rows_per_decode(Mode::Slow, opts) + self.dec.rows_per_decode(Mode::Fast, opts);
+        let by_rows = max_rows.saturating_sub(self.running()) / widest.max(1);
+        let floor = usize::from(self.pending() == 0);
+        decisions.min(by_rows.max(floor))
+    }
+
     /// Prefills `reqs` (each on its own: see `gvla_policy`'s `MicroBatch`), scores and
     /// routes them and starts their decodes. Returns the decisions that are answered
     /// already (refused modes, model errors).

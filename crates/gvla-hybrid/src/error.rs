@@ -22,4 +22,7 @@ pub enum HybridError {
     LatentCannotReason(String),
     #[error("reasoner {0:?} does not support slow mode")]
     ReasonerCannotReason(String),
+    /// A batched run was asked of a hybrid that has no batch, or lost a decision.
+    #[error("batching: {0}")]
+    Batch(String),
 }

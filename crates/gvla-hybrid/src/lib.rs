@@ -9,12 +9,14 @@
 
 mod batch;
 mod bench;
+mod bench_batch;
 mod error;
 mod hybrid;
 mod output;
 
 pub use batch::{Answers, BatchRequest, HybridBatch};
 pub use bench::{bench_routing, with_fast_plan, BenchReport};
+pub use bench_batch::{bench_batching, BatchBenchReport, BatchSizeRow};
 pub use error::HybridError;
 pub use hybrid::{FastPlanPolicy, HybridConfig, HybridPolicy, HybridPolicyBuilder, LatentTier};
 pub use output::{

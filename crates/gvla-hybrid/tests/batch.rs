@@ -132,3 +132,36 @@ fn a_passed_deadline_falls_back_per_decision_as_unbatched() {
         }
     }
 }
+
+/// The batching benchmark checks every batched answer against the unbatched one: on the
+/// fixture every size reports all of them identical, the batch sizes it ran, and a decode
+/// batch wider than one row where more than one decision was in flight.
+#[test]
+fn the_batching_benchmark_runs_every_size_on_the_same_answers() {
+    let h = hybrid(FastPlanPolicy::Lazy);
+    let ctxs = &fixture().contexts[..9];
+    let r = gvla_hybrid::bench_batching(&h, ctxs, RouteMode::Auto, &[2, 5, 1], 64, 2).unwrap();
+    let sizes: Vec<usize> = r.sizes.iter().map(|s| s.max_batch).collect();
+    assert_eq!(sizes, [1, 2, 5], "size 1 always first, once");
+    for s in &r.sizes {
+        assert_eq!(s.identical, ctxs.len(), "size {}", s.max_batch);
+        assert!(s.ms_per_decision > 0.0 && s.decisions_per_s.is_finite());
+        if s.max_batch > 1 {
+            assert!(s.mean_decode_rows > 1.0, "size {}: {s:?}", s.max_batch);
+        }
+    }
+    assert_eq!(r.sizes[0].speedup_over_unbatched, 1.0);
+}
+
+/// A hybrid that cannot batch (a separate reasoner) is an error, not a panic.
+#[test]
+fn the_batching_benchmark_refuses_a_hybrid_without_a_batch() {
+    let f = fixture();
+    let h = HybridPolicy::builder(f.base.clone(), f.governor.clone())
+        .reasoner(f.shared.clone())
+        .build()
+        .unwrap();
+    let err = gvla_hybrid::bench_batching(&h, &f.contexts[..2], RouteMode::Fast, &[2], 64, 1)
+        .unwrap_err();
+    assert!(err.to_string().contains("no batch"), "{err}");
+}

@@ -205,6 +205,12 @@ pub trait DecodeBatch: Send {
     /// Rows decoding now (the batch size of the next step; a consensus decode counts its
     /// samples).
     fn running(&self) -> usize;
+    /// Rows a decode started in `mode` with `opts` runs (a consensus slow decode runs one
+    /// per sample).
+    fn rows_per_decode(&self, mode: Mode, opts: &DecodeOptions) -> usize {
+        let _ = (mode, opts);
+        1
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

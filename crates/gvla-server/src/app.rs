@@ -1,21 +1,21 @@
-//! Routes and handlers. CPU work (JSON parsing, image decoding, the model) runs on tokio's
-//! blocking pool behind a semaphore of `max_concurrency` permits; admission beyond
-//! concurrency + queue is refused at once with 503, so the executor threads only move bytes.
+//! Routes and handlers. CPU work (JSON parsing, image decoding, the model) runs off the
+//! executor: unbatched, on tokio's blocking pool behind a semaphore of `max_concurrency`
+//! permits; batched, on the lanes (`batcher.rs`). Admission beyond concurrency + queue is
+//! refused at once with 503, so the executor threads only move bytes.
 
 use crate::batcher::{Batcher, Job};
+use crate::decide::{answer, parse, Outcome};
 use crate::error::{error_response, ApiError};
 use crate::guard;
 use crate::metrics::Metrics;
-use crate::request::{build_context, parse_plan_request, FieldError};
-use crate::response::{ErrorDetail, HealthBody, PlanResponse};
+use crate::response::{ErrorDetail, HealthBody};
 use crate::ServerConfig;
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use gvla_core::Context;
-use gvla_hybrid::{HybridError, HybridOutput, HybridPolicy, RouteMode};
+use gvla_hybrid::HybridPolicy;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::Semaphore;
@@ -40,7 +40,7 @@ pub(crate) struct AppState {
 impl AppState {
     pub fn new(hybrid: Arc<HybridPolicy>, config: ServerConfig) -> Self {
         let metrics = Arc::new(Metrics::default());
-        let batcher = Batcher::start(&hybrid, &config.batch, config.max_concurrency, &metrics);
+        let batcher = Batcher::start(&hybrid, &config, &metrics);
         // Batched, each lane holds up to `max_batch` decisions at once.
         let running = match &batcher {
             Some(_) => config.max_concurrency * config.batch.max_batch,
@@ -166,11 +166,7 @@ async fn plan(State(st): State<Arc<AppState>>, headers: HeaderMap, body: Body) -
 }
 
 /// Returns the requested mode (for metrics; "-" when the request never parsed) and the answer.
-async fn plan_inner(
-    st: &Arc<AppState>,
-    headers: &HeaderMap,
-    body: Body,
-) -> (&'static str, Result<PlanResponse, ApiError>) {
+async fn plan_inner(st: &Arc<AppState>, headers: &HeaderMap, body: Body) -> Outcome {
     let arrived = Instant::now();
     let limit_ms = st.config.request_timeout_ms;
     let hard = tokio::time::Instant::from_std(arrived + Duration::from_millis(limit_ms));
@@ -244,113 +240,46 @@ async fn read_body(
     crate::body::read_limited(body, &limits).await
 }
 
-/// A request parsed into a decision: context, mode, deadline (from arrival: queueing
-/// eats into the caller's budget) and the image decoding time.
-struct Parsed {
-    ctx: Context,
-    mode: RouteMode,
-    deadline: Option<Instant>,
-    decode_image_ms: f64,
-}
-
-/// Parses the body and decodes the image (CPU work: on the blocking pool).
-fn parse(st: &AppState, body: &[u8], arrived: Instant) -> Result<Parsed, (&'static str, ApiError)> {
-    let horizons = &st.config.horizons;
-    let req = parse_plan_request(body, horizons).map_err(|e| ("-", ApiError::BadRequest(e)))?;
-    let mode = req.mode.as_str();
-    let t = Instant::now();
-    let ctx = build_context(&req.image_bytes, req.history, horizons)
-        .map_err(|e| (mode, ApiError::BadRequest(e)))?;
-    Ok(Parsed {
-        ctx,
-        mode: req.mode,
-        deadline: req.deadline.map(|d| arrived + d),
-        decode_image_ms: t.elapsed().as_secs_f64() * 1e3,
-    })
-}
-
-/// The batched path: parse on the blocking pool, then hand the decision to a lane and
-/// wait for its answer (the admission slot travels with it until answered).
+/// The batched path: the raw body goes to a lane, which parses it on its own thread
+/// (no hop through the blocking pool: the lanes already take the cores) and answers it
+/// (the admission slot travels with it until answered).
 async fn plan_batched(
     st: &Arc<AppState>,
     bytes: axum::body::Bytes,
     slot: tokio::sync::OwnedSemaphorePermit,
     arrived: Instant,
     hard: tokio::time::Instant,
-) -> (&'static str, Result<PlanResponse, ApiError>) {
+) -> Outcome {
     let limit_ms = st.config.request_timeout_ms;
-    let state = Arc::clone(st);
-    let parsed = tokio::task::spawn_blocking(move || parse(&state, &bytes, arrived));
-    let p = match tokio::time::timeout_at(hard, parsed).await {
-        Err(_) => return ("-", Err(ApiError::Timeout { limit_ms })),
-        Ok(Err(e)) => {
-            return (
-                "-",
-                Err(ApiError::Internal(format!("parse task failed: {e}"))),
-            )
-        }
-        Ok(Ok(Err((mode, e)))) => return (mode, Err(e)),
-        Ok(Ok(Ok(p))) => p,
-    };
-    let (tx, rx) = tokio::sync::oneshot::channel();
-    let job = Job {
-        ctx: p.ctx,
-        mode: p.mode,
-        deadline: p.deadline,
-        arrived,
-        reply: tx,
-        slot,
-    };
     let Some(batcher) = &st.batcher else {
         return ("-", Err(ApiError::Internal("no batch lanes".into())));
     };
-    batcher.submit(job);
-    let mode = p.mode.as_str();
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    batcher.submit(Job {
+        body: bytes,
+        arrived,
+        reply: tx,
+        slot,
+    });
     match tokio::time::timeout_at(hard, rx).await {
-        Err(_) => (mode, Err(ApiError::Timeout { limit_ms })),
-        Ok(Err(_)) => (mode, Err(ApiError::Internal("batch lane stopped".into()))),
-        Ok(Ok((result, queue_ms))) => answer(st, mode, result, queue_ms, p.decode_image_ms),
+        Err(_) => ("-", Err(ApiError::Timeout { limit_ms })),
+        Ok(Err(_)) => ("-", Err(ApiError::Internal("batch lane stopped".into()))),
+        Ok(Ok(outcome)) => outcome,
     }
 }
 
 /// The blocking part: parse, decode the image, run the hybrid policy.
-fn decide(
-    st: &AppState,
-    body: &[u8],
-    arrived: Instant,
-    queue_ms: f64,
-) -> (&'static str, Result<PlanResponse, ApiError>) {
-    let p = match parse(st, body, arrived) {
+fn decide(st: &AppState, body: &[u8], arrived: Instant, queue_ms: f64) -> Outcome {
+    let p = match parse(&st.config.horizons, body, arrived) {
         Ok(p) => p,
         Err((mode, e)) => return (mode, Err(e)),
     };
     let result = st.hybrid.plan(&p.ctx, p.mode, p.deadline);
-    answer(st, p.mode.as_str(), result, queue_ms, p.decode_image_ms)
-}
-
-/// A decision's HTTP answer, counted in the metrics.
-fn answer(
-    st: &AppState,
-    mode: &'static str,
-    result: Result<HybridOutput, HybridError>,
-    queue_ms: f64,
-    decode_image_ms: f64,
-) -> (&'static str, Result<PlanResponse, ApiError>) {
-    match result {
-        Ok(out) => {
-            st.metrics.decision(&out, queue_ms);
-            (mode, Ok(PlanResponse::new(out, queue_ms, decode_image_ms)))
-        }
-        Err(HybridError::NoLatentTier) => {
-            let e = FieldError {
-                field: "mode".into(),
-                message: "mode \"latent\" needs a latent tier; this server has none (gvla serve --latent)".into(),
-            };
-            (mode, Err(ApiError::BadRequest(e)))
-        }
-        Err(e) => {
-            tracing::warn!(error = %e, "decision failed");
-            (mode, Err(ApiError::Internal(e.to_string())))
-        }
-    }
+    answer(
+        &st.metrics,
+        p.mode.as_str(),
+        result,
+        queue_ms,
+        p.decode_image_ms,
+    )
 }

@@ -4,10 +4,14 @@
 //! `batch.max_batch`), prefills them and starts their decodes; a busy lane admits the
 //! requests waiting at each step boundary into the running batch, and answers each
 //! decision as soon as it completes (continuous batching). Answers equal unbatched ones.
+//! A lane parses the bodies it admits itself: a parse on the blocking pool, then a wake-up
+//! of the lane, cost two thread hops per request on cores the lanes already occupy.
 
+use crate::decide::{answer, parse, Outcome};
 use crate::metrics::Metrics;
-use gvla_core::Context;
-use gvla_hybrid::{BatchRequest, HybridBatch, HybridError, HybridOutput, HybridPolicy, RouteMode};
+use crate::ServerConfig;
+use gvla_core::Horizons;
+use gvla_hybrid::{BatchRequest, HybridBatch, HybridPolicy, RouteMode};
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -30,6 +34,11 @@ pub struct BatchConfig {
     pub window_ms: f64,
     /// Decisions one lane holds at once (prefilled and decoding).
     pub max_batch: usize,
+    /// A lane admits no new decision while this many decode rows run, and at most one per
+    /// row below it (`HybridBatch::room`): a slow consensus decision decodes several rows,
+    /// and a step over many long rows outgrows the CPU's caches (measured: BENCHMARKS.md,
+    /// "The batching benchmark").
+    pub max_rows: usize,
 }
 
 impl Default for BatchConfig {
@@ -38,6 +47,7 @@ impl Default for BatchConfig {
             enabled: true,
             window_ms: 0.0,
             max_batch: 16,
+            max_rows: 24,
         }
     }
 }
@@ -53,20 +63,18 @@ impl BatchConfig {
         if self.max_batch == 0 {
             return Err("batch.max_batch must be >= 1".into());
         }
+        if self.max_rows == 0 {
+            return Err("batch.max_rows must be >= 1".into());
+        }
         Ok(())
     }
 }
 
-/// What a lane sends back: the decision and the time it waited before its prefill.
-pub(crate) type Reply = (Result<HybridOutput, HybridError>, f64);
-
-/// A parsed request waiting for a lane.
+/// A request's body waiting for a lane.
 pub(crate) struct Job {
-    pub ctx: Context,
-    pub mode: RouteMode,
-    pub deadline: Option<Instant>,
+    pub body: axum::body::Bytes,
     pub arrived: Instant,
-    pub reply: oneshot::Sender<Reply>,
+    pub reply: oneshot::Sender<Outcome>,
     /// The admission slot, held until the decision is answered.
     pub slot: OwnedSemaphorePermit,
 }
@@ -128,22 +136,23 @@ pub(crate) struct Batcher {
 }
 
 impl Batcher {
-    /// Starts `lanes` lanes, or `None` where the hybrid cannot batch.
+    /// Starts `max_concurrency` lanes, or `None` where batching is off or the hybrid
+    /// cannot batch.
     pub fn start(
         hybrid: &Arc<HybridPolicy>,
-        cfg: &BatchConfig,
-        lanes: usize,
+        config: &ServerConfig,
         metrics: &Arc<Metrics>,
     ) -> Option<Self> {
-        if !cfg.enabled || hybrid.batch().is_none() {
+        if !config.batch.enabled || hybrid.batch().is_none() {
             return None;
         }
         let shared = Arc::new(Shared::default());
-        for i in 0..lanes {
+        for i in 0..config.max_concurrency {
             let lane = Lane {
                 shared: Arc::clone(&shared),
                 hybrid: Arc::clone(hybrid),
-                cfg: cfg.clone(),
+                cfg: config.batch.clone(),
+                horizons: config.horizons.clone(),
                 metrics: Arc::clone(metrics),
             };
             let spawned = std::thread::Builder::new()
@@ -175,10 +184,12 @@ impl Drop for Batcher {
     }
 }
 
-/// A decision inside a lane: where its answer goes.
+/// A decision inside a lane: where its answer goes, and what the answer reports.
 struct Waiting {
-    reply: oneshot::Sender<Reply>,
+    reply: oneshot::Sender<Outcome>,
+    mode: RouteMode,
     queue_ms: f64,
+    decode_image_ms: f64,
     _slot: OwnedSemaphorePermit,
 }
 
@@ -186,6 +197,7 @@ struct Lane {
     shared: Arc<Shared>,
     hybrid: Arc<HybridPolicy>,
     cfg: BatchConfig,
+    horizons: Horizons,
     metrics: Arc<Metrics>,
 }
 
@@ -217,7 +229,7 @@ impl Lane {
         let mut waiting: HashMap<u64, Waiting> = HashMap::new();
         let mut next = 0u64;
         loop {
-            let room = self.cfg.max_batch.saturating_sub(batch.pending());
+            let room = batch.room(self.cfg.max_batch, self.cfg.max_rows);
             let jobs = if batch.pending() == 0 {
                 match self.shared.wait_first(window, room) {
                     Some(j) => j,
@@ -241,7 +253,8 @@ impl Lane {
                         let msg = e.to_string();
                         for (_, w) in waiting.drain() {
                             let e = gvla_policy::PolicyError::Model(msg.clone());
-                            let _ = w.reply.send((Err(HybridError::Base(e)), w.queue_ms));
+                            let e = gvla_hybrid::HybridError::Base(e);
+                            self.reply(w, Err(e));
                         }
                         self.shared.in_lanes.store(0, Ordering::Relaxed);
                         match self.hybrid.batch() {
@@ -254,6 +267,8 @@ impl Lane {
         }
     }
 
+    /// Parses `jobs` (a body that does not parse is answered at once), then prefills,
+    /// scores and routes the rest as one group.
     fn admit(
         &self,
         batch: &mut HybridBatch<'_>,
@@ -261,40 +276,64 @@ impl Lane {
         waiting: &mut HashMap<u64, Waiting>,
         next: &mut u64,
     ) {
-        self.metrics.batch("prefill", jobs.len());
-        self.shared
-            .in_lanes
-            .fetch_add(jobs.len(), Ordering::Relaxed);
-        let mut reqs = Vec::with_capacity(jobs.len());
         let mut ctxs = Vec::with_capacity(jobs.len());
         for job in jobs {
+            let p = match parse(&self.horizons, &job.body, job.arrived) {
+                Ok(p) => p,
+                Err((mode, e)) => {
+                    let _ = job.reply.send((mode, Err(e)));
+                    continue;
+                }
+            };
             *next += 1;
             let w = Waiting {
                 reply: job.reply,
+                mode: p.mode,
                 queue_ms: job.arrived.elapsed().as_secs_f64() * 1e3,
+                decode_image_ms: p.decode_image_ms,
                 _slot: job.slot,
             };
             waiting.insert(*next, w);
-            ctxs.push((*next, job.ctx, job.mode, job.deadline));
+            ctxs.push((*next, p));
         }
-        for (key, ctx, mode, deadline) in &ctxs {
-            reqs.push(BatchRequest {
+        if ctxs.is_empty() {
+            return;
+        }
+        self.metrics.batch("prefill", ctxs.len());
+        self.shared
+            .in_lanes
+            .fetch_add(ctxs.len(), Ordering::Relaxed);
+        let reqs: Vec<BatchRequest<'_>> = ctxs
+            .iter()
+            .map(|(key, p)| BatchRequest {
                 key: *key,
-                ctx,
-                mode: *mode,
-                deadline: *deadline,
-            });
-        }
+                ctx: &p.ctx,
+                mode: p.mode,
+                deadline: p.deadline,
+            })
+            .collect();
         let answers = batch.admit(&reqs);
         self.answer(answers, waiting);
+    }
+
+    /// Answers a decision (counted in the metrics).
+    fn reply(&self, w: Waiting, a: Result<gvla_hybrid::HybridOutput, gvla_hybrid::HybridError>) {
+        let outcome = answer(
+            &self.metrics,
+            w.mode.as_str(),
+            a,
+            w.queue_ms,
+            w.decode_image_ms,
+        );
+        // The client may have gone (timeout): nobody to answer.
+        let _ = w.reply.send(outcome);
     }
 
     fn answer(&self, answers: gvla_hybrid::Answers, waiting: &mut HashMap<u64, Waiting>) {
         for (key, a) in answers {
             if let Some(w) = waiting.remove(&key) {
                 self.shared.in_lanes.fetch_sub(1, Ordering::Relaxed);
-                // The client may have gone (timeout): nobody to answer.
-                let _ = w.reply.send((a, w.queue_ms));
+                self.reply(w, a);
             }
         }
     }

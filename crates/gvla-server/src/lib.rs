@@ -9,6 +9,7 @@ mod batcher;
 mod body;
 mod config;
 mod conn;
+mod decide;
 mod error;
 mod guard;
 mod metrics;

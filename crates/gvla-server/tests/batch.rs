@@ -18,6 +18,7 @@ async fn start(batch: bool) -> (ServerHandle, String) {
             enabled: batch,
             window_ms: 20.0,
             max_batch: 8,
+            ..BatchConfig::default()
         },
         ..ServerConfig::default()
     };

@@ -1,6 +1,7 @@
 //! `gvla serve`: the hybrid policy over HTTP (see docs/server.md), or with `--bench` the
 //! runtime's latency benchmark (routed slow with KV reuse vs a fresh slow call, the
-//! governor's share of a fast decision).
+//! governor's share of a fast decision), or with `--bench-batch` the batching benchmark
+//! (one thread's cost per decision unbatched against continuous batches of each size).
 
 use crate::cmd_policy::load_policy;
 use anyhow::{bail, Context as _};
@@ -8,10 +9,14 @@ use gvla_core::{Context, Horizons};
 use gvla_data::Decision;
 use gvla_governor::{load_router, TierCalibration};
 use gvla_hybrid::{
-    bench_routing, with_fast_plan, FastPlanPolicy, HybridConfig, HybridPolicy, RouteMode,
+    bench_batching, bench_routing, with_fast_plan, BatchBenchReport, FastPlanPolicy, HybridConfig,
+    HybridPolicy, RouteMode,
 };
 use gvla_policy::{decision_context, DecodeOptions, Policy};
-use gvla_server::{plan_request_json, serve_until_signal, BatchConfig, ServerConfig};
+use gvla_server::{
+    build_context, parse_plan_request, plan_request_json, serve_until_signal, BatchConfig,
+    ServerConfig,
+};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -88,6 +93,10 @@ pub struct Args {
     /// Batching: decisions one lane (one of --max-concurrency) holds at once.
     #[arg(long, default_value_t = BatchConfig::default().max_batch)]
     pub max_batch: usize,
+    /// Batching: a lane admits no new decision while this many decode rows run (a slow
+    /// consensus decision runs several); also --bench-batch's row budget.
+    #[arg(long, default_value_t = BatchConfig::default().max_rows)]
+    pub max_rows: usize,
     /// Run the latency benchmark instead of serving.
     #[arg(long)]
     pub bench: bool,
@@ -100,6 +109,14 @@ pub struct Args {
     /// Repetitions of each measured decision in --bench.
     #[arg(long, default_value_t = 3)]
     pub bench_reps: usize,
+    /// Run the batching benchmark instead of serving: --bench-n decisions of --bench-data
+    /// (mode --requests-mode) on one thread, unbatched and in continuous batches of each
+    /// --bench-sizes, --bench-reps times; plus the cost of parsing their request bodies.
+    #[arg(long)]
+    pub bench_batch: bool,
+    /// Batch sizes (decisions in flight) of --bench-batch.
+    #[arg(long, value_delimiter = ',', default_value = "2,4,8,16,32")]
+    pub bench_sizes: Vec<usize>,
     /// Write the benchmark report (JSON) here as well.
     #[arg(long)]
     pub bench_out: Option<PathBuf>,
@@ -107,7 +124,7 @@ pub struct Args {
     /// --bench-data to this file and exit (request files for scripts/loadtest).
     #[arg(long)]
     pub write_requests: Option<PathBuf>,
-    /// Mode of the requests written by --write-requests.
+    /// Mode of the requests written by --write-requests and of --bench-batch's decisions.
     #[arg(long, default_value = "auto", value_parser = ["auto", "fast", "slow", "latent"])]
     pub requests_mode: String,
     /// TEST INSTRUMENTATION: delay every slow path by this many ms (stops at the request's
@@ -189,6 +206,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.bench {
         return bench(&args, &config);
     }
+    if args.bench_batch {
+        return bench_batch(&args, config);
+    }
     let hybrid = Arc::new(build(&args, config)?);
     let mut server = ServerConfig {
         max_queue: args.max_queue,
@@ -203,6 +223,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             enabled: !args.no_batch,
             window_ms: args.batch_window_ms,
             max_batch: args.max_batch,
+            max_rows: args.max_rows,
         },
         ..ServerConfig::default()
     };
@@ -283,6 +304,83 @@ fn bench(args: &Args, config: &HybridConfig) -> anyhow::Result<()> {
         lazy.slow_path().as_str()
     );
     let report = bench_routing(&lazy, &eager, &contexts, args.bench_reps)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    println!("{json}");
+    if let Some(out) = &args.bench_out {
+        gvla_data::write_atomic(out, format!("{json}\n").as_bytes())?;
+    }
+    Ok(())
+}
+
+/// `--bench-batch`'s report: the batching figures, and what parsing a request body costs
+/// (the share of a served decision that batching cannot touch).
+#[derive(serde::Serialize)]
+struct BatchBench {
+    batching: BatchBenchReport,
+    /// Median over bodies and repetitions: JSON, base64 and image decoding of one request.
+    request_parse_ms: f64,
+    /// (parse + unbatched ms) / (parse + ms at each size): the per-core ceiling of a
+    /// batched server over an unbatched one, before HTTP and the load generator.
+    speedup_with_parse: Vec<(usize, f64)>,
+}
+
+fn bench_batch(args: &Args, config: HybridConfig) -> anyhow::Result<()> {
+    let dir = args
+        .bench_data
+        .as_ref()
+        .context("--bench-batch needs --bench-data DIR (a `gvla sim` dataset)")?;
+    let mode = RouteMode::parse(&args.requests_mode)
+        .with_context(|| format!("--requests-mode {:?}", args.requests_mode))?;
+    let (horizons, decisions) = sample_decisions(dir, args.bench_n)?;
+    let bodies = decisions
+        .iter()
+        .map(|d| serde_json::to_vec(&plan_request_json(&d.image_png, &d.history, mode, None)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let contexts = decisions
+        .iter()
+        .map(|d| decision_context(d, &horizons).with_context(|| format!("decision {}", d.id)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let hybrid = build(args, config)?;
+    eprintln!(
+        "gvla serve --bench-batch: {} decisions ({}) x {} reps, sizes 1 and {:?}, one thread",
+        contexts.len(),
+        mode.as_str(),
+        args.bench_reps,
+        args.bench_sizes
+    );
+    // One thread, as a lane runs (its rows are not split over a pool).
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let (sizes, rows) = (&args.bench_sizes, args.max_rows);
+    let batching =
+        pool.install(|| bench_batching(&hybrid, &contexts, mode, sizes, rows, args.bench_reps))?;
+    let mut parse_ms = Vec::new();
+    for _ in 0..args.bench_reps.max(1) {
+        for (i, b) in bodies.iter().enumerate() {
+            let t = std::time::Instant::now();
+            let req = parse_plan_request(b, &horizons).with_context(|| format!("body {i}"))?;
+            build_context(&req.image_bytes, req.history, &horizons)
+                .with_context(|| format!("body {i}"))?;
+            parse_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let request_parse_ms = gvla_core::median(&parse_ms).unwrap_or(f64::NAN);
+    let base = batching
+        .sizes
+        .first()
+        .map_or(f64::NAN, |r| r.ms_per_decision);
+    let speedup_with_parse = batching
+        .sizes
+        .iter()
+        .map(|r| {
+            let s = (request_parse_ms + base) / (request_parse_ms + r.ms_per_decision);
+            (r.max_batch, s)
+        })
+        .collect();
+    let report = BatchBench {
+        batching,
+        request_parse_ms,
+        speedup_with_parse,
+    };
     let json = serde_json::to_string_pretty(&report)?;
     println!("{json}");
     if let Some(out) = &args.bench_out {

@@ -187,4 +187,8 @@ impl DecodeBatch for MicroBatch<'_> {
     fn running(&self) -> usize {
         self.running.len()
     }
+
+    fn rows_per_decode(&self, mode: Mode, opts: &DecodeOptions) -> usize {
+        self.vla.meta.consensus.rows(mode, opts)
+    }
 }

@@ -57,15 +57,20 @@ impl Default for Consensus {
 }
 
 impl Consensus {
+    /// How many samples (decode rows) a call with `opts` in `mode` makes.
+    pub(crate) fn rows(&self, mode: Mode, opts: &DecodeOptions) -> usize {
+        if mode == Mode::Slow && opts.temperature == 0.0 {
+            self.samples.max(1)
+        } else {
+            1
+        }
+    }
+
     /// The options of each sample a call with `opts` makes: `samples` of them for a
     /// deterministic slow call (the first the call itself, the rest sampled chains with
     /// greedy plans), else the call alone.
     pub(crate) fn sample_options(&self, mode: Mode, opts: &DecodeOptions) -> Vec<DecodeOptions> {
-        let k = if mode == Mode::Slow && opts.temperature == 0.0 {
-            self.samples.max(1)
-        } else {
-            1
-        };
+        let k = self.rows(mode, opts);
         let mut out = vec![opts.clone()];
         out.extend((1..k).map(|s| DecodeOptions {
             temperature: self.temperature,
