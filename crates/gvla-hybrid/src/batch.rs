@@ -92,7 +92,7 @@ impl<'a> HybridBatch<'a> {
     /// because a slow decision of a consensus checkpoint decodes several rows, every step
     /// reads every row's whole cache, and past a few dozen long rows those caches no
     /// longer fit the CPU's: a step then costs more per row than a smaller batch's
-    /// (BENCHMARKS.md, "The batching benchmark").
+    /// (BENCHMARKS.md, "Session 25: the batching benchmark").
     pub fn room(&self, max_batch: usize, max_rows: usize) -> usize {
         let decisions = max_batch.saturating_sub(self.pending());
         let opts = &self.hybrid.config().decode;

@@ -34,10 +34,10 @@ pub struct BatchConfig {
     pub window_ms: f64,
     /// Decisions one lane holds at once (prefilled and decoding).
     pub max_batch: usize,
-    /// A lane admits no new decision while this many decode rows run, and at most one per
-    /// row below it (`HybridBatch::room`): a slow consensus decision decodes several rows,
-    /// and a step over many long rows outgrows the CPU's caches (measured: BENCHMARKS.md,
-    /// "The batching benchmark").
+    /// A lane's row budget: it admits new decisions only as far as their decode rows,
+    /// counted at the most one can take, stay within it (`HybridBatch::room`): a slow
+    /// consensus decision decodes several rows, and a step over many long rows outgrows the
+    /// CPU's caches (measured: BENCHMARKS.md, "Session 25: the batching benchmark").
     pub max_rows: usize,
 }
 
