@@ -84,11 +84,7 @@ fn batched(
     k: usize,
     max_rows: usize,
 ) -> Result<(Vec<HybridOutput>, f64), HybridError> {
-    let mut batch = hybrid.batch().ok_or_else(|| {
-        HybridError::Batch(
-            "this hybrid has no batch (a separate reasoner, a latent tier or a slow delay)".into(),
-        )
-    })?;
+    let mut batch = hybrid.batch().ok_or_else(no_batch)?;
     let mut out: Vec<Option<HybridOutput>> = vec![None; contexts.len()];
     let (mut next, mut steps, mut rows) = (0usize, 0usize, 0usize);
     let collect = |answers: crate::Answers, out: &mut Vec<Option<HybridOutput>>| {
@@ -150,6 +146,7 @@ pub fn bench_batching(
     let mut speed = vec![Vec::new(); all.len()];
     let mut rows = vec![1.0; all.len()];
     let mut identical = vec![0usize; all.len()];
+    // The answers every run is checked against; also the warm-up of the timed runs.
     let reference = unbatched(hybrid, contexts, mode)?;
     for rep in 0..reps.max(1) {
         let mut this = vec![0.0; all.len()];

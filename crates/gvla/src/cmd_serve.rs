@@ -93,8 +93,9 @@ pub struct Args {
     /// Batching: decisions one lane (one of --max-concurrency) holds at once.
     #[arg(long, default_value_t = BatchConfig::default().max_batch)]
     pub max_batch: usize,
-    /// Batching: a lane admits no new decision while this many decode rows run (a slow
-    /// consensus decision runs several); also --bench-batch's row budget.
+    /// Batching: a lane's row budget — new decisions only while their decode rows, counted
+    /// at the most one can take (a slow consensus decision runs several), fit; also
+    /// --bench-batch's row budget.
     #[arg(long, default_value_t = BatchConfig::default().max_rows)]
     pub max_rows: usize,
     /// Run the latency benchmark instead of serving.
@@ -260,10 +261,25 @@ fn sample_decisions(dir: &Path, n: usize) -> anyhow::Result<(Horizons, Vec<Decis
 
 fn bench_contexts(dir: &Path, n: usize) -> anyhow::Result<Vec<Context>> {
     let (horizons, decisions) = sample_decisions(dir, n)?;
+    contexts_of(&decisions, &horizons)
+}
+
+/// The policy contexts of `decisions`.
+fn contexts_of(decisions: &[Decision], horizons: &Horizons) -> anyhow::Result<Vec<Context>> {
     decisions
         .iter()
-        .map(|d| decision_context(d, &horizons).with_context(|| format!("decision {}", d.id)))
+        .map(|d| decision_context(d, horizons).with_context(|| format!("decision {}", d.id)))
         .collect()
+}
+
+/// A benchmark report: printed as JSON, and written atomically to `out` where given.
+fn print_report(report: &impl serde::Serialize, out: Option<&Path>) -> anyhow::Result<()> {
+    let json = serde_json::to_string_pretty(report)?;
+    println!("{json}");
+    if let Some(out) = out {
+        gvla_data::write_atomic(out, format!("{json}\n").as_bytes())?;
+    }
+    Ok(())
 }
 
 fn write_requests(args: &Args, out: &Path) -> anyhow::Result<()> {
@@ -304,12 +320,7 @@ fn bench(args: &Args, config: &HybridConfig) -> anyhow::Result<()> {
         lazy.slow_path().as_str()
     );
     let report = bench_routing(&lazy, &eager, &contexts, args.bench_reps)?;
-    let json = serde_json::to_string_pretty(&report)?;
-    println!("{json}");
-    if let Some(out) = &args.bench_out {
-        gvla_data::write_atomic(out, format!("{json}\n").as_bytes())?;
-    }
-    Ok(())
+    print_report(&report, args.bench_out.as_deref())
 }
 
 /// `--bench-batch`'s report: the batching figures, and what parsing a request body costs
@@ -336,10 +347,7 @@ fn bench_batch(args: &Args, config: HybridConfig) -> anyhow::Result<()> {
         .iter()
         .map(|d| serde_json::to_vec(&plan_request_json(&d.image_png, &d.history, mode, None)))
         .collect::<Result<Vec<_>, _>>()?;
-    let contexts = decisions
-        .iter()
-        .map(|d| decision_context(d, &horizons).with_context(|| format!("decision {}", d.id)))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    let contexts = contexts_of(&decisions, &horizons)?;
     let hybrid = build(args, config)?;
     eprintln!(
         "gvla serve --bench-batch: {} decisions ({}) x {} reps, sizes 1 and {:?}, one thread",
@@ -381,10 +389,5 @@ fn bench_batch(args: &Args, config: HybridConfig) -> anyhow::Result<()> {
         request_parse_ms,
         speedup_with_parse,
     };
-    let json = serde_json::to_string_pretty(&report)?;
-    println!("{json}");
-    if let Some(out) = &args.bench_out {
-        gvla_data::write_atomic(out, format!("{json}\n").as_bytes())?;
-    }
-    Ok(())
+    print_report(&report, args.bench_out.as_deref())
 }
