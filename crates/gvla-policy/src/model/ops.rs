@@ -23,6 +23,7 @@ use rayon::prelude::*;
 mod attention;
 mod attention_residual;
 mod exp;
+mod exp64;
 mod expf;
 mod fast_gelu;
 pub(crate) mod lanes;
@@ -34,6 +35,7 @@ mod unary;
 pub(crate) use attention::causal_attention;
 pub use attention_residual::attention_residual;
 use exp::exp_poly;
+pub(crate) use exp64::exp_in_place;
 pub(crate) use expf::exp_shifted;
 #[cfg(target_arch = "x86_64")]
 pub(crate) use expf::exp_shifted_v4;

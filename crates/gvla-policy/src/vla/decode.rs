@@ -9,6 +9,7 @@
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
 use crate::model::net::{MicroVlaNet, RowKv};
+use crate::model::ops::exp_in_place;
 use crate::model::positions::PositionTracker;
 use crate::tokens::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{Device, Tensor};
@@ -41,11 +42,21 @@ pub(crate) struct RowOut {
     pub error: Option<String>,
 }
 
-fn pick(row: &[f32], allowed: &[std::ops::Range<u32>], temp: f64, rng: &mut ChaCha8Rng) -> u32 {
-    let cands = allowed.iter().flat_map(|r| r.clone());
+/// The next token among `allowed`: the best one at `temp` ≤ 0, else one drawn in proportion
+/// to `e^((l − max)/temp)`, the weights in `weights` (kept by the row across its steps: two
+/// allocations per row and step before) and their exponentials `ops::exp64`'s (libm's bits
+/// without a libm call per candidate: BENCHMARKS.md, session 26).
+fn pick(
+    row: &[f32],
+    allowed: &[std::ops::Range<u32>],
+    temp: f64,
+    rng: &mut ChaCha8Rng,
+    weights: &mut Vec<f64>,
+) -> u32 {
+    let cands = || allowed.iter().flat_map(|r| r.clone());
     if temp <= 0.0 {
         let mut best = (f32::NEG_INFINITY, PAD);
-        for t in cands {
+        for t in cands() {
             let v = row[t as usize];
             if v > best.0 {
                 best = (v, t);
@@ -53,24 +64,23 @@ fn pick(row: &[f32], allowed: &[std::ops::Range<u32>], temp: f64, rng: &mut ChaC
         }
         return best.1;
     }
-    let ids: Vec<u32> = cands.collect();
-    let m = ids
-        .iter()
-        .map(|&t| row[t as usize])
+    let m = cands()
+        .map(|t| row[t as usize])
         .fold(f32::NEG_INFINITY, f32::max);
-    let w: Vec<f64> = ids
-        .iter()
-        .map(|&t| (((row[t as usize] - m) as f64) / temp).exp())
-        .collect();
-    let total: f64 = w.iter().sum();
+    weights.clear();
+    weights.extend(cands().map(|t| ((row[t as usize] - m) as f64) / temp));
+    exp_in_place(weights);
+    let total: f64 = weights.iter().sum();
     let mut u = rng.random::<f64>() * total;
-    for (i, wi) in w.iter().enumerate() {
+    let mut last = PAD;
+    for (t, wi) in cands().zip(weights.iter()) {
         u -= wi;
         if u <= 0.0 {
-            return ids[i];
+            return t;
         }
+        last = t;
     }
-    ids.last().copied().unwrap_or(PAD)
+    last
 }
 
 /// One sequence being decoded: its own cache (`RowKv`), grammar state, positions and
@@ -85,6 +95,8 @@ pub(crate) struct Row {
     out: RowOut,
     rng: ChaCha8Rng,
     temperature: f64,
+    /// The sampler's weights (`pick`), reused across steps.
+    weights: Vec<f64>,
     greedy_actions: bool,
     cap: usize,
     at_cap: AtCap,
@@ -112,6 +124,7 @@ impl Row {
             out: RowOut::default(),
             rng: ChaCha8Rng::seed_from_u64(opts.seed),
             temperature: opts.temperature,
+            weights: Vec::new(),
             greedy_actions: opts.greedy_actions,
             cap: opts.max_reasoning_tokens,
             at_cap: AtCap::Error,
@@ -151,10 +164,10 @@ impl Row {
 
     /// Picks the next token from `logits` under the grammar; `None` when the row is done.
     fn advance(&mut self, logits: &[f32], tok: &Tokenizer, steps: usize) -> Option<u32> {
-        let (temp, rng) = (self.temperature, &mut self.rng);
+        let (temp, rng, w) = (self.temperature, &mut self.rng, &mut self.weights);
         match self.phase {
             Phase::Thought => {
-                let t = pick(logits, &[tok.word_range(), ACT..ACT + 1], temp, rng);
+                let t = pick(logits, &[tok.word_range(), ACT..ACT + 1], temp, rng, w);
                 if t == ACT {
                     self.phase = Phase::Action;
                 } else if self.out.thought.len() >= self.cap && self.at_cap == AtCap::ForceAct {
@@ -172,7 +185,7 @@ impl Row {
             }
             Phase::Action => {
                 let temp = if self.greedy_actions { 0.0 } else { temp };
-                let t = pick(logits, &[tok.action_range()], temp, rng);
+                let t = pick(logits, &[tok.action_range()], temp, rng, w);
                 self.out.codes.extend(tok.code_of(t));
                 if self.out.codes.len() >= steps {
                     self.phase = Phase::Done;
