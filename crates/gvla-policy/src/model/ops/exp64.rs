@@ -306,7 +306,7 @@ fn beyond_main(x: f64) -> bool {
 }
 
 /// glibc's main path for `2⁻⁵⁴ ≤ |x| < 512`, and its `1 + x` below; branch-free (its value
-/// [`beyond_main`] is meaningless and replaced by the caller).
+/// where [`beyond_main`] holds is meaningless, and the caller replaces it).
 #[inline(always)]
 fn exp_main(x: f64) -> f64 {
     let kd = x.mul_add(INV_LN2_N, SHIFT);
