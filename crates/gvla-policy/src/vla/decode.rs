@@ -72,15 +72,13 @@ fn pick(
     exp_in_place(weights);
     let total: f64 = weights.iter().sum();
     let mut u = rng.random::<f64>() * total;
-    let mut last = PAD;
     for (t, wi) in cands().zip(weights.iter()) {
         u -= wi;
         if u <= 0.0 {
             return t;
         }
-        last = t;
     }
-    last
+    cands().last().unwrap_or(PAD)
 }
 
 /// One sequence being decoded: its own cache (`RowKv`), grammar state, positions and

@@ -18,6 +18,7 @@
 //! also compares it word for word with glibc's `__exp_data`); the tests below compare
 //! every result with libm's over the sampler's inputs and a sweep of the range.
 
+use super::expf::SHIFT;
 use super::lanes::{self, Lanes, LanesFn};
 
 /// For k in 0..128, `asuint64(T)` and `asuint64(H) − (k << 45)` with `H` the double nearest
@@ -290,8 +291,6 @@ const C2: f64 = f64::from_bits(0x3fdffffffffffdbd);
 const C3: f64 = f64::from_bits(0x3fc555555555543c);
 const C4: f64 = f64::from_bits(0x3fa55555cf172b91);
 const C5: f64 = f64::from_bits(0x3f81111167a4d017);
-/// `1.5·2^52`: adding it rounds to an integer held in the low mantissa bits.
-const SHIFT: f64 = f64::from_bits(0x4338000000000000);
 
 /// The top 12 bits of `x`'s magnitude: glibc's range tests read them.
 #[inline(always)]

@@ -53,8 +53,9 @@ const TABLE: [u64; 32] = [
 ];
 /// `32 / ln 2` (0x1.71547652b82fep+5).
 const INV_LN2_N: f64 = f64::from_bits(0x40471547652b82fe);
-/// `1.5·2^52`: adding it rounds to an integer held in the low mantissa bits.
-const SHIFT: f64 = f64::from_bits(0x4338000000000000);
+/// `1.5·2^52`: adding it rounds to an integer held in the low mantissa bits (also
+/// `exp64`'s).
+pub(super) const SHIFT: f64 = f64::from_bits(0x4338000000000000);
 /// The cubic's coefficients, scaled for `r` in table steps (glibc's `poly_scaled`).
 const C0: f64 = f64::from_bits(0x3ebc6af84b912394);
 const C1: f64 = f64::from_bits(0x3f2ebfce50fac4f3);
