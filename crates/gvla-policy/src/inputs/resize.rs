@@ -15,6 +15,8 @@
 //! in order, clamped to [0, 255] and rounded half away from zero. A test compares every
 //! byte with the crate's resize, shrinking and enlarging.
 
+use crate::model::ops::lanes::{self, Lanes, LanesFn};
+use crate::model::ops::ROUND_SHIFT;
 use image::RgbImage;
 
 /// One axis's taps: per output index, its first input index and normalised weights.
@@ -62,18 +64,24 @@ fn triangle(x: f32) -> f32 {
     }
 }
 
-/// `f32::round` (half away from zero) of `0 ≤ x < 2²⁴` (here at most 255), without libm:
-/// the cast truncates and is exact in that range, and `x − trunc x` is exact. (`f32::trunc`
-/// is a call to libm's `truncf` on the baseline x86-64 target, 0.4 % of a batched server's
-/// time, `perf`, BENCHMARKS.md, session 23.)
+/// `f32::round` (half away from zero) of `0 ≤ x < 2²²` (here at most 255), without libm,
+/// a branch or a float-to-integer cast, so a column's roundings vectorise: the shift gives
+/// the nearest integer, one less where that rounded up is the truncation, and `x − trunc x`
+/// is exact. (`f32::trunc` is a call to libm's `truncf` on the baseline x86-64 target, 0.4 %
+/// of a batched server's time, session 23; the truncation as `x as u32 as f32`, a
+/// saturating cast, kept the loop scalar, session 27; BENCHMARKS.md.)
 #[inline(always)]
 fn round_non_negative(x: f32) -> f32 {
-    let t = x as u32 as f32;
-    if x - t >= 0.5 {
-        t + 1.0
-    } else {
-        t
-    }
+    let n = (x + ROUND_SHIFT) - ROUND_SHIFT;
+    let t = if n > x { n - 1.0 } else { n };
+    t + if x - t >= 0.5 { 1.0 } else { 0.0 }
+}
+
+/// The byte of an integer `r` in [0, 255] held as a float: the low bits of `r` plus the
+/// shift (`ops::ROUND_SHIFT`; `r as u8` is a saturating cast, scalar code per element).
+#[inline(always)]
+fn byte_of(r: f32) -> u8 {
+    (r + ROUND_SHIFT).to_bits().to_le_bytes()[0]
 }
 
 /// `acc = 0 + l₀w₀ + l₁w₁ + …`, element by element, over the lines `l_i` of `src` (each
@@ -99,37 +107,76 @@ pub(crate) fn resize_triangle(img: &RgbImage, w: u32, h: u32) -> RgbImage {
     if (sw, sh) == (w, h) || sw == 0 || sh == 0 || w == 0 || h == 0 {
         return image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle);
     }
+    let out = lanes::dispatch(pulp::Arch::new(), Resize { img, w, h });
+    RgbImage::from_raw(w, h, out).unwrap_or_else(|| {
+        image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle)
+    })
+}
+
+/// The two passes as one vector kernel: inside `pulp`'s dispatch the loops compile for the
+/// CPU's widest unit (AVX-512 here) instead of the baseline's SSE2, where the byte
+/// conversions ran four floats wide; with the rounding free of casts, the resize takes half
+/// the samples it took (`perf`, BENCHMARKS.md, session 27). The `Lanes` argument is unused:
+/// only the compilation context matters, and the arithmetic is the same scalar code at any
+/// width.
+struct Resize<'a> {
+    img: &'a RgbImage,
+    w: u32,
+    h: u32,
+}
+
+impl LanesFn for Resize<'_> {
+    type Output = Vec<u8>;
+
+    #[inline(always)]
+    fn run<L: Lanes>(self, _: L) -> Vec<u8> {
+        let Resize { img, w, h } = self;
+        let (sw, sh) = img.dimensions();
+        let cols = vertical(img.as_raw(), sw, sh, h);
+        horizontal(&cols, sw, w, h as usize)
+    }
+}
+
+/// The vertical pass: `h` rows of `sw` pixels, f32, transposed to column-major as it is
+/// written (`cols[x][y][c]`), so the horizontal pass also runs over contiguous runs.
+#[inline(always)]
+fn vertical(src: &[u8], sw: u32, sh: u32, h: u32) -> Vec<f32> {
     let row = 3 * sw as usize;
-    let src = img.as_raw();
-    // Vertical pass: `h` rows of `sw` pixels, f32, transposed to column-major as it is
-    // written (`cols[x][y][c]`), so the horizontal pass also runs over contiguous runs.
     let v = Taps::new(sh, h);
     let hh = h as usize;
     let mut acc = vec![0f32; row];
     let mut cols = vec![0f32; row * hh];
     for (y, (&first, ws)) in v.first.iter().zip(&v.weights).enumerate() {
         tap_sum(&mut acc, src, first, ws);
-        for (x, px) in acc.chunks_exact(3).enumerate() {
-            cols[(x * hh + y) * 3..(x * hh + y) * 3 + 3].copy_from_slice(px);
+        for (px, col) in acc.chunks_exact(3).zip(cols.chunks_exact_mut(3 * hh)) {
+            col[3 * y..3 * y + 3].copy_from_slice(px);
         }
     }
-    // Horizontal pass: each output column from `cols`, then rounded into place.
+    cols
+}
+
+/// The horizontal pass: each output column from `cols` (`sw` columns of `hh` pixels),
+/// rounded to bytes in one run, then put in place (`[hh, w]` pixels, row-major).
+#[inline(always)]
+fn horizontal(cols: &[f32], sw: u32, w: u32, hh: usize) -> Vec<u8> {
     let t = Taps::new(sw, w);
     let col = 3 * hh;
     let mut out = vec![0u8; 3 * w as usize * hh];
     let mut acc = vec![0f32; col];
+    let mut bytes = vec![0u8; col];
     for (x, (&first, ws)) in t.first.iter().zip(&t.weights).enumerate() {
-        tap_sum(&mut acc, &cols, first, ws);
-        for (y, px) in acc.chunks_exact(3).enumerate() {
-            let at = (y * w as usize + x) * 3;
-            for (o, &c) in out[at..at + 3].iter_mut().zip(px) {
-                *o = round_non_negative(c.clamp(0.0, 255.0)) as u8;
-            }
+        tap_sum(&mut acc, cols, first, ws);
+        for (b, &c) in bytes.iter_mut().zip(&acc) {
+            *b = byte_of(round_non_negative(c.clamp(0.0, 255.0)));
+        }
+        for (px, o) in bytes
+            .chunks_exact(3)
+            .zip(out.chunks_exact_mut(3 * w as usize))
+        {
+            o[3 * x..3 * x + 3].copy_from_slice(px);
         }
     }
-    RgbImage::from_raw(w, h, out).unwrap_or_else(|| {
-        image::imageops::resize(img, w, h, image::imageops::FilterType::Triangle)
-    })
+    out
 }
 
 #[cfg(test)]
@@ -174,16 +221,21 @@ mod tests {
         }
     }
 
-    /// The rounding equals `f32::round` on the range it sees, halves included.
+    /// The rounding equals `f32::round` on the range it sees, halves and their neighbours
+    /// included, and every byte it gives is the integer's.
     #[test]
     fn rounding_equals_f32_round() {
         for u in (0..=255f32.to_bits()).step_by(101) {
             let x = f32::from_bits(u);
             assert_eq!(round_non_negative(x), x.round(), "{x}");
         }
+        for k in 0..=255u8 {
+            assert_eq!(byte_of(f32::from(k)), k);
+        }
         for k in 0..=255 {
             let half = k as f32 + 0.5;
-            for x in [half, f32::from_bits(half.to_bits() - 1), k as f32] {
+            let next = f32::from_bits(half.to_bits() + 1);
+            for x in [half, f32::from_bits(half.to_bits() - 1), next, k as f32] {
                 assert_eq!(round_non_negative(x), x.round(), "{x}");
             }
         }

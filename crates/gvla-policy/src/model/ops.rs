@@ -35,6 +35,7 @@ mod unary;
 pub(crate) use attention::causal_attention;
 pub use attention_residual::attention_residual;
 use exp::exp_poly;
+pub(crate) use exp::ROUND_SHIFT;
 pub(crate) use exp64::exp_in_place;
 pub(crate) use expf::exp_shifted;
 #[cfg(target_arch = "x86_64")]

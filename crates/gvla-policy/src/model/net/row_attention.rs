@@ -7,7 +7,8 @@
 //! it was most of a served slow decision (`perf annotate`, BENCHMARKS.md, session 19). Here
 //! the output stays in registers, up to eight vectors of it (several heads) per pass over
 //! the keys, so each key's values are loaded once per pass. The scores come eight keys at a
-//! time, one key per lane, from the cache's key blocks (`row_kv`), and the softmax's `exp`
+//! time, one key per lane, from the cache's key blocks (`row_kv`; sixteen keys, one AVX-512
+//! register, where the unit has it), and the softmax's `exp`
 //! is `ops::expf` over the whole row of scores, vectorised: key by key, the dots' sums across
 //! lanes and one libm call per score were the larger part of a served decision's attention
 //! (`perf`, BENCHMARKS.md, session 21).
@@ -23,15 +24,16 @@ use super::row_kv::{Cached, KEY_BLOCK};
 use crate::model::ops::exp_shifted;
 #[cfg(target_arch = "x86_64")]
 use crate::model::ops::exp_shifted_v4;
-use crate::model::ops::lanes::{self, Lane, Lanes, LanesFn};
+use crate::model::ops::lanes::{self, Lanes, LanesFn};
 
 /// Floats per vector.
 const W: usize = 8;
 /// Output vectors one pass over the keys holds in registers (AVX2 has sixteen: eight
 /// accumulators leave room for the values and the broadcast weights).
 const MAX_VECS: usize = 8;
-// A key block is one vector wide (`row_kv`): a block's scores are one vector.
-const _: () = assert!(KEY_BLOCK == W);
+// A key block is two vectors wide (`row_kv`): a block's scores are two vectors, or one
+// AVX-512 register.
+const _: () = assert!(KEY_BLOCK == 2 * W);
 
 /// Causal attention of one query `q [d]` over a row's cached positions `kv` (all of them:
 /// the query is the last token), head by head, into `out [d]`; from outside a vector kernel
@@ -150,6 +152,8 @@ fn probabilities<'s, L: Lanes>(
         scratch.resize(2 * nh * tp, 0.0);
     }
     let (s, p) = scratch[..2 * nh * tp].split_at_mut(nh * tp);
+    #[cfg(target_arch = "x86_64")]
+    let v4 = l.v4();
     // Heads outside, blocks inside: a head's broadcast query stays in registers.
     for (h, (qh, sh)) in q.chunks_exact(dh).zip(s.chunks_exact_mut(tp)).enumerate() {
         for (blk, out) in kv
@@ -158,8 +162,16 @@ fn probabilities<'s, L: Lanes>(
             .zip(sh.chunks_exact_mut(KEY_BLOCK))
         {
             let (dims, _) = blk.as_chunks::<KEY_BLOCK>();
-            let v = block_scores(l, qh, &dims[h * dh..(h + 1) * dh]);
-            out.copy_from_slice(&l.array(l.mul(v, l.splat(scale))));
+            let kh = &dims[h * dh..(h + 1) * dh];
+            #[cfg(target_arch = "x86_64")]
+            if let Some(v4) = v4 {
+                wide::block_scores(v4, qh, kh, scale, out);
+                continue;
+            }
+            for (half, o) in out.chunks_exact_mut(W).enumerate() {
+                let v = block_scores(l, qh, kh, half);
+                o.copy_from_slice(&l.array(l.mul(v, l.splat(scale))));
+            }
         }
     }
     for (sh, ph) in s.chunks_exact(tp).zip(p.chunks_exact_mut(tp)) {
@@ -180,25 +192,26 @@ fn probabilities<'s, L: Lanes>(
     (&*p, tp)
 }
 
-/// One head's scores of a key block's eight keys, one per lane, unscaled: per key the
-/// arithmetic of `lanes::dot` (lane `ln` of the dot is the chain `0 + q_ln·k_ln + q_{ln+8}·
-/// k_{ln+8} + …` over the whole vectors of the head, the lanes then summed in order, then
-/// the dimensions past the last whole vector one by one), so each lane holds that dot's
-/// bits. `kh` holds the head's dimensions of the block, one vector per dimension.
+/// One head's scores of half a key block (its keys `8·half ..`), one per lane, unscaled:
+/// per key the arithmetic of `lanes::dot` (lane `ln` of the dot is the chain `0 + q_ln·k_ln
+/// + q_{ln+8}·k_{ln+8} + …` over the whole vectors of the head, the lanes then summed in
+/// order, then the dimensions past the last whole vector one by one), so each lane holds
+/// that dot's bits. `kh` holds the head's dimensions of the block, one array per dimension.
 #[inline(always)]
-fn block_scores<L: Lanes>(l: L, qh: &[f32], kh: &[Lane]) -> L::V {
+fn block_scores<L: Lanes>(l: L, qh: &[f32], kh: &[[f32; KEY_BLOCK]], half: usize) -> L::V {
     let whole = qh.len() / W * W;
+    let k = |i: usize| l.load(&kh[i].as_chunks::<W>().0[half]);
     let mut s = l.splat(0.0);
     for ln in 0..W {
         let mut a = l.splat(0.0);
         for i in (ln..whole).step_by(W) {
-            a = l.mul_acc(a, l.splat(qh[i]), l.load(&kh[i]));
+            a = l.mul_acc(a, l.splat(qh[i]), k(i));
         }
         // `lanes::dot` sums its lanes from −0.0, and −0.0 + a is a: the first lane starts.
         s = if ln == 0 { a } else { l.add(s, a) };
     }
-    for i in whole..qh.len() {
-        s = l.mul_acc(s, l.splat(qh[i]), l.load(&kh[i]));
+    for (i, &qi) in qh.iter().enumerate().skip(whole) {
+        s = l.mul_acc(s, l.splat(qi), k(i));
     }
     s
 }
@@ -317,6 +330,45 @@ fn weighted_values_scalar(
                 *o += w * v;
             }
         }
+    }
+}
+
+/// The scores in AVX-512's 16-float registers (`pulp`'s safe intrinsics; the caller runs
+/// inside the kernels' AVX-512 dispatch, so every operation inlines).
+#[cfg(target_arch = "x86_64")]
+mod wide {
+    use super::{KEY_BLOCK, W};
+    use core::arch::x86_64::__m512;
+    use pulp::x86::V4;
+
+    /// [`super::block_scores`] of a whole block, its sixteen keys one per lane, times
+    /// `scale`, into `out [16]`: every lane the same multiplies and adds in the same order,
+    /// so the same bits as the two halves in 8-lane vectors.
+    #[inline(always)]
+    pub(super) fn block_scores(
+        v: V4,
+        qh: &[f32],
+        kh: &[[f32; KEY_BLOCK]],
+        scale: f32,
+        out: &mut [f32],
+    ) {
+        let f = v.avx512f;
+        let whole = qh.len() / W * W;
+        let k = |i: usize| pulp::cast::<[f32; KEY_BLOCK], __m512>(kh[i]);
+        let term = |i: usize| f._mm512_mul_ps(f._mm512_set1_ps(qh[i]), k(i));
+        let mut s = f._mm512_setzero_ps();
+        for ln in 0..W {
+            let mut a = f._mm512_setzero_ps();
+            for i in (ln..whole).step_by(W) {
+                a = f._mm512_add_ps(a, term(i));
+            }
+            s = if ln == 0 { a } else { f._mm512_add_ps(s, a) };
+        }
+        for i in whole..qh.len() {
+            s = f._mm512_add_ps(s, term(i));
+        }
+        let scores: [f32; KEY_BLOCK] = pulp::cast(f._mm512_mul_ps(s, f._mm512_set1_ps(scale)));
+        out.copy_from_slice(&scores);
     }
 }
 

@@ -5,12 +5,17 @@
 //! Why keys in blocks: the attention's scores (`row_attention`) are one dot product per key
 //! and head, each ending in a sum across its eight lanes; taken key by key, those sums and
 //! the scalar stores were most of a served decision's attention (`perf`, BENCHMARKS.md,
-//! session 21). With a block's keys side by side per dimension, eight keys' scores are eight
-//! vectors' worth of the same lane-by-lane products and the same lane-order sums, one key
-//! per vector lane: the same arithmetic per key, so the same bits, with no sum across lanes.
+//! session 21). With a block's keys side by side per dimension, a block's scores are vectors'
+//! worth of the same lane-by-lane products and the same lane-order sums, one key per vector
+//! lane: the same arithmetic per key, so the same bits, with no sum across lanes.
+//!
+//! Why sixteen: one dimension of a block is one AVX-512 register (two 8-lane vectors where
+//! the unit has only AVX2), so on AVX-512 a block's scores take half the instructions of two
+//! 8-key blocks (BENCHMARKS.md, session 27).
 
-/// Positions per key block: one 8-lane vector holds one dimension of a block's keys.
-pub(super) const KEY_BLOCK: usize = 8;
+/// Positions per key block: one 16-float vector (or two 8-lane ones) holds one dimension of
+/// a block's keys.
+pub(super) const KEY_BLOCK: usize = 16;
 
 /// One layer's keys (blocked, module doc) and values of one row.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -165,20 +170,22 @@ mod tests {
         let key = |p: usize| [p as f32, 10.0 + p as f32, 20.0 + p as f32];
         let mut full = RowKv::default();
         let mut short = RowKv::default();
-        for p in 0..11 {
+        let n = KEY_BLOCK + 3;
+        for p in 0..n {
             full.append(0, &key(p), &key(p));
             if p < 5 {
                 short.append(0, &key(p), &key(p));
             }
         }
-        full.advance(11);
+        full.advance(n);
         short.advance(5);
         let c = full.layer(0, d);
-        assert_eq!(c.t, 11);
+        assert_eq!(c.t, n);
         assert_eq!(c.keys.len(), 2 * d * KEY_BLOCK);
-        // Position 9: block 1, slot 1; dimension 2.
-        assert_eq!(c.keys[d * KEY_BLOCK + 2 * KEY_BLOCK + 1], 29.0);
-        assert_eq!(c.values[9 * d..10 * d], key(9));
+        // Position KEY_BLOCK + 1: block 1, slot 1; dimension 2.
+        let p = KEY_BLOCK + 1;
+        assert_eq!(c.keys[d * KEY_BLOCK + 2 * KEY_BLOCK + 1], 20.0 + p as f32);
+        assert_eq!(c.values[p * d..(p + 1) * d], key(p));
         assert_eq!(full.layers[0].prefix(d, 5).t, 5);
         full.truncate(5);
         assert_eq!(full.len(), 5);

@@ -173,6 +173,7 @@ pub(crate) use avx::Avx2;
 #[cfg(target_arch = "x86_64")]
 mod avx {
     use super::{Lane, Lanes};
+    use crate::model::ops::ROUND_SHIFT;
     use pulp::x86::{V3, V4};
     use pulp::{f32x8, i32x8};
 
@@ -230,10 +231,9 @@ mod avx {
             let s = self.0;
             let c = |v: f32| s.splat_f32x8(v);
             let x = s.min_f32x8(s.max_f32x8(x, c(-87.0)), c(88.0));
-            const SHIFT: f32 = 12_582_912.0;
             let n = s.sub_f32x8(
-                s.add_f32x8(s.mul_f32x8(x, c(std::f32::consts::LOG2_E)), c(SHIFT)),
-                c(SHIFT),
+                s.add_f32x8(s.mul_f32x8(x, c(std::f32::consts::LOG2_E)), c(ROUND_SHIFT)),
+                c(ROUND_SHIFT),
             );
             let r = s.sub_f32x8(
                 s.sub_f32x8(x, s.mul_f32x8(n, c(0.693_359_4))),
