@@ -64,12 +64,13 @@ fn triangle(x: f32) -> f32 {
     }
 }
 
-/// `f32::round` (half away from zero) of `0 ≤ x < 2²²` (here at most 255), without libm,
-/// a branch or a float-to-integer cast, so a column's roundings vectorise: the shift gives
-/// the nearest integer, one less where that rounded up is the truncation, and `x − trunc x`
-/// is exact. (`f32::trunc` is a call to libm's `truncf` on the baseline x86-64 target, 0.4 %
-/// of a batched server's time, session 23; the truncation as `x as u32 as f32`, a
-/// saturating cast, kept the loop scalar, session 27; BENCHMARKS.md.)
+/// `f32::round` (half away from zero) of `0 ≤ x < 2²²` (here at most 255), without libm or
+/// a float-to-integer cast and with selects for its conditions, so a column's roundings
+/// vectorise: the shift gives the nearest integer, one less where that rounded up is the
+/// truncation, and `x − trunc x` is exact. (`f32::trunc` is a call to libm's `truncf` on
+/// the baseline x86-64 target, 0.4 % of a batched server's time, session 23; the truncation
+/// as `x as u32 as f32`, a saturating cast, kept the loop scalar, session 27;
+/// BENCHMARKS.md.)
 #[inline(always)]
 fn round_non_negative(x: f32) -> f32 {
     let n = (x + ROUND_SHIFT) - ROUND_SHIFT;

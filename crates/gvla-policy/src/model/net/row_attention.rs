@@ -7,11 +7,10 @@
 //! it was most of a served slow decision (`perf annotate`, BENCHMARKS.md, session 19). Here
 //! the output stays in registers, up to eight vectors of it (several heads) per pass over
 //! the keys, so each key's values are loaded once per pass. The scores come eight keys at a
-//! time, one key per lane, from the cache's key blocks (`row_kv`; sixteen keys, one AVX-512
-//! register, where the unit has it), and the softmax's `exp`
-//! is `ops::expf` over the whole row of scores, vectorised: key by key, the dots' sums across
-//! lanes and one libm call per score were the larger part of a served decision's attention
-//! (`perf`, BENCHMARKS.md, session 21).
+//! time (sixteen, one AVX-512 register, where the unit has it), one key per lane, from the
+//! cache's key blocks (`row_kv`), and the softmax's `exp` is `ops::expf` over the whole row
+//! of scores, vectorised: key by key, the dots' sums across lanes and one libm call per score
+//! were the larger part of a served decision's attention (`perf`, BENCHMARKS.md, session 21).
 //!
 //! **The bits of the scalar code**: every output element is `0 + w₀v₀ + w₁v₁ + …` over the
 //! keys in order (`w` = the probability, rounded once), every score the fixed-order

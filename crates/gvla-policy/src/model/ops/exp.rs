@@ -23,11 +23,11 @@ pub(crate) fn exp_poly(x: f32) -> f32 {
     e * f32::from_bits((n + BIASED).to_bits() << 23)
 }
 
-/// 1.5·2²³: `(x + it) − it` is `x` rounded to the nearest integer (ties to even) for
-/// |x| < 2²², the spacing of floats there being 1; and for an integer `n` in that range the
-/// low bits of `n + it` are `n`'s (two's complement). No libm `roundf`, no float-to-integer
-/// cast (a saturating cast does not vectorise). One home: `exp_poly`, its vector form in
-/// `ops::lanes` and the image resize's rounding use it.
+/// 1.5·2²³: `(x + it) − it` is `x` rounded to the nearest integer (ties to even) for |x| <
+/// 2²², the spacing of floats there being 1; and for an integer 0 ≤ n < 2²² the low bits of
+/// `n + it` are `n`'s. No libm `roundf`, no float-to-integer cast (a saturating cast does
+/// not vectorise). One home: `exp_poly`, its vector form in `ops::lanes` and the image
+/// resize's rounding use it.
 pub(crate) const ROUND_SHIFT: f32 = 12_582_912.0;
 
 /// n = round(x · log₂ e), to nearest by [`ROUND_SHIFT`] (exact for |n| < 2^22).
