@@ -4,7 +4,7 @@
 //! refused at once with 503, so the executor threads only move bytes.
 
 use crate::batcher::{Batcher, Job};
-use crate::decide::{answer, parse, Outcome};
+use crate::decide::{answer, one_thread_pool, parse, Outcome};
 use crate::error::{error_response, ApiError};
 use crate::guard;
 use crate::metrics::Metrics;
@@ -206,7 +206,7 @@ async fn plan_inner(st: &Arc<AppState>, headers: &HeaderMap, body: Body) -> Outc
     let task = tokio::task::spawn_blocking(move || {
         let _slot = slot;
         let _worker = worker;
-        decide(&state, &bytes, arrived, queue_ms)
+        on_worker_pool(|| decide(&state, &bytes, arrived, queue_ms))
     });
     match tokio::time::timeout_at(hard, task).await {
         Err(_) => ("-", Err(ApiError::Timeout { limit_ms })),
@@ -268,6 +268,23 @@ async fn plan_batched(
     }
 }
 
+/// Runs `f` in the calling blocking thread's own one-thread rayon pool (made on its first
+/// decision), as a lane runs its steps: on the global pool, an unbatched decision's row
+/// steps woke its threads on the core the other worker held — rayon's waits and futex
+/// wake-ups were most of the unbatched server's 19 % of samples in the kernel (`perf`,
+/// BENCHMARKS.md, session 27).
+fn on_worker_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    thread_local! {
+        static POOL: Option<rayon::ThreadPool> = one_thread_pool("gvla-worker-pool")
+            .inspect_err(|e| tracing::warn!(error = %e, "no one-thread pool for a worker; it uses the global one"))
+            .ok();
+    }
+    POOL.with(|pool| match pool {
+        Some(p) => p.install(f),
+        None => f(),
+    })
+}
+
 /// The blocking part: parse, decode the image, run the hybrid policy.
 fn decide(st: &AppState, body: &[u8], arrived: Instant, queue_ms: f64) -> Outcome {
     let p = match parse(&st.config.horizons, body, arrived) {
@@ -282,4 +299,25 @@ fn decide(st: &AppState, body: &[u8], arrived: Instant, queue_ms: f64) -> Outcom
         queue_ms,
         p.decode_image_ms,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::on_worker_pool;
+
+    /// An unbatched decision sees a pool of one thread (so the row decoder keeps its rows on
+    /// the worker's core), the same pool on every call from one thread, and a separate one
+    /// from another thread.
+    #[test]
+    fn a_worker_decides_on_its_own_one_thread_pool() {
+        let name = || std::thread::current().name().map(str::to_owned);
+        assert_eq!(on_worker_pool(rayon::current_num_threads), 1);
+        assert_eq!(on_worker_pool(name).as_deref(), Some("gvla-worker-pool"));
+        let first = on_worker_pool(|| std::thread::current().id());
+        assert_eq!(on_worker_pool(|| std::thread::current().id()), first);
+        let other = std::thread::spawn(|| on_worker_pool(|| std::thread::current().id()))
+            .join()
+            .unwrap();
+        assert_ne!(other, first);
+    }
 }

@@ -7,7 +7,7 @@
 //! A lane parses the bodies it admits itself: a parse on the blocking pool, then a wake-up
 //! of the lane, cost two thread hops per request on cores the lanes already occupy.
 
-use crate::decide::{answer, parse, Outcome};
+use crate::decide::{answer, one_thread_pool, parse, Outcome};
 use crate::metrics::Metrics;
 use crate::ServerConfig;
 use gvla_core::Horizons;
@@ -202,17 +202,10 @@ struct Lane {
 }
 
 impl Lane {
-    /// Runs the lane inside a rayon pool of one thread: the lanes already take one core
-    /// each, and a batch step that also split its rows over the global pool (as it does
-    /// for a lone caller, `row_step`) oversubscribed the cores — measured: 668–689 req/s
-    /// against 932–978 with the lane's step on its own thread (BENCHMARKS.md, "Batched
-    /// serving with the prefill on rows").
+    /// Runs the lane inside a rayon pool of one thread (`decide::one_thread_pool`): the
+    /// lanes already take one core each.
     fn run(self) {
-        match rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .thread_name(|_| "gvla-lane-pool".into())
-            .build()
-        {
+        match one_thread_pool("gvla-lane-pool") {
             Ok(pool) => pool.install(|| self.serve()),
             Err(e) => {
                 tracing::warn!(error = %e, "no one-thread pool for a lane; it uses the global one");

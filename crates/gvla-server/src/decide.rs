@@ -1,7 +1,8 @@
 //! A `/v1/plan` body turned into its answer: parsing and image decoding ([`parse`]), then a
-//! decision's HTTP answer counted in the metrics ([`answer`]). One home for both, used by
-//! the unbatched worker (`app.rs`, on the blocking pool) and by the batch lanes
-//! (`batcher.rs`, which parse on the lane thread itself).
+//! decision's HTTP answer counted in the metrics ([`answer`]), and the one-thread pool a
+//! decision runs in ([`one_thread_pool`]). One home for these, used by the unbatched worker
+//! (`app.rs`, on the blocking pool) and by the batch lanes (`batcher.rs`, which parse on the
+//! lane thread itself).
 
 use crate::error::ApiError;
 use crate::metrics::Metrics;
@@ -10,6 +11,21 @@ use crate::response::PlanResponse;
 use gvla_core::{Context, Horizons};
 use gvla_hybrid::{HybridError, HybridOutput, RouteMode};
 use std::time::Instant;
+
+/// A rayon pool of one thread named `name`, for a decision to run in: the row decoder splits
+/// a step's rows over the calling pool (`row_step`), and from outside any pool that is the
+/// global one, whose threads then wake on the cores other decisions hold. Measured for the
+/// lanes: 668–689 req/s with the global pool against 932–978 on their own threads
+/// (BENCHMARKS.md, "Batched serving with the prefill on rows"); for the unbatched workers,
+/// BENCHMARKS.md, session 27.
+pub(crate) fn one_thread_pool(
+    name: &'static str,
+) -> Result<rayon::ThreadPool, rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .thread_name(move |_| name.into())
+        .build()
+}
 
 /// What a request ends as: its mode (for metrics; "-" when it never parsed) and the answer.
 pub(crate) type Outcome = (&'static str, Result<PlanResponse, ApiError>);
