@@ -105,10 +105,21 @@ impl Row {
     fn new(
         net: &MicroVlaNet,
         tok: &Tokenizer,
-        kv: RowKv,
+        mut kv: RowKv,
         instr: u32,
         opts: &DecodeOptions,
     ) -> Self {
+        // The longest continuation: the instruction, the thought up to its cap and its
+        // end, the action positions, the end of the answer.
+        let cfg = net.config();
+        let thought = if instr == SLOW {
+            opts.max_reasoning_tokens + 1
+        } else {
+            0
+        };
+        let room =
+            (1 + thought + cfg.action_positions + 1).min(cfg.max_seq.saturating_sub(kv.len()));
+        kv.reserve(cfg.d_model, room);
         Self {
             kv,
             hidden: None,

@@ -6,7 +6,9 @@
 //! at the `full` preset's head width of 24, ran 4 floats wide; with the scores' dot products
 //! it was most of a served slow decision (`perf annotate`, BENCHMARKS.md, session 19). Here
 //! the output stays in registers, up to eight vectors of it (several heads) per pass over
-//! the keys, so each key's values are loaded once per pass. The scores come eight keys at a
+//! the keys, so each key's values are loaded once per pass (where the unit has AVX-512, up
+//! to twelve 16-float registers, `wide.rs`: the full preset's 96 columns in one pass). The
+//! scores come eight keys at a
 //! time (sixteen, one AVX-512 register, where the unit has it), one key per lane, from the
 //! cache's key blocks (`row_kv`), and the softmax's `exp` is `ops::expf` over the whole row
 //! of scores, vectorised: key by key, the dots' sums across lanes and one libm call per score
@@ -100,6 +102,13 @@ pub(super) fn attend_in<L: Lanes>(
         return;
     }
     let (p, tp) = probabilities(l, q, kv, nh, scale, scratch);
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v4) = l.v4() {
+        if d.is_multiple_of(2 * W) && dh.is_multiple_of(W) {
+            wide::weighted_values(v4, p, kv.values, (d, dh), (t, tp), out);
+            return;
+        }
+    }
     if !dh.is_multiple_of(W) {
         weighted_values_scalar(p, kv.values, d, dh, (t, tp), out);
         return;
@@ -132,7 +141,8 @@ pub(super) fn attend_in<L: Lanes>(
 
 /// Each head's softmax probabilities over the `t` cached keys, `[nh][tp]` with `tp` the
 /// keys in whole blocks (entries from `t` on are not probabilities), and `tp`; in
-/// `scratch`, which grows to `2·nh·tp` (the scores, then the probabilities) and is
+/// `scratch`, which grows to `2·nh·tp + nh` (the scores, the probabilities, the heads'
+/// sums) and is
 /// otherwise reused as it is: every score is written before it is read, and nothing reads
 /// the probabilities' entries from `t` on.
 #[inline(always)]
@@ -147,10 +157,11 @@ fn probabilities<'s, L: Lanes>(
     let (d, t) = (q.len(), kv.t);
     let dh = d / nh;
     let tp = t.div_ceil(KEY_BLOCK) * KEY_BLOCK;
-    if scratch.len() < 2 * nh * tp {
-        scratch.resize(2 * nh * tp, 0.0);
+    if scratch.len() < 2 * nh * tp + nh {
+        scratch.resize(2 * nh * tp + nh, 0.0);
     }
-    let (s, p) = scratch[..2 * nh * tp].split_at_mut(nh * tp);
+    let (s, rest) = scratch[..2 * nh * tp + nh].split_at_mut(nh * tp);
+    let (p, sums) = rest.split_at_mut(nh * tp);
     #[cfg(target_arch = "x86_64")]
     let v4 = l.v4();
     // Heads outside, blocks inside: a head's broadcast query stays in registers.
@@ -173,16 +184,22 @@ fn probabilities<'s, L: Lanes>(
             }
         }
     }
-    for (sh, ph) in s.chunks_exact(tp).zip(p.chunks_exact_mut(tp)) {
+    for (sh, ph) in s.chunks_exact_mut(tp).zip(p.chunks_exact_mut(tp)) {
         let m = max_of(l, &sh[..t]);
         #[cfg(target_arch = "x86_64")]
         if let Some(v4) = l.v4() {
-            exp_shifted_v4(v4, &sh[..t], m, &mut ph[..t]);
+            // The last block's padding scores set to the max (e^0, never a special case),
+            // so the whole blocks take the vector exp: the scalar tail of up to seven
+            // scores per head was some 2 % of a slow decision (`perf annotate`,
+            // BENCHMARKS.md, session 28). Entries from `t` on are never read.
+            sh[t..].fill(m);
+            exp_shifted_v4(v4, sh, m, ph);
             continue;
         }
         exp_shifted(&sh[..t], m, &mut ph[..t]);
     }
-    for (h, sum) in sums_in_key_order(p, nh, tp, t).into_iter().enumerate() {
+    sums_in_key_order(p, tp, t, sums);
+    for (h, &sum) in sums.iter().enumerate() {
         let inv = 1.0 / sum;
         for pj in &mut p[h * tp..h * tp + t] {
             *pj *= inv;
@@ -231,20 +248,19 @@ fn max_of<L: Lanes>(l: L, x: &[f32]) -> f32 {
         .fold(f32::NEG_INFINITY, f32::max)
 }
 
-/// Each head's sum of its `t` probabilities, `0 + p₀ + p₁ + …` in key order (the scalar
-/// loop's), four heads' chains at a time so they overlap.
+/// Each head's sum of its `t` probabilities into `sums [nh]`, `0 + p₀ + p₁ + …` in key
+/// order (the scalar loop's), four heads' chains at a time so they overlap.
 #[inline(always)]
-fn sums_in_key_order(p: &[f32], nh: usize, tp: usize, t: usize) -> Vec<f32> {
-    let mut sums = Vec::with_capacity(nh);
+fn sums_in_key_order(p: &[f32], tp: usize, t: usize, sums: &mut [f32]) {
+    let nh = sums.len();
     let mut h = 0;
     while h + 4 <= nh {
-        sums.extend(four_head_sums(&p[h * tp..], tp, t));
+        sums[h..h + 4].copy_from_slice(&four_head_sums(&p[h * tp..], tp, t));
         h += 4;
     }
-    for h in h..nh {
-        sums.push(p[h * tp..h * tp + t].iter().fold(0f32, |s, &x| s + x));
+    for (h, s) in sums.iter_mut().enumerate().skip(h) {
+        *s = p[h * tp..h * tp + t].iter().fold(0f32, |s, &x| s + x);
     }
-    sums
 }
 
 /// The sums of [`sums_in_key_order`] for the four heads from the start of `p`. Each head's
@@ -332,44 +348,8 @@ fn weighted_values_scalar(
     }
 }
 
-/// The scores in AVX-512's 16-float registers (`pulp`'s safe intrinsics; the caller runs
-/// inside the kernels' AVX-512 dispatch, so every operation inlines).
 #[cfg(target_arch = "x86_64")]
-mod wide {
-    use super::{KEY_BLOCK, W};
-    use core::arch::x86_64::__m512;
-    use pulp::x86::V4;
-
-    /// [`super::block_scores`] of a whole block, its sixteen keys one per lane, times
-    /// `scale`, into `out [16]`: every lane the same multiplies and adds in the same order,
-    /// so the same bits as the two halves in 8-lane vectors.
-    #[inline(always)]
-    pub(super) fn block_scores(
-        v: V4,
-        qh: &[f32],
-        kh: &[[f32; KEY_BLOCK]],
-        scale: f32,
-        out: &mut [f32],
-    ) {
-        let f = v.avx512f;
-        let whole = qh.len() / W * W;
-        let k = |i: usize| pulp::cast::<[f32; KEY_BLOCK], __m512>(kh[i]);
-        let term = |i: usize| f._mm512_mul_ps(f._mm512_set1_ps(qh[i]), k(i));
-        let mut s = f._mm512_setzero_ps();
-        for ln in 0..W {
-            let mut a = f._mm512_setzero_ps();
-            for i in (ln..whole).step_by(W) {
-                a = f._mm512_add_ps(a, term(i));
-            }
-            s = if ln == 0 { a } else { f._mm512_add_ps(s, a) };
-        }
-        for i in whole..qh.len() {
-            s = f._mm512_add_ps(s, term(i));
-        }
-        let scores: [f32; KEY_BLOCK] = pulp::cast(f._mm512_mul_ps(s, f._mm512_set1_ps(scale)));
-        out.copy_from_slice(&scores);
-    }
-}
+mod wide;
 
 #[cfg(test)]
 mod tests {
@@ -443,11 +423,20 @@ mod tests {
 
         fn run<L: Lanes>(self, l: L) {
             // (d, heads): the full preset (dh 24), width 128 (dh 32), a head wider than eight
-            // vectors (dh 80), one head of 8, and head widths that are not whole vectors.
+            // vectors (dh 80), thirteen AVX-512 registers each spanning two heads (two
+            // passes), one head of 8, and head widths that are not whole vectors.
             // One scratch for every call, starting as NaN: what earlier calls left in it
             // (other widths, longer rows) must not reach an output.
             let scratch = &mut vec![f32::NAN; 4096];
-            for (d, nh) in [(96, 4), (128, 4), (160, 2), (8, 1), (36, 3), (10, 2)] {
+            for (d, nh) in [
+                (96, 4),
+                (128, 4),
+                (160, 2),
+                (208, 26),
+                (8, 1),
+                (36, 3),
+                (10, 2),
+            ] {
                 for t in [1, 2, 7, 33, 130] {
                     let val = |i: usize, m: usize| ((i * m) % 23) as f32 * 0.19 - 2.1;
                     let q: Vec<f32> = (0..d).map(|i| val(i, 7)).collect();

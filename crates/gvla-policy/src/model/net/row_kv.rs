@@ -40,6 +40,14 @@ impl LayerKv {
         self.values.extend_from_slice(v);
     }
 
+    /// Room for `n` more positions (`d` wide), so appending them reallocates nothing.
+    fn reserve(&mut self, d: usize, n: usize) {
+        let p = self.values.len().checked_div(d).unwrap_or(0);
+        self.values.reserve(n * d);
+        let blocks = (p + n).div_ceil(KEY_BLOCK) * d * KEY_BLOCK;
+        self.keys.reserve(blocks.saturating_sub(self.keys.len()));
+    }
+
     /// The first `t` positions (all of them at most).
     pub(super) fn prefix(&self, d: usize, t: usize) -> Cached<'_> {
         let t = t.min(self.values.len().checked_div(d).unwrap_or(0));
@@ -109,6 +117,16 @@ impl RowKv {
         self.layers
             .get(li)
             .map_or(Cached::default(), |l| l.prefix(d, t))
+    }
+
+    /// Room for `n` more positions in every layer (`d` the model width): a decoder that
+    /// knows its longest continuation reserves it once, instead of the caches doubling as
+    /// they grow (a slow decision's chains start from clones with no room at all; their
+    /// growth was some 2 % of a slow decision, `perf`, BENCHMARKS.md, session 28).
+    pub fn reserve(&mut self, d: usize, n: usize) {
+        for l in &mut self.layers {
+            l.reserve(d, n);
+        }
     }
 
     /// Counts the `n` positions every layer has just appended.

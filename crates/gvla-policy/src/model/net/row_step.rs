@@ -276,6 +276,7 @@ impl RowWeights {
             y,
             f,
             attention,
+            xt,
         } = sc;
         for (buf, len) in [
             (&mut *a, n * d),
@@ -286,7 +287,7 @@ impl RowWeights {
             buf.resize(len, 0.0);
         }
         self.norm(l, h, &blk.ln1, a);
-        rows_times(l, a, d, &blk.qkv, 3 * d, qkv);
+        rows_times(l, a, d, &blk.qkv, 3 * d, qkv, xt);
         for (i, row) in rows.iter_mut().enumerate() {
             let new = &qkv[i * per_row * 3 * d..(i + 1) * per_row * 3 * d];
             for r in new.chunks(3 * d) {
@@ -300,10 +301,10 @@ impl RowWeights {
                 attend_in(l, &r[..d], seen, self.heads, scale, o, attention);
             }
         }
-        rows_times(l, y, d, &blk.proj, d, a);
+        rows_times(l, y, d, &blk.proj, d, a, xt);
         add(h, a);
         self.norm(l, h, &blk.ln2, a);
-        rows_times(l, a, d, &blk.fc, self.hidden, f);
+        rows_times(l, a, d, &blk.fc, self.hidden, f, xt);
         // One loop per GELU, not a function pointer: the call inlines and the libm-free
         // one vectorises (an indirect call per element was a fifth of a served decision).
         // (`for` loops, not `for_each`: the loop body stays inside the kernel's SIMD
@@ -317,7 +318,7 @@ impl RowWeights {
                 *v = gelu_value(*v);
             }
         }
-        rows_times(l, f, self.hidden, &blk.fc_proj, d, a);
+        rows_times(l, f, self.hidden, &blk.fc_proj, d, a, xt);
         add(h, a);
     }
 }
@@ -332,6 +333,8 @@ struct Scratch {
     y: Vec<f32>,
     f: Vec<f32>,
     attention: Vec<f32>,
+    /// The products' transposed rows (`ops::rows_times`).
+    xt: Vec<f32>,
 }
 
 /// `h += a`, element by element (inlined into the kernel).
@@ -360,7 +363,15 @@ impl LanesFn for Product<'_> {
 
     #[inline(always)]
     fn run<L: Lanes>(self, l: L) {
-        rows_times(l, self.x, self.k, self.wt, self.n, self.out);
+        rows_times(
+            l,
+            self.x,
+            self.k,
+            self.wt,
+            self.n,
+            self.out,
+            &mut Vec::new(),
+        );
     }
 }
 

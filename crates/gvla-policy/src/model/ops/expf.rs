@@ -100,7 +100,7 @@ pub(crate) fn expf(x: f32) -> f32 {
 }
 
 /// `out[j] = e^(x[j] − m)` ([`expf`]) for every `j`: one branch-free pass of [`exp_main`]
-/// (it vectorises), then, only if some argument left the main range, the pass of [`expf`].
+/// (it vectorises), then [`expf`] of the arguments that left the main range.
 #[inline(always)]
 pub(crate) fn exp_shifted(x: &[f32], m: f32, out: &mut [f32]) {
     for (o, &v) in out.iter_mut().zip(x) {
@@ -109,12 +109,15 @@ pub(crate) fn exp_shifted(x: &[f32], m: f32, out: &mut [f32]) {
     special_cases(x, m, out);
 }
 
-/// The pass after [`exp_main`]'s: only if some `x[j] − m` left the main range, [`expf`] of
-/// every element (one home for both slice passes).
+/// The pass after [`exp_main`]'s: [`expf`] of each `x[j] − m` that left the main range,
+/// the others already [`expf`]'s bits (one home for both slice passes). Element by element:
+/// the attention's rows often hold a few scores far below their max, and recomputing a whole
+/// row in scalar code whenever one did was some 3 % of a slow decision (`perf`,
+/// BENCHMARKS.md, session 28).
 #[inline(always)]
 fn special_cases(x: &[f32], m: f32, out: &mut [f32]) {
-    if x.iter().any(|&a| !in_main_range(a - m)) {
-        for (o, &a) in out.iter_mut().zip(x) {
+    for (o, &a) in out.iter_mut().zip(x) {
+        if !in_main_range(a - m) {
             *o = expf(a - m);
         }
     }
@@ -129,19 +132,28 @@ fn special_cases(x: &[f32], m: f32, out: &mut [f32]) {
 pub(crate) fn exp_shifted_v4(v: pulp::x86::V4, x: &[f32], m: f32, out: &mut [f32]) {
     let (xs, x_rest) = x.as_chunks::<8>();
     let (os, o_rest) = out.as_chunks_mut::<8>();
+    // The range check in the same registers: a scalar scan of every argument after the
+    // vector pass was most of this function's time (`perf annotate`, BENCHMARKS.md,
+    // session 28).
+    let mut main = true;
     for (o, c) in os.iter_mut().zip(xs) {
-        *o = wide::exp_main8(v, c.map(|a| a - m));
+        let a = c.map(|a| a - m);
+        main &= wide::all_in_main_range8(v, a);
+        *o = wide::exp_main8(v, a);
     }
     for (o, &a) in o_rest.iter_mut().zip(x_rest) {
+        main &= in_main_range(a - m);
         *o = exp_main(a - m);
     }
-    special_cases(x, m, out);
+    if !main {
+        special_cases(x, m, out);
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
 mod wide {
     use super::{C0, C1, C2, INV_LN2_N, SHIFT, TABLE};
-    use core::arch::x86_64::{__m256, __m512i};
+    use core::arch::x86_64::{__m256, __m256i, __m512i};
     use pulp::x86::V4;
 
     /// The table as four vectors of eight entries.
@@ -150,6 +162,17 @@ mod wide {
         let mut t = [0u64; 8];
         t.copy_from_slice(&TABLE[i * 8..i * 8 + 8]);
         pulp::cast(t)
+    }
+
+    /// Whether every lane of `x` is in [`super::in_main_range`] (the same test on the bits:
+    /// the exponent and the mantissa's top three bits, below `0x42b`).
+    #[inline(always)]
+    pub(super) fn all_in_main_range8(v: V4, x: [f32; 8]) -> bool {
+        let (a, a2) = (v.avx, v.avx2);
+        let bits = pulp::cast::<[f32; 8], __m256i>(x);
+        let top = a2._mm256_and_si256(a2._mm256_srli_epi32::<20>(bits), a._mm256_set1_epi32(0x7ff));
+        let ok = a2._mm256_cmpgt_epi32(a._mm256_set1_epi32(0x42b), top);
+        a2._mm256_movemask_epi8(ok) == -1
     }
 
     /// [`super::exp_main`] of eight lanes.
@@ -250,7 +273,10 @@ mod tests {
     fn the_slice_passes_are_expf_of_each_element() {
         let x: Vec<f32> = (0..1003).map(|i| (i as f32 - 700.0) * 0.17).collect();
         let sweep: Vec<f32> = sweep().collect();
+        // Every argument in the main range (the vector pass alone).
+        let inside: Vec<f32> = (0..37).map(|i| i as f32 * 0.3 - 5.0).collect();
         for (x, m) in [
+            (&inside, 1.0f32),
             (&x, 0.0f32),
             (&x, 3.5),
             (&x, -20.0),

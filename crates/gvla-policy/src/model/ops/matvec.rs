@@ -21,7 +21,10 @@ const W: usize = 8;
 const ROWS: usize = 6;
 
 /// `out [R, N] = x [R, K] · wt [K, N]`, each output one FMA chain over `k` in order, in the
-/// vectors of `l` (the caller runs inside a `lanes::dispatch` kernel).
+/// vectors of `l` (the caller runs inside a `lanes::dispatch` kernel). `xt` holds a block's
+/// transposed rows; the caller keeps it across calls (a fresh zero-filled one per block
+/// was some 3 % of a slow decision, `perf`, BENCHMARKS.md, session 28). Its contents are
+/// not read.
 #[inline(always)]
 pub(crate) fn rows_times<L: Lanes>(
     l: L,
@@ -30,6 +33,7 @@ pub(crate) fn rows_times<L: Lanes>(
     wt: &[f32],
     n: usize,
     out: &mut [f32],
+    xt: &mut Vec<f32>,
 ) {
     let rows = x.len().checked_div(k).unwrap_or(0);
     // As few blocks as `ROWS` allows, their sizes within one of each other (7 rows as 4 + 3,
@@ -51,12 +55,12 @@ pub(crate) fn rows_times<L: Lanes>(
         // × 32 columns) and spilled them to the stack inside the inner loop (`perf annotate`
         // of the served decision, BENCHMARKS.md, session 19), as did a first 4 × 3 here.
         match nr {
-            6 => block::<L, 6, 2, 4>(l, xb, k, wt, n, ob),
-            5 => block::<L, 5, 2, 4>(l, xb, k, wt, n, ob),
-            4 => block::<L, 4, 2, 6>(l, xb, k, wt, n, ob),
-            3 => block::<L, 3, 3, 8>(l, xb, k, wt, n, ob),
-            2 => block::<L, 2, 4, 10>(l, xb, k, wt, n, ob),
-            _ => block::<L, 1, 10, 12>(l, xb, k, wt, n, ob),
+            6 => block::<L, 6, 2, 4>(l, xb, k, wt, n, ob, xt),
+            5 => block::<L, 5, 2, 4>(l, xb, k, wt, n, ob, xt),
+            4 => block::<L, 4, 2, 6>(l, xb, k, wt, n, ob, xt),
+            3 => block::<L, 3, 3, 8>(l, xb, k, wt, n, ob, xt),
+            2 => block::<L, 2, 4, 10>(l, xb, k, wt, n, ob, xt),
+            _ => block::<L, 1, 10, 12>(l, xb, k, wt, n, ob, xt),
         }
         r0 += nr;
     }
@@ -75,13 +79,18 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
     wt: &[f32],
     n: usize,
     out: &mut [f32],
+    xt: &mut Vec<f32>,
 ) {
     // The block's rows transposed (`[k][R]`): the inner loops walk the weight rows and
     // these together, with no index to check. Filled row by row (contiguous reads, no index
     // checks in the inner loop): gathered column by column, with an index check per
     // element, the transposition was 3.7 % of a served decision (`perf`, BENCHMARKS.md,
     // session 21).
-    let mut xt = vec![[0f32; R]; k];
+    // Every element is written: the block has exactly `R` rows.
+    if xt.len() < k * R {
+        xt.resize(k * R, 0.0);
+    }
+    let (xt, _) = xt[..k * R].as_chunks_mut::<R>();
     for (r, row) in x.chunks_exact(k).take(R).enumerate() {
         for (t, &v) in xt.iter_mut().zip(row) {
             t[r] = v;
@@ -94,29 +103,29 @@ fn block<L: Lanes, const R: usize, const C: usize, const CW: usize>(
     // `qkv`, all 96 of the output products), waiting on the FMA's latency at every step.
     #[cfg(target_arch = "x86_64")]
     if let Some(v4) = l.v4() {
-        j0 = wide::columns::<R, CW>(v4, &xt, wt, n, out, j0);
+        j0 = wide::columns::<R, CW>(v4, xt, wt, n, out, j0);
         if CW > 8 {
-            j0 = wide::columns::<R, 8>(v4, &xt, wt, n, out, j0);
+            j0 = wide::columns::<R, 8>(v4, xt, wt, n, out, j0);
         }
         if CW > 6 {
-            j0 = wide::columns::<R, 6>(v4, &xt, wt, n, out, j0);
+            j0 = wide::columns::<R, 6>(v4, xt, wt, n, out, j0);
         }
         if CW > 4 {
-            j0 = wide::columns::<R, 4>(v4, &xt, wt, n, out, j0);
+            j0 = wide::columns::<R, 4>(v4, xt, wt, n, out, j0);
         }
         if CW > 2 {
-            j0 = wide::columns::<R, 2>(v4, &xt, wt, n, out, j0);
+            j0 = wide::columns::<R, 2>(v4, xt, wt, n, out, j0);
         }
-        j0 = wide::columns::<R, 1>(v4, &xt, wt, n, out, j0);
+        j0 = wide::columns::<R, 1>(v4, xt, wt, n, out, j0);
     }
-    j0 = columns::<L, R, C>(l, &xt, wt, n, out, j0);
+    j0 = columns::<L, R, C>(l, xt, wt, n, out, j0);
     if C > 4 {
-        j0 = columns::<L, R, 4>(l, &xt, wt, n, out, j0);
+        j0 = columns::<L, R, 4>(l, xt, wt, n, out, j0);
     }
     if C > 2 {
-        j0 = columns::<L, R, 2>(l, &xt, wt, n, out, j0);
+        j0 = columns::<L, R, 2>(l, xt, wt, n, out, j0);
     }
-    let j0 = columns::<L, R, 1>(l, &xt, wt, n, out, j0);
+    let j0 = columns::<L, R, 1>(l, xt, wt, n, out, j0);
     for j in j0..n {
         for (r, o) in out.chunks_mut(n).take(R).enumerate() {
             let mut a = 0f32;
@@ -239,7 +248,7 @@ mod tests {
                         .map(|i| ((i * 5) % 11) as f32 * 0.21 - 1.1)
                         .collect();
                     let mut out = vec![f32::NAN; rows * n];
-                    rows_times(l, &x, k, &wt, n, &mut out);
+                    rows_times(l, &x, k, &wt, n, &mut out, &mut Vec::new());
                     for r in 0..rows {
                         for j in 0..n {
                             let want =
