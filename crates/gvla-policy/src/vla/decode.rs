@@ -112,13 +112,15 @@ impl Row {
         // The longest continuation: the instruction, the thought up to its cap and its
         // end, the action positions, the end of the answer.
         let cfg = net.config();
+        // Saturating: the cap is a user's number (`--max-reasoning-tokens`).
         let thought = if instr == SLOW {
-            opts.max_reasoning_tokens + 1
+            opts.max_reasoning_tokens.saturating_add(1)
         } else {
             0
         };
-        let room =
-            (1 + thought + cfg.action_positions + 1).min(cfg.max_seq.saturating_sub(kv.len()));
+        let room = thought
+            .saturating_add(cfg.action_positions + 2)
+            .min(cfg.max_seq.saturating_sub(kv.len()));
         kv.reserve(cfg.d_model, room);
         Self {
             kv,
