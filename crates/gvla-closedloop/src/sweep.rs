@@ -52,6 +52,9 @@ impl Router for AtThreshold {
     fn score(&self, x: &[f32]) -> Result<f64, GovernorError> {
         self.inner.score(x)
     }
+    fn score_each(&self, xs: &[&[f32]]) -> Vec<Result<f64, GovernorError>> {
+        self.inner.score_each(xs)
+    }
     fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
         self.inner.score_batch(xs)
     }

@@ -223,6 +223,31 @@ impl Governor {
         Ok(mean_probability(&p[..self.nets.len()]))
     }
 
+    /// [`Governor::score`] of each embedding, bit for bit, the networks' weights read once
+    /// for two embeddings at a time ([`FlatMlp::logits_each`]): how the online batch
+    /// scores the decisions it admits together. An embedding of the wrong length gets its
+    /// own error; the others are scored.
+    pub fn score_each(&self, embeddings: &[&[f32]]) -> Vec<Result<f32, GovernorError>> {
+        let mut p = vec![[0.0f32; MAX_MEMBERS]; embeddings.len()];
+        let mut out: Vec<Result<f32, GovernorError>> = embeddings.iter().map(|_| Ok(0.0)).collect();
+        for (m, net) in self.nets.iter().enumerate() {
+            let z = net.flat.logits_each(embeddings);
+            for ((slot, pi), z) in out.iter_mut().zip(&mut p).zip(z) {
+                match z {
+                    Ok(z) => pi[m] = sigmoid(z),
+                    Err(e) if slot.is_ok() => *slot = Err(e),
+                    Err(_) => {}
+                }
+            }
+        }
+        for (slot, pi) in out.iter_mut().zip(&p) {
+            if slot.is_ok() {
+                *slot = Ok(mean_probability(&pi[..self.nets.len()]));
+            }
+        }
+        out
+    }
+
     /// Whether a decision goes to the slow policy: r_φ > α.
     pub fn route(&self, embedding: &[f32]) -> Result<bool, GovernorError> {
         Ok(self.score(embedding)? > self.threshold())
@@ -377,6 +402,10 @@ impl Router for Governor {
     fn score(&self, x: &[f32]) -> Result<f64, GovernorError> {
         Governor::score(self, x).map(f64::from)
     }
+    fn score_each(&self, xs: &[&[f32]]) -> Vec<Result<f64, GovernorError>> {
+        let s = Governor::score_each(self, xs);
+        s.into_iter().map(|r| r.map(f64::from)).collect()
+    }
     fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError> {
         let s = Governor::score_batch(self, xs)?;
         Ok(s.into_iter().map(f64::from).collect())
@@ -466,6 +495,33 @@ mod tests {
         for (b, e) in three.score_batch(&x).unwrap().iter().zip(&x) {
             assert!((b - three.score(e).unwrap()).abs() < 1e-6);
         }
+    }
+
+    /// A group scored together gets each decision's own score bit for bit, through the
+    /// governor and through the `Router` interface; a wrong length is that input's error.
+    #[test]
+    fn decisions_scored_together_get_their_own_scores() {
+        let (g, test) = small(3);
+        let short = [0.5f32; 5];
+        let mut x: Vec<&[f32]> = test.iter().map(|r| r.embedding.as_slice()).collect();
+        x.insert(3, &short);
+        let each = g.score_each(&x);
+        let routed = Router::score_each(&g, &x);
+        assert_eq!((each.len(), routed.len()), (x.len(), x.len()));
+        for (i, e) in x.iter().enumerate() {
+            match g.score(e) {
+                Ok(want) => {
+                    assert_eq!(each[i].as_ref().unwrap().to_bits(), want.to_bits(), "{i}");
+                    assert_eq!(*routed[i].as_ref().unwrap(), f64::from(want), "{i}");
+                }
+                Err(_) => {
+                    let err = each[i].as_ref().unwrap_err().to_string();
+                    assert!(err.contains('5') && err.contains('6'), "{err}");
+                    assert!(routed[i].is_err());
+                }
+            }
+        }
+        assert!(each[3].is_err(), "the short input");
     }
 
     #[test]

@@ -120,6 +120,12 @@ pub trait Router: Send + Sync + std::fmt::Debug {
     fn dim(&self) -> usize;
     /// The score of one input (the per-decision cost online).
     fn score(&self, x: &[f32]) -> Result<f64, GovernorError>;
+    /// [`Router::score`] of each input, bit for bit (the online batch scores the decisions
+    /// it admits together, and a decision must route as it does alone); a router may share
+    /// its weight reads across them. One result per input.
+    fn score_each(&self, xs: &[&[f32]]) -> Vec<Result<f64, GovernorError>> {
+        xs.iter().map(|x| self.score(x)).collect()
+    }
     /// Scores of many inputs (batched; equal to [`Router::score`] up to rounding).
     fn score_batch(&self, xs: &[&[f32]]) -> Result<Vec<f64>, GovernorError>;
     /// The α in use and how it was obtained.

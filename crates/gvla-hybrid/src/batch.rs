@@ -103,9 +103,10 @@ impl<'a> HybridBatch<'a> {
         decisions.min(by_rows.max(floor))
     }
 
-    /// Prefills `reqs` (each on its own: see `gvla_policy`'s `MicroBatch`), scores and
-    /// routes them and starts their decodes. Returns the decisions that are answered
-    /// already (refused modes, model errors).
+    /// Prefills `reqs` (each on its own: see `gvla_policy`'s `MicroBatch`), scores them
+    /// together (`Router::score_each`: each score the bits it gets alone, the router's
+    /// weights read once for several), routes them and starts their decodes. Returns the
+    /// decisions that are answered already (refused modes, model errors).
     pub fn admit(&mut self, reqs: &[BatchRequest<'_>]) -> Answers {
         let mut answers = Vec::new();
         let t0 = Instant::now();
@@ -121,8 +122,14 @@ impl<'a> HybridBatch<'a> {
                 return answers;
             }
         };
-        for (r, p) in reqs.iter().zip(parked) {
-            match self.route(r, p, t0) {
+        let t = Instant::now();
+        let embeddings: Vec<&[f32]> = parked.iter().map(|p| p.embedding.as_slice()).collect();
+        let scores = self.hybrid.router().score_each(&embeddings);
+        // Each decision waited for the whole group's scores, as for the group's prefill
+        // (`Parked::prefill_ms`).
+        let governor_ms = ms(t.elapsed());
+        for ((r, p), score) in reqs.iter().zip(parked).zip(scores) {
+            match self.route(r, p, (score, governor_ms), t0) {
                 Err(e) => answers.push((r.key, Err(e))),
                 // A slow path refused at its start (deadline) may be complete already.
                 Ok(()) => answers.extend(self.advance(r.key).map(|a| (r.key, a))),
@@ -131,16 +138,16 @@ impl<'a> HybridBatch<'a> {
         answers
     }
 
+    /// Routes an admitted decision on its score (and the group's scoring time) and starts
+    /// its decodes.
     fn route(
         &mut self,
         r: &BatchRequest<'_>,
         p: gvla_policy::Parked,
+        (scored, governor_ms): (Result<f64, gvla_governor::GovernorError>, f64),
         t0: Instant,
     ) -> Result<(), HybridError> {
         let h = self.hybrid;
-        let t = Instant::now();
-        let scored = h.router().score(&p.embedding);
-        let governor_ms = ms(t.elapsed());
         let tier = scored.map_err(HybridError::from).and_then(|score| {
             h.tier_of(r.mode, score, h.router().threshold())
                 .map(|tier| (score, tier))

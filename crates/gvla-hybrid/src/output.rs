@@ -116,7 +116,8 @@ pub struct Fallback {
 pub struct HybridTimings {
     /// Prefill of the shared context + l_b by the base policy.
     pub prefill_ms: f64,
-    /// The governor's score on the terminal embedding.
+    /// The governor's score on the terminal embedding (in a continuous batch, the scoring
+    /// of the decision's admission group, which it waited for, as for the group's prefill).
     pub governor_ms: f64,
     /// Decoding the fast plan from the prefill.
     pub decode_fast_ms: Option<f64>,

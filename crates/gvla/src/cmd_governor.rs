@@ -151,6 +151,14 @@ pub struct BenchArgs {
     /// Time a trained governor instead of an untrained one of the given shape.
     #[arg(long)]
     pub governor: Option<PathBuf>,
+    /// Decisions scored together by `score_each`, as the online batch admits them
+    /// (1..=4096).
+    #[arg(long, default_value_t = 16, value_parser = crate::bounds::size(1, 4096))]
+    pub group: usize,
+    /// KiB written over before each timed call (0: none), so the weights come from where a
+    /// served decision finds them after the VLA's own work (0..=1048576).
+    #[arg(long, default_value_t = 0, value_parser = crate::bounds::size(0, 1 << 20))]
+    pub evict_kb: usize,
 }
 
 #[derive(clap::Args, Debug, Clone)]
@@ -336,12 +344,20 @@ fn calibrate(a: CalibrateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn median_us(mut f: impl FnMut() -> anyhow::Result<()>, iters: usize) -> anyhow::Result<f64> {
+/// The median of `iters` timed calls of `f` (after a tenth as many untimed ones), each
+/// after an untimed `before()`.
+fn median_us(
+    mut before: impl FnMut(),
+    f: &mut dyn FnMut() -> anyhow::Result<()>,
+    iters: usize,
+) -> anyhow::Result<f64> {
     for _ in 0..iters / 10 + 1 {
+        before();
         f()?; // warm-up
     }
     let mut t = Vec::with_capacity(iters);
     for _ in 0..iters {
+        before();
         let s = Instant::now();
         f()?;
         t.push(s.elapsed().as_secs_f64() * 1e6);
@@ -355,33 +371,58 @@ fn bench(a: BenchArgs) -> anyhow::Result<()> {
         None => untrained_governor(a.d, a.hidden, 0)?,
     };
     let (d, h) = (g.dim(), g.meta().hidden);
-    let x: Vec<f32> = (0..d)
-        .map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0)
+    let xs: Vec<Vec<f32>> = (0..a.group)
+        .map(|k| {
+            (0..d)
+                .map(|i| (((i + 31 * k) * 7919) % 1000) as f32 / 500.0 - 1.0)
+                .collect()
+        })
         .collect();
-    let mut sink = 0.0f32;
-    let plain = median_us(
-        || {
-            sink += g.score(&x)?;
-            Ok(())
-        },
-        a.iters,
-    )?;
-    let candle = median_us(
-        || {
-            sink += g.score_batch(&[x.as_slice()])?[0];
-            Ok(())
-        },
-        a.iters,
-    )?;
+    let refs: Vec<&[f32]> = xs.iter().map(Vec::as_slice).collect();
+    let x = *refs.first().context("no embeddings")?;
+    let mut junk = vec![0u8; a.evict_kb * 1024];
+    let mut pass = 0u8;
+    let mut evict = || {
+        pass = pass.wrapping_add(1);
+        junk.fill(pass);
+        std::hint::black_box(&junk);
+    };
+    // The scores' sum, so that no call is optimised away.
+    let sink = std::cell::Cell::new(0.0f32);
+    let add = |s: f32| -> anyhow::Result<()> {
+        sink.set(sink.get() + s);
+        Ok(())
+    };
+    // Each timed call: one decision; the group one at a time; the group together; candle.
+    let calls: [&mut dyn FnMut() -> anyhow::Result<()>; 4] = [
+        &mut || add(g.score(x)?),
+        &mut || refs.iter().try_for_each(|x| add(g.score(x)?)),
+        &mut || g.score_each(&refs).into_iter().try_for_each(|s| add(s?)),
+        &mut || add(g.score_batch(&[x])?[0]),
+    ];
+    let mut t = [0.0f64; 4];
+    for (ti, f) in t.iter_mut().zip(calls) {
+        *ti = median_us(&mut evict, f, a.iters)?;
+    }
+    let [plain, one_by_one, together, candle] = t;
+    let (one_by_one, together) = (one_by_one / a.group as f64, together / a.group as f64);
     let share = plain / (a.decision_ms * 1e3) * 100.0;
     println!(
-        "governor d = {d}, h = {h}, {} network(s), {} iterations (checksum {sink:.3})",
+        "governor d = {d}, h = {h}, {} network(s), {} iterations, {} KiB evicted before each (checksum {:.3})",
         g.members(),
-        a.iters
+        a.iters,
+        a.evict_kb,
+        sink.get()
     );
     println!(
         "  plain f32 score():        median {plain:.1} µs  ({share:.5}% of a {:.0} ms decision)",
         a.decision_ms
+    );
+    let n = a.group;
+    println!("  {n} x score():             median {one_by_one:.2} µs per decision");
+    println!(
+        "  score_each({n}):           median {together:.2} µs per decision ({:.2}× one by one)",
+        one_by_one / together
     );
     println!(
         "  candle score_batch(1):    median {candle:.1} µs  (plain is {:.2}× faster)",

@@ -48,45 +48,106 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     s.iter().sum::<f32>() + tail
 }
 
+/// The eight partial sums of one block's sixteen outputs for one input: field `i` holds
+/// lane `i` of each output's [`dot`]. Named fields, not an array indexed in a loop: such an
+/// array went through memory (161 µs a network against 12 µs for the per-output loops,
+/// measured); after inlining, these stay in registers.
+#[derive(Clone, Copy)]
+struct Partials(
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+    [f32; BLOCK],
+);
+
+impl Partials {
+    #[inline(always)]
+    fn zero() -> Self {
+        let z = [0f32; BLOCK];
+        Self(z, z, z, z, z, z, z, z)
+    }
+
+    /// One whole eight of inputs `xc` on the block's weights for them, `wc [8][16]`.
+    /// Plain calls on constant indices, no closures: a closure is compiled apart from the
+    /// dispatched function, for the baseline's SSE2, and called (seen in the disassembly).
+    #[inline(always)]
+    fn add_eight(&mut self, wc: &[[f32; BLOCK]], xc: &[f32; LANES]) {
+        mac(&mut self.0, &wc[0], xc[0]);
+        mac(&mut self.1, &wc[1], xc[1]);
+        mac(&mut self.2, &wc[2], xc[2]);
+        mac(&mut self.3, &wc[3], xc[3]);
+        mac(&mut self.4, &wc[4], xc[4]);
+        mac(&mut self.5, &wc[5], xc[5]);
+        mac(&mut self.6, &wc[6], xc[6]);
+        mac(&mut self.7, &wc[7], xc[7]);
+    }
+
+    /// The block's outputs into `out [16]`: per lane `j` the partial sums added in lane
+    /// order (`Iterator::sum` starts at a value that adding a partial sum, never −0, leaves
+    /// as that partial sum), the tail term by term from `Iterator::sum`'s start on the
+    /// weights `tail_w` of the inputs `rest` past the last whole eight, the bias, the ReLU.
+    /// Whole arrays, lane by lane: written output by output over the eight sums, this went
+    /// through the stack one float at a time (`perf annotate`), some two fifths of a score.
+    #[inline(always)]
+    fn finish(self, tail_w: &[[f32; BLOCK]], rest: &[f32], b: &[f32], out: &mut [f32]) {
+        let mut t = self.0;
+        for a in [self.1, self.2, self.3, self.4, self.5, self.6, self.7] {
+            add_lanes(&mut t, &a);
+        }
+        let mut tail = [empty_sum(); BLOCK];
+        for (wk, &xk) in tail_w.iter().zip(rest) {
+            mac(&mut tail, wk, xk);
+        }
+        add_lanes(&mut t, &tail);
+        for ((o, &tj), &bj) in out.iter_mut().zip(&t).zip(b) {
+            *o = (tj + bj).max(0.0);
+        }
+    }
+}
+
+/// `t += a`, lane by lane.
+#[inline(always)]
+fn add_lanes(t: &mut [f32; BLOCK], a: &[f32; BLOCK]) {
+    for (tj, &aj) in t.iter_mut().zip(a) {
+        *tj += aj;
+    }
+}
+
 /// Outputs `16·jb .. 16·jb + 16` of `relu(x Wᵀ + b)` into `out [16]` from `blk`, the
 /// block's weights `[in][16]` (see [`blocked`]): lane `j` of every array is output
-/// `16·jb + j`, with the operations of [`dot`] on its weight row — eight partial sums over
-/// the whole eights in input order, added in lane order (`Iterator::sum` starts at a value
-/// that adding a partial sum, never −0, leaves as that partial sum), the tail term by term
-/// from `Iterator::sum`'s start, the bias, the ReLU. Plain loops over constant indices, no
-/// closures: a closure is compiled apart from the dispatched function, for the baseline's
-/// SSE2, and called (seen in the disassembly); the eight accumulators stay in registers.
+/// `16·jb + j`, with the operations of [`dot`] on its weight row ([`Partials`]).
 #[inline(always)]
 fn relu_block(x: &[f32], blk: &[f32], b: &[f32], out: &mut [f32]) {
     let (xs, rest) = x.as_chunks::<LANES>();
     let (ws, _) = blk.as_chunks::<BLOCK>();
-    // Eight named accumulators, not an array indexed in the loop: those went through
-    // memory (161 µs a network against 12 µs for the per-output loops, measured).
-    let z = [0f32; BLOCK];
-    let (mut a0, mut a1, mut a2, mut a3, mut a4, mut a5, mut a6, mut a7) = (z, z, z, z, z, z, z, z);
+    let mut p = Partials::zero();
     for (xc, wc) in xs.iter().zip(ws.chunks_exact(LANES)) {
-        mac(&mut a0, &wc[0], xc[0]);
-        mac(&mut a1, &wc[1], xc[1]);
-        mac(&mut a2, &wc[2], xc[2]);
-        mac(&mut a3, &wc[3], xc[3]);
-        mac(&mut a4, &wc[4], xc[4]);
-        mac(&mut a5, &wc[5], xc[5]);
-        mac(&mut a6, &wc[6], xc[6]);
-        mac(&mut a7, &wc[7], xc[7]);
+        p.add_eight(wc, xc);
     }
-    let acc = [a0, a1, a2, a3, a4, a5, a6, a7];
-    let tail_w = &ws[xs.len() * LANES..];
-    for j in 0..BLOCK {
-        let mut t = acc[0][j];
-        for a in &acc[1..] {
-            t += a[j];
-        }
-        let mut tail = empty_sum();
-        for (wk, &xk) in tail_w.iter().zip(rest) {
-            tail += wk[j] * xk;
-        }
-        out[j] = (t + tail + b[j]).max(0.0);
+    p.finish(&ws[xs.len() * LANES..], rest, b, out);
+}
+
+/// [`relu_block`] of two inputs of one length at once: each weight vector is read once for
+/// both (sixteen accumulators: AVX-512's registers hold them), each input's arithmetic the
+/// one it gets alone.
+#[inline(always)]
+fn relu_block_pair(x: [&[f32]; 2], blk: &[f32], b: &[f32], out: [&mut [f32]; 2]) {
+    let [x0, x1] = x;
+    let [o0, o1] = out;
+    let ((c0, r0), (c1, r1)) = (x0.as_chunks::<LANES>(), x1.as_chunks::<LANES>());
+    let (ws, _) = blk.as_chunks::<BLOCK>();
+    let (mut p0, mut p1) = (Partials::zero(), Partials::zero());
+    for ((a, b), wc) in c0.iter().zip(c1).zip(ws.chunks_exact(LANES)) {
+        p0.add_eight(wc, a);
+        p1.add_eight(wc, b);
     }
+    let tail_w = &ws[c0.len() * LANES..];
+    p0.finish(tail_w, r0, b, o0);
+    p1.finish(tail_w, r1, b, o1);
 }
 
 /// `a += w · x`, lane by lane (a multiply, then an add: no fused multiply-add).
@@ -119,6 +180,27 @@ fn relu_layer(x: &[f32], w: &[f32], blocks: &[f32], b: &[f32], out: &mut [f32]) 
     }
     for j in whole..b.len() {
         out[j] = (dot(&w[j * n_in..(j + 1) * n_in], x) + b[j]).max(0.0);
+    }
+}
+
+/// [`relu_layer`] of two inputs at once ([`relu_block_pair`] on the whole blocks).
+#[inline(always)]
+fn relu_layer_pair(x: [&[f32]; 2], w: &[f32], blocks: &[f32], b: &[f32], out: [&mut [f32]; 2]) {
+    let n_in = x[0].len();
+    let whole = blocks.len() / n_in.max(1);
+    let [o0, o1] = out;
+    let outs = o0.chunks_exact_mut(BLOCK).zip(o1.chunks_exact_mut(BLOCK));
+    for ((blk, (a, c)), bb) in blocks
+        .chunks_exact(n_in * BLOCK)
+        .zip(outs)
+        .zip(b.chunks_exact(BLOCK))
+    {
+        relu_block_pair(x, blk, bb, [a, c]);
+    }
+    for j in whole..b.len() {
+        let wj = &w[j * n_in..(j + 1) * n_in];
+        o0[j] = (dot(wj, x[0]) + b[j]).max(0.0);
+        o1[j] = (dot(wj, x[1]) + b[j]).max(0.0);
     }
 }
 
@@ -206,6 +288,42 @@ impl FlatMlp {
         dot(&self.w3, &h2) + self.b3
     }
 
+    /// [`FlatMlp::logit`] of every input, in order, each with the bits it gets alone: two
+    /// at a time where the unit has AVX-512 (a block's weights read once for both: the
+    /// online batch scores an admission group this way), else one at a time. An input of
+    /// the wrong length gets its own error; the others are scored.
+    pub fn logits_each(&self, xs: &[&[f32]]) -> Vec<Result<f32, GovernorError>> {
+        let ok: Vec<&[f32]> = xs.iter().copied().filter(|x| x.len() == self.d).collect();
+        let z = pulp::Arch::new().dispatch(Logits { mlp: self, xs: &ok });
+        let mut out: Vec<Result<f32, GovernorError>> = xs
+            .iter()
+            .map(|x| match x.len() == self.d {
+                true => Ok(f32::NAN),
+                false => Err(GovernorError::InputDim {
+                    len: x.len(),
+                    expected: self.d,
+                }),
+            })
+            .collect();
+        for (slot, zi) in out.iter_mut().filter(|r| r.is_ok()).zip(z) {
+            *slot = Ok(zi);
+        }
+        out
+    }
+
+    /// [`FlatMlp::logit_in`] of two inputs at once ([`relu_layer_pair`]).
+    #[inline(always)]
+    fn logit_pair_in(&self, x: [&[f32]; 2]) -> [f32; 2] {
+        let mut buf = vec![0f32; 4 * self.h];
+        let (h1, h2) = buf.split_at_mut(2 * self.h);
+        let (h1a, h1b) = h1.split_at_mut(self.h);
+        let (h2a, h2b) = h2.split_at_mut(self.h);
+        relu_layer_pair(x, &self.w1, &self.w1b, &self.b1, [&mut *h1a, &mut *h1b]);
+        let h1 = [&*h1a, &*h1b];
+        relu_layer_pair(h1, &self.w2, &self.w2b, &self.b2, [&mut *h2a, &mut *h2b]);
+        [dot(&self.w3, h2a) + self.b3, dot(&self.w3, h2b) + self.b3]
+    }
+
     /// Folded weights as candle tensors, for batch scoring of raw embeddings.
     pub fn tensors(&self) -> Result<MlpTensors, GovernorError> {
         let dev = Device::Cpu;
@@ -233,6 +351,47 @@ impl pulp::WithSimd for Logit<'_> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> f32 {
         self.mlp.logit_in(self.x)
+    }
+}
+
+/// [`FlatMlp::logits_each`] inside the dispatch. Pairs only with AVX-512: their sixteen
+/// 16-float accumulators are thirty-two AVX2 registers, twice what AVX2 has.
+struct Logits<'a> {
+    mlp: &'a FlatMlp,
+    xs: &'a [&'a [f32]],
+}
+
+impl pulp::WithSimd for Logits<'_> {
+    type Output = Vec<f32>;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Vec<f32> {
+        let Logits { mlp, xs } = self;
+        let mut out = Vec::with_capacity(xs.len());
+        let mut i = 0;
+        if wide_registers() {
+            while i + 2 <= xs.len() {
+                out.extend(mlp.logit_pair_in([xs[i], xs[i + 1]]));
+                i += 2;
+            }
+        }
+        // A loop, not a closure: a closure would be compiled apart, for the baseline.
+        for x in &xs[i..] {
+            out.push(mlp.logit_in(x));
+        }
+        out
+    }
+}
+
+/// Whether the CPU has AVX-512's thirty-two vector registers.
+fn wide_registers() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -299,11 +458,45 @@ mod tests {
         }
     }
 
+    /// Two at a time, every logit has the bits of the same input alone, at every group
+    /// size (odd ones leave one input to the single path) and shape.
+    #[test]
+    fn inputs_scored_together_get_the_bits_they_get_alone() {
+        for (d, h) in [(96, 256), (13, 37), (8, 16), (5, 3)] {
+            let m = mlp(d, h);
+            let xs: Vec<Vec<f32>> = (0..7)
+                .map(|s| values(d, 300 + s).iter().map(|v| v * 5.0).collect())
+                .collect();
+            for n in 0..=xs.len() {
+                let refs: Vec<&[f32]> = xs[..n].iter().map(Vec::as_slice).collect();
+                let got = m.logits_each(&refs);
+                assert_eq!(got.len(), n);
+                for (i, (z, x)) in got.iter().zip(&refs).enumerate() {
+                    let want = per_output(&m, x).to_bits();
+                    let z = z.as_ref().unwrap();
+                    assert_eq!(z.to_bits(), want, "d {d} h {h} group {n} input {i}");
+                }
+            }
+        }
+    }
+
     /// A wrong input length is an error naming both lengths.
     #[test]
     fn a_wrong_length_is_an_error() {
         let m = mlp(8, 16);
         let err = m.logit(&[0.0; 7]).unwrap_err().to_string();
+        assert!(err.contains('7') && err.contains('8'), "{err}");
+        let (good, bad) = ([0.0; 8], [0.0; 7]);
+        let got = m.logits_each(&[&good, &bad, &good]);
+        assert_eq!(
+            got[0].as_ref().unwrap().to_bits(),
+            m.logit(&good).unwrap().to_bits()
+        );
+        assert_eq!(
+            got[2].as_ref().unwrap().to_bits(),
+            m.logit(&good).unwrap().to_bits()
+        );
+        let err = got[1].as_ref().unwrap_err().to_string();
         assert!(err.contains('7') && err.contains('8'), "{err}");
     }
 
