@@ -324,8 +324,9 @@ impl RowWeights {
 }
 
 /// The intermediates of a step's blocks, kept across its layers (and the attention's
-/// scores across its rows and positions): allocated and zero-filled once per step, not
-/// once per layer (`perf`, BENCHMARKS.md, session 23).
+/// scores across its rows and positions), and across the steps of a thread ([`SCRATCH`]):
+/// every element is written before it is read (allocated once per layer they were some
+/// 3 % of a served decision, `perf`, BENCHMARKS.md, session 23).
 #[derive(Default)]
 struct Scratch {
     a: Vec<f32>,
@@ -335,6 +336,11 @@ struct Scratch {
     attention: Vec<f32>,
     /// The products' transposed rows (`ops::rows_times`).
     xt: Vec<f32>,
+}
+
+thread_local! {
+    /// The row steps' [`Scratch`] of this thread, between its steps.
+    static SCRATCH: std::cell::Cell<Scratch> = std::cell::Cell::new(Scratch::default());
 }
 
 /// `h += a`, element by element (inlined into the kernel).
@@ -407,10 +413,15 @@ impl LanesFn for Step<'_, '_> {
                 .zip(&w.pos[p..p + d])
                 .for_each(|(x, &q)| *x += q);
         }
-        let mut scratch = Scratch::default();
+        // The thread's scratch from its last step (taken: a nested step, of which there is
+        // none, would start an empty one): allocated and zero-filled afresh for every
+        // step, its buffers were most of a one-row step's allocations (`perf`,
+        // BENCHMARKS.md, session 29).
+        let mut scratch = SCRATCH.take();
         for li in 0..w.blocks.len() {
             w.block(l, li, &mut h, rows, per_row, &mut scratch);
         }
+        SCRATCH.set(scratch);
         for row in rows.iter_mut() {
             row.advance(per_row);
         }

@@ -57,7 +57,16 @@ pub(super) fn stats<L: Lanes>(l: L, x: &[f32], d: usize, eps: f32) -> Vec<(f32, 
     out
 }
 
-/// `out = (x − mean) · rstd`, times `gain` where given, for every row of `x [rows, d]`.
+thread_local! {
+    /// [`norm_rows`]' transposed group, kept by the thread between calls: allocated and
+    /// zero-filled per call, with the statistics' vector, it was the largest allocation of
+    /// a decode step (`perf`, BENCHMARKS.md, session 29). Lanes past a group's rows hold
+    /// whatever an earlier call left there: they are computed and never read.
+    static TRANSPOSED: std::cell::Cell<Vec<Lane>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// `out = (x − mean) · rstd`, times `gain` where given, for every row of `x [rows, d]`,
+/// group by group.
 #[inline(always)]
 pub(crate) fn norm_rows<L: Lanes>(
     l: L,
@@ -67,17 +76,29 @@ pub(crate) fn norm_rows<L: Lanes>(
     gain: Option<&[f32]>,
     out: &mut [f32],
 ) {
-    let rows = x.chunks_exact(d).zip(out.chunks_exact_mut(d));
-    for ((xr, o), (mean, rstd)) in rows.zip(stats(l, x, d, eps)) {
-        for (o, &v) in o.iter_mut().zip(xr) {
-            *o = (v - mean) * rstd;
-        }
-        if let Some(g) = gain {
-            for (o, &gv) in o.iter_mut().zip(g) {
-                *o *= gv;
+    if d == 0 {
+        return;
+    }
+    // Taken, not borrowed: a call nested in this one (none is) would find an empty buffer
+    // and make its own, where a `RefCell` would panic.
+    let mut t = TRANSPOSED.take();
+    t.resize(d, [0f32; G]);
+    for (xg, og) in x.chunks(G * d).zip(out.chunks_mut(G * d)) {
+        transpose(xg, d, &mut t);
+        let (mean, rstd) = group_stats(l, &t, eps);
+        let rows = xg.chunks_exact(d).zip(og.chunks_exact_mut(d));
+        for ((xr, o), (mean, rstd)) in rows.zip(mean.into_iter().zip(rstd)) {
+            for (o, &v) in o.iter_mut().zip(xr) {
+                *o = (v - mean) * rstd;
+            }
+            if let Some(g) = gain {
+                for (o, &gv) in o.iter_mut().zip(g) {
+                    *o *= gv;
+                }
             }
         }
     }
+    TRANSPOSED.set(t);
 }
 
 /// The affine-free norm's input gradient `rstd · (g − mean(g) − y · mean(g ⊙ y))` for
