@@ -91,7 +91,9 @@ impl Partials {
     /// as that partial sum), the tail term by term from `Iterator::sum`'s start on the
     /// weights `tail_w` of the inputs `rest` past the last whole eight, the bias, the ReLU.
     /// Whole arrays, lane by lane: written output by output over the eight sums, this went
-    /// through the stack one float at a time (`perf annotate`), some two fifths of a score.
+    /// through the stack one float at a time (`perf annotate`); as arrays, a pair's score
+    /// fell from 8.86 to 4.92 µs a decision (`gvla governor bench`, BENCHMARKS.md, session
+    /// 29).
     #[inline(always)]
     fn finish(self, tail_w: &[[f32; BLOCK]], rest: &[f32], b: &[f32], out: &mut [f32]) {
         let mut t = self.0;
@@ -141,9 +143,9 @@ fn relu_block_pair(x: [&[f32]; 2], blk: &[f32], b: &[f32], out: [&mut [f32]; 2])
     let ((c0, r0), (c1, r1)) = (x0.as_chunks::<LANES>(), x1.as_chunks::<LANES>());
     let (ws, _) = blk.as_chunks::<BLOCK>();
     let (mut p0, mut p1) = (Partials::zero(), Partials::zero());
-    for ((a, b), wc) in c0.iter().zip(c1).zip(ws.chunks_exact(LANES)) {
-        p0.add_eight(wc, a);
-        p1.add_eight(wc, b);
+    for ((e0, e1), wc) in c0.iter().zip(c1).zip(ws.chunks_exact(LANES)) {
+        p0.add_eight(wc, e0);
+        p1.add_eight(wc, e1);
     }
     let tail_w = &ws[c0.len() * LANES..];
     p0.finish(tail_w, r0, b, o0);
