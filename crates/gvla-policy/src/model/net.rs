@@ -15,7 +15,7 @@ mod row_attention;
 mod row_kv;
 mod row_step;
 mod rows;
-pub use row_kv::RowKv;
+pub use row_kv::{Lineage, RowKv};
 
 /// Network shape; saved as `config.json` beside the weights.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -8,13 +8,14 @@
 //! teacher capped at a number of textual tokens).
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
-use crate::model::net::{MicroVlaNet, RowKv};
+use crate::model::net::{Lineage, MicroVlaNet, RowKv};
 use crate::model::ops::exp_in_place;
 use crate::model::positions::PositionTracker;
 use crate::tokens::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::collections::HashMap;
 use std::time::Instant;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,6 +100,12 @@ pub(crate) struct Row {
     cap: usize,
     at_cap: AtCap,
     deadline: Option<Instant>,
+    /// The cache's lineage when the row began (`None`: never stepped as another's twin),
+    /// the (token, position) pairs fed since and their running hash: rows of one lineage
+    /// that fed the same pairs hold the same cache ([`twins`]).
+    lineage: Option<Lineage>,
+    fed: Vec<(u32, u32)>,
+    fed_hash: u64,
 }
 
 impl Row {
@@ -123,6 +130,9 @@ impl Row {
             .min(cfg.max_seq.saturating_sub(kv.len()));
         kv.reserve(cfg.d_model, room);
         Self {
+            lineage: kv.lineage(),
+            fed: Vec::with_capacity(room),
+            fed_hash: 0,
             kv,
             hidden: None,
             pending: None,
@@ -173,6 +183,24 @@ impl Row {
         row
     }
 
+    /// Counts `token` fed at `pos` into the row's record of what its cache holds.
+    fn feed(&mut self, token: u32, pos: u32) {
+        self.fed.push((token, pos));
+        let x = (u64::from(token) << 32) | u64::from(pos);
+        // FxHash's step: a cheap mix, only to find candidates (equality is checked whole).
+        self.fed_hash = (self.fed_hash.rotate_left(5) ^ x).wrapping_mul(0x51_7cc1_b727_220a_95);
+    }
+
+    /// Whether this row's cache holds the bits of `other`'s (and, with `state`, its final
+    /// state too): the same lineage and the same pairs fed since.
+    fn is_twin_of(&self, other: &Row, state: bool) -> bool {
+        self.lineage.is_some()
+            && self.lineage == other.lineage
+            && self.fed_hash == other.fed_hash
+            && self.fed == other.fed
+            && (!state || bits_equal(self.hidden.as_deref(), other.hidden.as_deref()))
+    }
+
     /// Picks the next token from `logits` under the grammar; `None` when the row is done.
     fn advance(&mut self, logits: &[f32], tok: &Tokenizer, steps: usize) -> Option<u32> {
         let (temp, rng, w) = (self.temperature, &mut self.rng, &mut self.weights);
@@ -209,13 +237,48 @@ impl Row {
     }
 }
 
+/// Whether two final states are the same bits (both present).
+fn bits_equal(a: Option<&[f32]>, b: Option<&[f32]>) -> bool {
+    match (a, b) {
+        (Some(a), Some(b)) => {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+        }
+        _ => false,
+    }
+}
+
+/// For each of `rows` (those `keep` selects), the first earlier one it is a twin of
+/// ([`Row::is_twin_of`]; with `state`, its final state too): the decoder computes a twin
+/// group once, for its first row, and copies the result into the others. Exact: a row's
+/// step does not depend on the other rows of its batch, so a twin's step would give the
+/// bits of its first row's. Why: the chains of a slow decision start from one cache and,
+/// sampled from a confident model, agree for a while (BENCHMARKS.md, session 30).
+fn twins<K>(rows: &[(K, Row)], state: bool, keep: impl Fn(&Row) -> bool) -> Vec<Option<usize>> {
+    let mut first: HashMap<(Lineage, u64, usize), usize> = HashMap::new();
+    let mut out = vec![None; rows.len()];
+    for (i, (_, r)) in rows.iter().enumerate() {
+        let Some(lin) = r.lineage.filter(|_| keep(r)) else {
+            continue;
+        };
+        match first.get(&(lin, r.fed_hash, r.fed.len())) {
+            Some(&j) if r.is_twin_of(&rows[j].1, state) => out[i] = Some(j),
+            Some(_) => {}
+            None => {
+                first.insert((lin, r.fed_hash, r.fed.len()), i);
+            }
+        }
+    }
+    out
+}
+
 /// What left the batch at a step: the row's key and its output, or the deadline it missed.
 pub(crate) type Finished<K> = Vec<(K, Result<RowOut, PolicyError>)>;
 
 /// One decode step of every row in `rows` (continuous batching: the caller adds rows
 /// between steps): rows past their deadline leave with `DeadlineExceeded`; rows with a
-/// state pick their next token (one batched logits matmul), and those that finish leave;
-/// then every remaining row feeds its next token in one batched [`MicroVlaNet::step_rows`].
+/// state pick their next token (one batched logits matmul, [`pick_all`]), and those that
+/// finish leave; then every remaining row feeds its next token in one batched
+/// [`MicroVlaNet::step_rows`] ([`feed_all`]). Twins ([`twins`]) are computed once.
 pub(crate) fn step<K>(
     net: &MicroVlaNet,
     tok: &Tokenizer,
@@ -231,53 +294,102 @@ pub(crate) fn step<K>(
     for (k, _) in late {
         left.push((k, Err(PolicyError::DeadlineExceeded { stage: "decode" })));
     }
-    let ready: Vec<f32> = rows
-        .iter()
-        .filter_map(|(_, r)| r.hidden.as_deref())
-        .flatten()
-        .copied()
-        .collect();
-    let d = net.config().d_model;
-    if !ready.is_empty() {
-        let n = ready.len() / d;
-        let h = Tensor::from_vec(ready, (n, d), &Device::Cpu).map_err(model_err)?;
-        let logits: Vec<Vec<f32>> = net
-            .row_logits(&h)
-            .and_then(|l| l.to_vec2())
-            .map_err(model_err)?;
-        let mut next = logits.iter();
-        for (_, r) in rows.iter_mut().filter(|(_, r)| r.hidden.is_some()) {
-            let l = next
-                .next()
-                .ok_or(PolicyError::Model("logits rows".into()))?;
-            r.hidden = None;
-            r.pending = r.advance(l, tok, steps);
-        }
-    }
+    pick_all(net, tok, steps, rows)?;
     let (done, going): (Vec<_>, Vec<_>) = std::mem::take(rows)
         .into_iter()
         .partition(|(_, r)| r.pending.is_none());
     *rows = going;
     left.extend(done.into_iter().map(|(k, r)| (k, Ok(r.out))));
-    if rows.is_empty() {
-        return Ok(left);
+    if !rows.is_empty() {
+        feed_all(net, rows)?;
     }
-    let mut tokens = Vec::with_capacity(rows.len());
-    let mut pos = Vec::with_capacity(rows.len());
+    Ok(left)
+}
+
+/// Every row with a final state picks its next token: one batched logits matmul over the
+/// first row of each twin group ([`twins`]), whose logits its twins share.
+fn pick_all<K>(
+    net: &MicroVlaNet,
+    tok: &Tokenizer,
+    steps: usize,
+    rows: &mut [(K, Row)],
+) -> Result<(), PolicyError> {
+    let twin = twins(rows, true, |r| r.hidden.is_some());
+    let d = net.config().d_model;
+    let mut slot = vec![usize::MAX; rows.len()];
+    let mut ready = Vec::new();
+    for (i, (_, r)) in rows.iter().enumerate() {
+        match (r.hidden.as_deref(), twin[i]) {
+            (Some(_), Some(j)) => slot[i] = slot[j],
+            (Some(h), None) => {
+                slot[i] = ready.len() / d;
+                ready.extend_from_slice(h);
+            }
+            (None, _) => {}
+        }
+    }
+    if ready.is_empty() {
+        return Ok(());
+    }
+    let n = ready.len() / d;
+    let h = Tensor::from_vec(ready, (n, d), &Device::Cpu).map_err(model_err)?;
+    let logits: Vec<Vec<f32>> = net
+        .row_logits(&h)
+        .and_then(|l| l.to_vec2())
+        .map_err(model_err)?;
+    for ((_, r), &s) in rows
+        .iter_mut()
+        .zip(&slot)
+        .filter(|((_, r), _)| r.hidden.is_some())
+    {
+        let l = logits
+            .get(s)
+            .ok_or(PolicyError::Model("logits rows".into()))?;
+        r.hidden = None;
+        r.pending = r.advance(l, tok, steps);
+    }
+    Ok(())
+}
+
+/// Every row feeds its pending token: one batched [`MicroVlaNet::step_rows`] over the first
+/// row of each twin group ([`twins`]); a twin copies that row's new position and state.
+fn feed_all<K>(net: &MicroVlaNet, rows: &mut [(K, Row)]) -> Result<(), PolicyError> {
     for (_, r) in rows.iter_mut() {
         let t = r.pending.take().unwrap_or(PAD);
-        tokens.push(t);
-        pos.push(r.track.next(t));
+        let p = r.track.next(t);
+        r.feed(t, p);
     }
-    let mut kvs: Vec<&mut RowKv> = rows.iter_mut().map(|(_, r)| &mut r.kv).collect();
+    let twin = twins(rows, false, |_| true);
+    let mut tokens = Vec::with_capacity(rows.len());
+    let mut pos = Vec::with_capacity(rows.len());
+    let mut kvs: Vec<&mut RowKv> = Vec::with_capacity(rows.len());
+    let firsts = rows.iter_mut().zip(&twin).filter(|(_, t)| t.is_none());
+    for ((_, r), _) in firsts {
+        let &(t, p) = r
+            .fed
+            .last()
+            .ok_or(PolicyError::Model("row fed nothing".into()))?;
+        tokens.push(t);
+        pos.push(p);
+        kvs.push(&mut r.kv);
+    }
     let hidden: Vec<Vec<f32>> = net
         .step_rows(&tokens, &pos, &mut kvs)
         .and_then(|h| h.to_vec2())
         .map_err(model_err)?;
-    for ((_, r), h) in rows.iter_mut().zip(hidden) {
-        r.hidden = Some(h);
+    let mut hidden = hidden.into_iter();
+    for i in 0..rows.len() {
+        match twin[i] {
+            None => rows[i].1.hidden = hidden.next(),
+            Some(j) => {
+                let (head, tail) = rows.split_at_mut(i);
+                let (first, me) = (&head[j].1, &mut tail[0].1);
+                me.kv.push_last_of(&first.kv).map_err(model_err)?;
+                me.hidden.clone_from(&first.hidden);
+            }
+        }
     }
-    Ok(left)
+    Ok(())
 }
 
 /// Steps `rows` until every one has left; outputs in key order (keys `0..rows.len()`).
@@ -335,3 +447,7 @@ pub(crate) fn decode_rows_at_cap(
         .collect();
     run_rows(net, tok, steps, rows)
 }
+
+#[cfg(test)]
+#[path = "decode_tests.rs"]
+mod tests;

@@ -38,6 +38,7 @@ impl MicroVlaNet {
         let mut rows: Vec<RowKv> = (0..b).map(|_| RowKv::default()).collect();
         let mut refs: Vec<&mut RowKv> = rows.iter_mut().collect();
         let hidden = self.extend_rows(&x, &pos, &mut refs)?;
+        rows.iter_mut().for_each(RowKv::seal);
         Ok((rows, hidden))
     }
 

@@ -87,7 +87,23 @@ pub(super) struct Cached<'a> {
 pub struct RowKv {
     layers: Vec<LayerKv>,
     len: usize,
+    /// The prefill this cache came from (0: none) and how many of its positions are still
+    /// that prefill's: clones keep both, a truncation shortens the count, appends leave it.
+    origin: u64,
+    sealed: usize,
 }
+
+/// Where a cache's positions come from: the first `len` positions of prefill `origin`, so
+/// two caches of the same lineage hold the same bits (the decoder steps such rows once,
+/// `vla::decode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Lineage {
+    origin: u64,
+    len: usize,
+}
+
+/// Origins handed out so far: each prefill's caches get their own.
+static ORIGINS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
 
 impl RowKv {
     pub fn len(&self) -> usize {
@@ -129,6 +145,47 @@ impl RowKv {
         }
     }
 
+    /// Marks every position so far as this cache's own prefill (a fresh origin): clones of
+    /// it are of one [`Lineage`] until they are appended to.
+    pub(super) fn seal(&mut self) {
+        self.origin = ORIGINS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.sealed = self.len;
+    }
+
+    /// The cache's lineage while it holds only positions of its prefill (after a
+    /// truncation, a prefix of them); `None` once appended to, or when never sealed.
+    pub fn lineage(&self) -> Option<Lineage> {
+        (self.origin != 0 && self.len <= self.sealed).then_some(Lineage {
+            origin: self.origin,
+            len: self.len,
+        })
+    }
+
+    /// Appends the last position of `twin`, a cache one position longer that held the same
+    /// positions as this one before it: its keys and values per layer, copied, so the
+    /// bits of stepping this cache with the token `twin` was stepped with.
+    pub fn push_last_of(&mut self, twin: &RowKv) -> candle_core::Result<()> {
+        if twin.len != self.len + 1 || twin.layers.len() < self.layers.len() {
+            candle_core::bail!(
+                "a cache of {} positions cannot take the last of one of {}",
+                self.len,
+                twin.len
+            );
+        }
+        let d = twin.layers.first().map_or(0, |l| l.values.len() / twin.len);
+        let p = self.len;
+        let mut key = vec![0.0; d];
+        for (li, l) in twin.layers.iter().enumerate() {
+            let base = (p / KEY_BLOCK) * d * KEY_BLOCK + p % KEY_BLOCK;
+            for (i, k) in key.iter_mut().enumerate() {
+                *k = l.keys[base + i * KEY_BLOCK];
+            }
+            self.append(li, &key, &l.values[p * d..]);
+        }
+        self.advance(1);
+        Ok(())
+    }
+
     /// Counts the `n` positions every layer has just appended.
     pub(super) fn advance(&mut self, n: usize) {
         self.len += n;
@@ -144,6 +201,29 @@ impl RowKv {
             l.truncate(d, len);
         }
         self.len = len;
+        self.sealed = self.sealed.min(len);
+    }
+}
+
+#[cfg(test)]
+impl RowKv {
+    /// Forgets the cache's lineage, as if it had not come from a prefill.
+    pub(crate) fn unseal(&mut self) {
+        self.origin = 0;
+    }
+
+    /// Whether two caches hold the same positions, bit for bit (lineage aside).
+    pub(crate) fn same_positions(&self, other: &RowKv) -> bool {
+        let bits = |x: &[f32], y: &[f32]| {
+            x.len() == y.len() && x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits())
+        };
+        self.len == other.len
+            && self.layers.len() == other.layers.len()
+            && self
+                .layers
+                .iter()
+                .zip(&other.layers)
+                .all(|(a, b)| bits(&a.keys, &b.keys) && bits(&a.values, &b.values))
     }
 }
 
