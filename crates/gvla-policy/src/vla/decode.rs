@@ -188,7 +188,7 @@ impl Row {
         self.fed.push((token, pos));
         let x = (u64::from(token) << 32) | u64::from(pos);
         // FxHash's step: a cheap mix, only to find candidates (equality is checked whole).
-        self.fed_hash = (self.fed_hash.rotate_left(5) ^ x).wrapping_mul(0x51_7cc1_b727_220a_95);
+        self.fed_hash = (self.fed_hash.rotate_left(5) ^ x).wrapping_mul(0x517c_c1b7_2722_0a95);
     }
 
     /// Whether this row's cache holds the bits of `other`'s (and, with `state`, its final
@@ -251,8 +251,8 @@ fn bits_equal(a: Option<&[f32]>, b: Option<&[f32]>) -> bool {
 /// ([`Row::is_twin_of`]; with `state`, its final state too): the decoder computes a twin
 /// group once, for its first row, and copies the result into the others. Exact: a row's
 /// step does not depend on the other rows of its batch, so a twin's step would give the
-/// bits of its first row's. Why: the chains of a slow decision start from one cache and,
-/// sampled from a confident model, agree for a while (BENCHMARKS.md, session 30).
+/// bits of its first row's. Why: the chains of a slow decision start from one cache and
+/// agree on their first tokens, 10–11 % of their row steps (BENCHMARKS.md, session 30).
 fn twins<K>(rows: &[(K, Row)], state: bool, keep: impl Fn(&Row) -> bool) -> Vec<Option<usize>> {
     let mut first: HashMap<(Lineage, u64, usize), usize> = HashMap::new();
     let mut out = vec![None; rows.len()];
