@@ -207,6 +207,12 @@ impl UnaryFn for ExactGelu {
     }
 }
 
+/// Whether two slices hold the same floats bit for bit (and are as long): the one test of
+/// "the same bits" that the row paths' checks and the decoder's twin rows use.
+pub(crate) fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 /// [`gelu`] at one element (the row decoder's step).
 pub(crate) fn gelu_value(x: f32) -> f32 {
     ExactGelu::value(x)

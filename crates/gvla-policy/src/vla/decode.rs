@@ -9,7 +9,7 @@
 
 use crate::api::{model_err, DecodeOptions, PolicyError};
 use crate::model::net::{Lineage, MicroVlaNet, RowKv};
-use crate::model::ops::exp_in_place;
+use crate::model::ops::{exp_in_place, same_bits};
 use crate::model::positions::PositionTracker;
 use crate::tokens::tokenizer::{Tokenizer, ACT, FAST, PAD, SLOW};
 use candle_core::{Device, Tensor};
@@ -191,16 +191,6 @@ impl Row {
         self.fed_hash = (self.fed_hash.rotate_left(5) ^ x).wrapping_mul(0x517c_c1b7_2722_0a95);
     }
 
-    /// Whether this row's cache holds the bits of `other`'s (and, with `state`, its final
-    /// state too): the same lineage and the same pairs fed since.
-    fn is_twin_of(&self, other: &Row, state: bool) -> bool {
-        self.lineage.is_some()
-            && self.lineage == other.lineage
-            && self.fed_hash == other.fed_hash
-            && self.fed == other.fed
-            && (!state || bits_equal(self.hidden.as_deref(), other.hidden.as_deref()))
-    }
-
     /// Picks the next token from `logits` under the grammar; `None` when the row is done.
     fn advance(&mut self, logits: &[f32], tok: &Tokenizer, steps: usize) -> Option<u32> {
         let (temp, rng, w) = (self.temperature, &mut self.rng, &mut self.weights);
@@ -237,21 +227,12 @@ impl Row {
     }
 }
 
-/// Whether two final states are the same bits (both present).
-fn bits_equal(a: Option<&[f32]>, b: Option<&[f32]>) -> bool {
-    match (a, b) {
-        (Some(a), Some(b)) => {
-            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
-        }
-        _ => false,
-    }
-}
-
-/// For each of `rows` (those `keep` selects), the first earlier one it is a twin of
-/// ([`Row::is_twin_of`]; with `state`, its final state too): the decoder computes a twin
-/// group once, for its first row, and copies the result into the others. Exact: a row's
-/// step does not depend on the other rows of its batch, so a twin's step would give the
-/// bits of its first row's. Why: the chains of a slow decision start from one cache and
+/// For each of `rows` (those `keep` selects), the first earlier one it is a twin of: the same
+/// lineage and the same pairs fed since (with `state`, the same final state too, bit for
+/// bit; the hash only finds the candidate, the pairs are compared whole). The decoder
+/// computes a twin group once, for its first row, and copies the result into the others.
+/// Exact: a row's step does not depend on the other rows of its batch, so a twin's step
+/// would give the bits of its first row's. Why: the chains of a slow decision start from one cache and
 /// agree on their first tokens, 10–11 % of their row steps (BENCHMARKS.md, session 30).
 fn twins<K>(rows: &[(K, Row)], state: bool, keep: impl Fn(&Row) -> bool) -> Vec<Option<usize>> {
     let mut first: HashMap<(Lineage, u64, usize), usize> = HashMap::new();
@@ -260,15 +241,25 @@ fn twins<K>(rows: &[(K, Row)], state: bool, keep: impl Fn(&Row) -> bool) -> Vec<
         let Some(lin) = r.lineage.filter(|_| keep(r)) else {
             continue;
         };
-        match first.get(&(lin, r.fed_hash, r.fed.len())) {
-            Some(&j) if r.is_twin_of(&rows[j].1, state) => out[i] = Some(j),
+        let key = (lin, r.fed_hash, r.fed.len());
+        match first.get(&key) {
+            Some(&j) if twin_of(r, &rows[j].1, state) => out[i] = Some(j),
             Some(_) => {}
             None => {
-                first.insert((lin, r.fed_hash, r.fed.len()), i);
+                first.insert(key, i);
             }
         }
     }
     out
+}
+
+/// Whether `r` is a twin of `first`, which has the same [`twins`] key (lineage, hash, length).
+fn twin_of(r: &Row, first: &Row, state: bool) -> bool {
+    let same_state = match (r.hidden.as_deref(), first.hidden.as_deref()) {
+        (Some(a), Some(b)) => same_bits(a, b),
+        _ => false,
+    };
+    r.fed == first.fed && (!state || same_state)
 }
 
 /// What left the batch at a step: the row's key and its output, or the deadline it missed.

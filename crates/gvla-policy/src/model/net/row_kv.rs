@@ -172,8 +172,7 @@ impl RowKv {
                 twin.len
             );
         }
-        let d = twin.layers.first().map_or(0, |l| l.values.len() / twin.len);
-        let p = self.len;
+        let (d, p) = (twin.width(), self.len);
         let mut key = vec![0.0; d];
         for (li, l) in twin.layers.iter().enumerate() {
             let base = (p / KEY_BLOCK) * d * KEY_BLOCK + p % KEY_BLOCK;
@@ -186,6 +185,13 @@ impl RowKv {
         Ok(())
     }
 
+    /// The model width, from the values held (0 when empty).
+    fn width(&self) -> usize {
+        self.layers
+            .first()
+            .map_or(0, |l| l.values.len().checked_div(self.len).unwrap_or(0))
+    }
+
     /// Counts the `n` positions every layer has just appended.
     pub(super) fn advance(&mut self, n: usize) {
         self.len += n;
@@ -196,7 +202,7 @@ impl RowKv {
         if len >= self.len {
             return;
         }
-        let d = self.layers.first().map_or(0, |l| l.values.len() / self.len);
+        let d = self.width();
         for l in &mut self.layers {
             l.truncate(d, len);
         }
@@ -204,6 +210,9 @@ impl RowKv {
         self.sealed = self.sealed.min(len);
     }
 }
+
+#[cfg(test)]
+use crate::model::ops::same_bits;
 
 #[cfg(test)]
 impl RowKv {
@@ -214,16 +223,13 @@ impl RowKv {
 
     /// Whether two caches hold the same positions, bit for bit (lineage aside).
     pub(crate) fn same_positions(&self, other: &RowKv) -> bool {
-        let bits = |x: &[f32], y: &[f32]| {
-            x.len() == y.len() && x.iter().zip(y).all(|(a, b)| a.to_bits() == b.to_bits())
-        };
         self.len == other.len
             && self.layers.len() == other.layers.len()
             && self
                 .layers
                 .iter()
                 .zip(&other.layers)
-                .all(|(a, b)| bits(&a.keys, &b.keys) && bits(&a.values, &b.values))
+                .all(|(a, b)| same_bits(&a.keys, &b.keys) && same_bits(&a.values, &b.values))
     }
 }
 

@@ -25,6 +25,7 @@ use super::row_attention::attend;
 use super::row_kv::RowKv;
 use super::row_step::RowWeights;
 use super::MicroVlaNet;
+use crate::model::ops::same_bits;
 use candle_core::{Device, Result, Tensor};
 use candle_nn::Module;
 
@@ -66,10 +67,7 @@ pub(super) fn agrees_with(
     .to_vec1()?;
     let mut got = vec![0f32; want.len()];
     ours(&probe, &mut got);
-    Ok(got
-        .iter()
-        .zip(&want)
-        .all(|(a, b)| a.to_bits() == b.to_bits()))
+    Ok(same_bits(&got, &want))
 }
 
 /// The smallest M such that for every M′ in M..=[`PROBE_ROWS`] the product `f` of the first
@@ -81,10 +79,7 @@ fn agreeing_rows(k: usize, f: impl Fn(&Tensor) -> Result<Tensor>) -> Result<usiz
     let mut m = PROBE_ROWS;
     while m > 1 {
         let part: Vec<Vec<f32>> = f(&x.narrow(0, 0, m - 1)?.contiguous()?)?.to_vec2()?;
-        let same = part
-            .iter()
-            .zip(&reference)
-            .all(|(a, b)| a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits()));
+        let same = part.iter().zip(&reference).all(|(a, b)| same_bits(a, b));
         if !same {
             break;
         }
